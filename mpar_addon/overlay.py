@@ -1,0 +1,447 @@
+"""Overlay content in wall millimetres, drawn straight into projector pixels.
+
+An :class:`Overlay` is a list of primitives placed on the wall (frame conventions in
+:mod:`mpar_addon.geometry`: wall mm, x right, y up).  :func:`draw_overlay` maps every vertex
+through ``projector_from_wall`` (equation 3) and draws with OpenCV at sub-pixel precision, which
+is sharper and cheaper than rasterising on the wall and warping the raster.  Raster images placed
+on the wall are warped with ``cv2.warpPerspective`` over their bounding box only.
+
+Images are OpenCV's BGR ``uint8`` ``(H, W, 3)``.  Colours in files are ``"#rrggbb"`` strings (RGB,
+as people write them); in memory they are BGR tuples.  Line widths and text heights are given in
+wall millimetres, so content keeps its physical size when the projector moves closer or away.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import ConfigError, GeometryError
+from .geometry import apply_homography, as_points2
+
+_SHIFT = 4  # cv2 drawing with 4 fractional bits: 1/16 px vertex precision
+_W_EPS = 1e-6
+
+
+def parse_color(value) -> tuple[int, int, int]:
+    """``"#rrggbb"`` or ``[r, g, b]`` (0-255) -> BGR tuple."""
+    if isinstance(value, str):
+        s = value.strip().lstrip("#")
+        if len(s) != 6:
+            raise ConfigError(f"colour {value!r} is not of the form #rrggbb")
+        try:
+            r, g, b = (int(s[i : i + 2], 16) for i in (0, 2, 4))
+        except ValueError:
+            raise ConfigError(f"colour {value!r} is not of the form #rrggbb") from None
+    else:
+        try:
+            r, g, b = (int(c) for c in value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"colour {value!r} is neither #rrggbb nor [r, g, b]") from None
+    if not all(0 <= c <= 255 for c in (r, g, b)):
+        raise ConfigError(f"colour {value!r} has a component outside 0..255")
+    return (b, g, r)
+
+
+def color_hex(bgr: tuple[int, int, int]) -> str:
+    b, g, r = bgr
+    return f"#{r:02x}{g:02x}{b:02x}"
+
+
+@dataclass
+class Polyline:
+    """An open (or ``closed``) line through ``points_mm`` ``(N, 2)`` on the wall."""
+
+    points_mm: np.ndarray
+    color: tuple[int, int, int] = (255, 255, 255)
+    width_mm: float = 4.0
+    closed: bool = False
+    dashed: bool = False
+    layer: str = ""
+
+    def __post_init__(self):
+        self.points_mm = as_points2(self.points_mm, "polyline points_mm", 2)
+
+
+@dataclass
+class Polygon:
+    """A filled polygon (optionally outlined) with vertices ``points_mm`` ``(N, 2)``."""
+
+    points_mm: np.ndarray
+    color: tuple[int, int, int] = (255, 255, 255)
+    outline: tuple[int, int, int] | None = None
+    outline_width_mm: float = 2.0
+    layer: str = ""
+
+    def __post_init__(self):
+        self.points_mm = as_points2(self.points_mm, "polygon points_mm", 3)
+
+
+@dataclass
+class Text:
+    """A label whose baseline starts at ``anchor_mm`` (2,), letters ``height_mm`` tall."""
+
+    text: str
+    anchor_mm: np.ndarray
+    height_mm: float = 30.0
+    color: tuple[int, int, int] = (255, 255, 255)
+    layer: str = ""
+
+    def __post_init__(self):
+        self.anchor_mm = as_points2(np.reshape(self.anchor_mm, (1, 2)), "text anchor_mm")[0]
+
+
+@dataclass
+class Raster:
+    """An image (BGR uint8) placed on the wall rectangle ``[x0, y0, x1, y1]`` mm (y up).
+
+    Black pixels of the image stay dark (no light), so a raster on black is a free-form overlay.
+    """
+
+    image: np.ndarray
+    rect_mm: tuple[float, float, float, float]
+    layer: str = ""
+
+    def __post_init__(self):
+        img = np.asarray(self.image)
+        if img.ndim == 2:
+            img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+        if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8 or img.size == 0:
+            raise ConfigError(f"raster image must be (H, W, 3) uint8, got {img.shape} {img.dtype}")
+        x0, y0, x1, y1 = (float(v) for v in self.rect_mm)
+        if not (x1 > x0 and y1 > y0) or not all(map(math.isfinite, (x0, y0, x1, y1))):
+            raise ConfigError(f"raster rect_mm {self.rect_mm} must be [x0, y0, x1, y1] with x1 > x0, y1 > y0")
+        self.image = img
+        self.rect_mm = (x0, y0, x1, y1)
+
+    def wall_from_image(self) -> np.ndarray:
+        """3x3: image pixels (OpenCV, y down) -> wall mm (y up)."""
+        h, w = self.image.shape[:2]
+        x0, y0, x1, y1 = self.rect_mm
+        sx, sy = (x1 - x0) / w, (y1 - y0) / h
+        # pixel centre i maps to x0 + (i + 0.5) * sx; image row 0 is the top edge (y1).
+        return np.array([[sx, 0, x0 + 0.5 * sx], [0, -sy, y1 - 0.5 * sy], [0, 0, 1.0]])
+
+
+Primitive = Polyline | Polygon | Text | Raster
+
+
+@dataclass
+class Overlay:
+    """Everything drawn on the wall; ``primitives`` in draw order, optional legend entries."""
+
+    primitives: list = field(default_factory=list)
+    name: str = ""
+
+    def extend(self, other: Overlay) -> Overlay:
+        return Overlay(self.primitives + other.primitives, self.name or other.name)
+
+    def bounds_mm(self) -> np.ndarray | None:
+        """``[[xmin, ymin], [xmax, ymax]]`` of all content, or ``None`` when empty."""
+        pts = []
+        for p in self.primitives:
+            if isinstance(p, (Polyline, Polygon)):
+                pts.append(p.points_mm)
+            elif isinstance(p, Text):
+                pts.append(p.anchor_mm[None])
+            elif isinstance(p, Raster):
+                x0, y0, x1, y1 = p.rect_mm
+                pts.append(np.array([[x0, y0], [x1, y1]]))
+        if not pts:
+            return None
+        allp = np.vstack(pts)
+        return np.array([allp.min(axis=0), allp.max(axis=0)])
+
+
+# ---------------------------------------------------------------------------------------------
+# Drawing
+
+
+def _local_scale_px_per_mm(projector_from_wall: np.ndarray, at_mm: np.ndarray) -> float:
+    """sqrt(|det J|) of the homography at a wall point: projector px per wall mm there."""
+    m = projector_from_wall
+    x, y = float(at_mm[0]), float(at_mm[1])
+    w = m[2, 0] * x + m[2, 1] * y + m[2, 2]
+    if abs(w) < _W_EPS:
+        return 0.0
+    u = (m[0, 0] * x + m[0, 1] * y + m[0, 2]) / w
+    v = (m[1, 0] * x + m[1, 1] * y + m[1, 2]) / w
+    j = np.array(
+        [
+            [(m[0, 0] - u * m[2, 0]) / w, (m[0, 1] - u * m[2, 1]) / w],
+            [(m[1, 0] - v * m[2, 0]) / w, (m[1, 1] - v * m[2, 1]) / w],
+        ]
+    )
+    return float(math.sqrt(abs(np.linalg.det(j))))
+
+
+def _clip_to_front(points_mm: np.ndarray, projector_from_wall: np.ndarray, closed: bool) -> list[np.ndarray]:
+    """Split a polyline into runs lying where the homography's w > 0 (in front of the projector)."""
+    w_row = projector_from_wall[2]
+    w = points_mm @ w_row[:2] + w_row[2]
+    if np.all(w > _W_EPS):
+        return [points_mm]
+    pts = np.vstack([points_mm, points_mm[:1]]) if closed else points_mm
+    w = pts @ w_row[:2] + w_row[2]
+    runs, cur = [], []
+    for i in range(len(pts)):
+        if w[i] > _W_EPS:
+            cur.append(pts[i])
+        if i + 1 < len(pts) and (w[i] > _W_EPS) != (w[i + 1] > _W_EPS):
+            t = (2 * _W_EPS - w[i]) / (w[i + 1] - w[i])
+            cut = pts[i] + t * (pts[i + 1] - pts[i])
+            cur.append(cut)
+            if w[i] > _W_EPS:
+                runs.append(np.array(cur))
+                cur = []
+    if cur:
+        runs.append(np.array(cur))
+    return [r for r in runs if len(r) >= 2]
+
+
+def _to_fixed(points_px: np.ndarray, limit: float = 1e5) -> np.ndarray | None:
+    if not np.all(np.isfinite(points_px)):
+        return None
+    p = np.clip(points_px, -limit, limit)
+    return np.round(p * (1 << _SHIFT)).astype(np.int32).reshape(-1, 1, 2)
+
+
+def _dash(points: np.ndarray, dash_px: float) -> list[np.ndarray]:
+    out = []
+    for a, b in zip(points[:-1], points[1:], strict=False):
+        length = float(np.linalg.norm(b - a))
+        n = max(1, int(length / dash_px))
+        for k in range(0, n, 2):
+            t0, t1 = k / n, min(1.0, (k + 1) / n)
+            out.append(np.array([a + t0 * (b - a), a + t1 * (b - a)]))
+    return out
+
+
+def draw_overlay(overlay: Overlay, projector_from_wall: np.ndarray, canvas: np.ndarray) -> np.ndarray:
+    """Draw ``overlay`` onto ``canvas`` (BGR uint8, projector pixels) in place and return it."""
+    m = np.asarray(projector_from_wall, dtype=np.float64)
+    if m.shape != (3, 3) or not np.all(np.isfinite(m)):
+        raise GeometryError(f"projector_from_wall must be a finite (3, 3) matrix, got {m.shape}")
+    if canvas.ndim != 3 or canvas.shape[2] != 3 or canvas.dtype != np.uint8:
+        raise GeometryError(f"canvas must be (H, W, 3) uint8, got {canvas.shape} {canvas.dtype}")
+    for prim in overlay.primitives:
+        if isinstance(prim, Raster):
+            _draw_raster(prim, m, canvas)
+        elif isinstance(prim, Polygon):
+            _draw_polygon(prim, m, canvas)
+        elif isinstance(prim, Polyline):
+            _draw_polyline(prim, m, canvas)
+        elif isinstance(prim, Text):
+            _draw_text(prim, m, canvas)
+    return canvas
+
+
+def _draw_polyline(prim: Polyline, m: np.ndarray, canvas: np.ndarray) -> None:
+    centre = prim.points_mm.mean(axis=0)
+    thickness = max(1, int(round(prim.width_mm * _local_scale_px_per_mm(m, centre))))
+    for run in _clip_to_front(prim.points_mm, m, prim.closed):
+        px = apply_homography(m, run)
+        closed = prim.closed and len(run) == len(prim.points_mm)
+        pieces = _dash(np.vstack([px, px[:1]]) if closed else px, 4.0 * thickness) if prim.dashed else [px]
+        fixed = [f for f in (_to_fixed(p) for p in pieces) if f is not None]
+        if fixed:
+            cv2.polylines(
+                canvas, fixed, closed and not prim.dashed, prim.color, thickness, cv2.LINE_AA, _SHIFT
+            )
+
+
+def _draw_polygon(prim: Polygon, m: np.ndarray, canvas: np.ndarray) -> None:
+    runs = _clip_to_front(prim.points_mm, m, True)
+    if not runs:
+        return
+    px = apply_homography(m, np.vstack(runs))
+    fixed = _to_fixed(px)
+    if fixed is None:
+        return
+    cv2.fillPoly(canvas, [fixed], prim.color, cv2.LINE_AA, _SHIFT)
+    if prim.outline is not None:
+        thickness = max(
+            1, int(round(prim.outline_width_mm * _local_scale_px_per_mm(m, prim.points_mm.mean(axis=0))))
+        )
+        cv2.polylines(canvas, [fixed], True, prim.outline, thickness, cv2.LINE_AA, _SHIFT)
+
+
+def _draw_text(prim: Text, m: np.ndarray, canvas: np.ndarray) -> None:
+    scale_px = _local_scale_px_per_mm(m, prim.anchor_mm)
+    if scale_px <= 0:
+        return
+    px = apply_homography(m, prim.anchor_mm[None])[0]
+    if not np.all(np.isfinite(px)):
+        return
+    height_px = prim.height_mm * scale_px
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    font_scale = height_px / 22.0  # HERSHEY_SIMPLEX capitals are ~22 px tall at scale 1
+    thickness = max(1, int(round(height_px / 12)))
+    h, w = canvas.shape[:2]
+    if -w < px[0] < 2 * w and -h < px[1] < 2 * h:
+        cv2.putText(
+            canvas,
+            prim.text,
+            (int(round(px[0])), int(round(px[1]))),
+            font,
+            font_scale,
+            prim.color,
+            thickness,
+            cv2.LINE_AA,
+        )
+
+
+def _draw_raster(prim: Raster, m: np.ndarray, canvas: np.ndarray) -> None:
+    projector_from_image = m @ prim.wall_from_image()
+    ih, iw = prim.image.shape[:2]
+    corners = np.array([[-0.5, -0.5], [iw - 0.5, -0.5], [iw - 0.5, ih - 0.5], [-0.5, ih - 0.5]])
+    w_row = projector_from_image[2]
+    if np.any(corners @ w_row[:2] + w_row[2] <= _W_EPS):
+        return  # partly behind the projector: not drawable as one warp
+    px = apply_homography(projector_from_image, corners)
+    h, w = canvas.shape[:2]
+    x0, y0 = np.floor(px.min(axis=0)).astype(int)
+    x1, y1 = np.ceil(px.max(axis=0)).astype(int) + 1
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    if x1 <= x0 or y1 <= y0:
+        return
+    shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]])
+    roi_from_image = shift @ projector_from_image
+    patch = cv2.warpPerspective(
+        prim.image,
+        roi_from_image,
+        (x1 - x0, y1 - y0),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
+    mask = cv2.warpPerspective(
+        np.full((ih, iw), 255, np.uint8), roi_from_image, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR
+    )
+    roi = canvas[y0:y1, x0:x1]
+    alpha = mask.astype(np.uint16)[..., None]
+    roi[:] = ((patch.astype(np.uint16) * alpha + roi.astype(np.uint16) * (255 - alpha)) // 255).astype(
+        np.uint8
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Files
+
+
+def overlay_from_dict(data: dict, base_dir: Path | None = None) -> Overlay:
+    """Build an overlay from its JSON form (see ``samples/pipes_overlay.json``)."""
+    if not isinstance(data, dict) or not isinstance(data.get("primitives", None), list):
+        raise ConfigError("overlay must be an object with a 'primitives' list")
+    prims = []
+    for i, p in enumerate(data["primitives"]):
+        try:
+            kind = p["type"]
+            layer = str(p.get("layer", ""))
+            if kind == "polyline":
+                prims.append(
+                    Polyline(
+                        np.array(p["points_mm"], float),
+                        parse_color(p.get("color", "#ffffff")),
+                        float(p.get("width_mm", 4.0)),
+                        bool(p.get("closed", False)),
+                        bool(p.get("dashed", False)),
+                        layer,
+                    )
+                )
+            elif kind == "polygon":
+                outline = p.get("outline")
+                prims.append(
+                    Polygon(
+                        np.array(p["points_mm"], float),
+                        parse_color(p.get("color", "#ffffff")),
+                        parse_color(outline) if outline else None,
+                        float(p.get("outline_width_mm", 2.0)),
+                        layer,
+                    )
+                )
+            elif kind == "text":
+                prims.append(
+                    Text(
+                        str(p["text"]),
+                        np.array(p["anchor_mm"], float),
+                        float(p.get("height_mm", 30.0)),
+                        parse_color(p.get("color", "#ffffff")),
+                        layer,
+                    )
+                )
+            elif kind == "raster":
+                path = Path(p["path"])
+                if not path.is_absolute() and base_dir is not None:
+                    path = base_dir / path
+                img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+                if img is None:
+                    raise ConfigError(f"overlay primitive {i}: cannot read raster image {path}")
+                prims.append(Raster(img, tuple(p["rect_mm"]), layer))
+            else:
+                raise ConfigError(
+                    f"overlay primitive {i}: unknown type {kind!r} (polyline, polygon, text, raster)"
+                )
+        except KeyError as e:
+            raise ConfigError(f"overlay primitive {i}: missing field {e.args[0]!r}") from None
+        except (GeometryError, TypeError, ValueError) as e:
+            if isinstance(e, ConfigError):
+                raise
+            raise ConfigError(f"overlay primitive {i}: {e}") from None
+    return Overlay(prims, str(data.get("name", "")))
+
+
+def overlay_to_dict(overlay: Overlay) -> dict:
+    out = []
+    for p in overlay.primitives:
+        if isinstance(p, Polyline):
+            out.append(
+                {
+                    "type": "polyline",
+                    "points_mm": p.points_mm.tolist(),
+                    "color": color_hex(p.color),
+                    "width_mm": p.width_mm,
+                    "closed": p.closed,
+                    "dashed": p.dashed,
+                    "layer": p.layer,
+                }
+            )
+        elif isinstance(p, Polygon):
+            d = {
+                "type": "polygon",
+                "points_mm": p.points_mm.tolist(),
+                "color": color_hex(p.color),
+                "layer": p.layer,
+            }
+            if p.outline is not None:
+                d.update(outline=color_hex(p.outline), outline_width_mm=p.outline_width_mm)
+            out.append(d)
+        elif isinstance(p, Text):
+            out.append(
+                {
+                    "type": "text",
+                    "text": p.text,
+                    "anchor_mm": p.anchor_mm.tolist(),
+                    "height_mm": p.height_mm,
+                    "color": color_hex(p.color),
+                    "layer": p.layer,
+                }
+            )
+        # Rasters are referenced by path in files; in-memory rasters are not serialised.
+    return {"name": overlay.name, "primitives": out}
+
+
+def load_overlay(path: str | Path) -> Overlay:
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"overlay file not found: {path}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ConfigError(f"overlay file {path} is not valid JSON: {e}") from None
+    return overlay_from_dict(data, path.parent)

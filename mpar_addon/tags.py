@@ -1,0 +1,204 @@
+"""AprilTag layouts on the wall: which tags, how big, where (wall millimetres).
+
+A :class:`TagLayout` is the wall frame's definition (paper §4.1: "by placing markers on the wall,
+the world coordinate can be defined").  Each :class:`Tag` is a tag36h11 marker with an id, the
+edge length of its black square (``size_mm``, the part OpenCV detects), its centre on the wall
+and a rotation about the wall normal.
+
+Corner order is OpenCV aruco's: the marker image's top-left, top-right, bottom-right,
+bottom-left.  Printed upright on the wall (y up), the image's top-left corner is at
+``(cx - s/2, cy + s/2)``.
+
+Ids 540..586 of tag36h11 are reserved for the markers the projector throws
+(:mod:`mpar_addon.projector_markers`); a wall layout may not use them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import ConfigError
+
+FAMILY = "tag36h11"
+ARUCO_DICT = cv2.aruco.DICT_APRILTAG_36h11
+MAX_ID = 586
+PROJECTOR_ID_RANGE = range(540, 587)
+#: tag36h11: 6x6 data bits inside a 1-cell black border -> 8 cells across the black square.
+CELLS_BLACK = 8
+
+
+@dataclass(frozen=True)
+class Tag:
+    """One printed tag: ``id``, black-square edge ``size_mm``, ``center_mm`` (x, y), ``rotation_deg``."""
+
+    id: int
+    size_mm: float
+    center_mm: tuple[float, float]
+    rotation_deg: float = 0.0
+
+    def corners_mm(self) -> np.ndarray:
+        """``(4, 2)`` float64 wall mm, OpenCV corner order (TL, TR, BR, BL of the tag image)."""
+        h = self.size_mm / 2.0
+        local = np.array([[-h, h], [h, h], [h, -h], [-h, -h]])
+        a = math.radians(self.rotation_deg)
+        rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+        return local @ rot.T + np.asarray(self.center_mm, dtype=np.float64)
+
+    def wall_from_cells(self) -> np.ndarray:
+        """3x3: tag image cell coordinates (0..8 across the black square, y down) -> wall mm.
+
+        Cell coordinates are continuous: (0, 0) is the black square's top-left corner,
+        (8, 8) its bottom-right one.
+        """
+        c = self.size_mm / CELLS_BLACK
+        a = math.radians(self.rotation_deg)
+        ca, sa = math.cos(a), math.sin(a)
+        # local (u right, v down, from the top-left corner) -> wall: x = u*c - h, y = h - v*c
+        h = self.size_mm / 2.0
+        local = np.array([[c, 0, -h], [0, -c, h], [0, 0, 1.0]])
+        rot = np.array([[ca, -sa, self.center_mm[0]], [sa, ca, self.center_mm[1]], [0, 0, 1.0]])
+        return rot @ local
+
+    def to_dict(self) -> dict:
+        return {
+            "id": self.id,
+            "size_mm": self.size_mm,
+            "center_mm": list(self.center_mm),
+            "rotation_deg": self.rotation_deg,
+        }
+
+
+@dataclass
+class TagLayout:
+    """The tags on one wall.  ``tags`` are unique by id; ``family`` is always tag36h11 for now."""
+
+    tags: list[Tag] = field(default_factory=list)
+    family: str = FAMILY
+
+    def __post_init__(self):
+        validate_layout(self)
+
+    @property
+    def by_id(self) -> dict[int, Tag]:
+        return {t.id: t for t in self.tags}
+
+    def ids(self) -> list[int]:
+        return [t.id for t in self.tags]
+
+    def all_corners_mm(self) -> np.ndarray:
+        """``(4 * N, 2)`` corners of every tag, in layout order."""
+        if not self.tags:
+            return np.zeros((0, 2))
+        return np.vstack([t.corners_mm() for t in self.tags])
+
+    def to_dict(self) -> dict:
+        return {"family": self.family, "tags": [t.to_dict() for t in self.tags]}
+
+    @classmethod
+    def from_dict(cls, data) -> TagLayout:
+        if not isinstance(data, dict):
+            raise ConfigError("tag layout must be an object with 'family' and 'tags'")
+        tags_raw = data.get("tags")
+        if not isinstance(tags_raw, list):
+            raise ConfigError("tag layout needs a 'tags' list")
+        tags = []
+        for i, t in enumerate(tags_raw):
+            try:
+                centre = t["center_mm"]
+                if len(centre) != 2:
+                    raise ConfigError(f"tag {i}: center_mm must be [x, y]")
+                tags.append(
+                    Tag(
+                        int(t["id"]),
+                        float(t["size_mm"]),
+                        (float(centre[0]), float(centre[1])),
+                        float(t.get("rotation_deg", 0.0)),
+                    )
+                )
+            except KeyError as e:
+                raise ConfigError(f"tag {i}: missing field {e.args[0]!r}") from None
+            except (TypeError, ValueError):
+                raise ConfigError(f"tag {i}: id, size_mm and center_mm must be numbers") from None
+        return cls(tags, str(data.get("family", FAMILY)))
+
+    @classmethod
+    def grid(
+        cls, cols: int, rows: int, pitch_mm: float, size_mm: float, origin_mm=(0.0, 0.0), first_id: int = 0
+    ) -> TagLayout:
+        """A ``cols`` x ``rows`` grid, ids row by row from the bottom-left, centres ``pitch_mm`` apart."""
+        tags = [
+            Tag(first_id + r * cols + c, size_mm, (origin_mm[0] + c * pitch_mm, origin_mm[1] + r * pitch_mm))
+            for r in range(rows)
+            for c in range(cols)
+        ]
+        return cls(tags)
+
+
+def validate_layout(layout: TagLayout) -> None:
+    """Raise ``ConfigError`` naming the first problem of ``layout``."""
+    if layout.family != FAMILY:
+        raise ConfigError(f"tag family {layout.family!r} is not supported (only {FAMILY})")
+    seen: set[int] = set()
+    for t in layout.tags:
+        if not (0 <= t.id <= MAX_ID):
+            raise ConfigError(f"tag id {t.id} is outside tag36h11's 0..{MAX_ID}")
+        if t.id in PROJECTOR_ID_RANGE:
+            raise ConfigError(
+                f"tag id {t.id} is reserved for projected markers ({PROJECTOR_ID_RANGE.start}..{PROJECTOR_ID_RANGE.stop - 1})"
+            )
+        if t.id in seen:
+            raise ConfigError(f"tag id {t.id} is used twice in the layout")
+        seen.add(t.id)
+        if not (math.isfinite(t.size_mm) and t.size_mm > 0):
+            raise ConfigError(f"tag {t.id}: size_mm must be positive, got {t.size_mm}")
+        if not all(math.isfinite(v) for v in (*t.center_mm, t.rotation_deg)):
+            raise ConfigError(f"tag {t.id}: center_mm and rotation_deg must be finite")
+
+
+def load_layout(path: str | Path) -> TagLayout:
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"tag layout file not found: {path}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ConfigError(f"tag layout file {path} is not valid JSON: {e}") from None
+    if isinstance(data, dict) and "layout" in data and "tags" not in data:
+        data = data["layout"]
+    return TagLayout.from_dict(data)
+
+
+_DICT = None
+
+
+def aruco_dictionary():
+    global _DICT
+    if _DICT is None:
+        _DICT = cv2.aruco.getPredefinedDictionary(ARUCO_DICT)
+    return _DICT
+
+
+def tag_cells(tag_id: int) -> np.ndarray:
+    """The tag's 8x8 cells (black border included) as uint8, 0 = black ink, 255 = white."""
+    if not (0 <= tag_id <= MAX_ID):
+        raise ConfigError(f"tag id {tag_id} is outside tag36h11's 0..{MAX_ID}")
+    return cv2.aruco.generateImageMarker(aruco_dictionary(), int(tag_id), CELLS_BLACK, borderBits=1)
+
+
+def tag_image(tag_id: int, cell_px: int = 10, quiet_cells: int = 1) -> np.ndarray:
+    """Printable grey image of a tag: ``cell_px`` pixels per cell and a white margin of ``quiet_cells``.
+
+    The black square spans ``8 * cell_px`` pixels; the margin is needed for detection.
+    """
+    cells = tag_cells(tag_id)
+    if quiet_cells:
+        cells = cv2.copyMakeBorder(
+            cells, quiet_cells, quiet_cells, quiet_cells, quiet_cells, cv2.BORDER_CONSTANT, value=255
+        )
+    return cv2.resize(cells, None, fx=cell_px, fy=cell_px, interpolation=cv2.INTER_NEAREST)
