@@ -1,0 +1,375 @@
+"""Tag detection in camera frames, sub-pixel corners, and robust plane homographies.
+
+Detection uses OpenCV's aruco module with the AprilTag 36h11 dictionary; corners are then
+re-measured by :func:`refine_corners`: the four outer edges of each tag's black square are
+sampled across, in *linear* light (the frame's gamma undone), the edge position along each
+profile found by the area method (a blurred step's integral locates its edge without bias for a
+symmetric blur), a straight line fitted per edge, and the corners taken as the lines'
+intersections.  A thresholding detector puts the corners of a dark square on a gamma-encoded,
+blurred image a few tenths of a pixel inward; this does not.
+
+:func:`fit_homography_robust` estimates ``dst_from_src`` from per-tag groups of 4 corners and
+drops whole tags that disagree (a misdecoded or moved tag), so one bad tag never drags the pose.
+With the camera's intrinsics, :func:`estimate_camera_from_wall` constrains the homography to a
+rigid pose of the plane (6 instead of 8 degrees of freedom), which extrapolates better beyond
+the visible tags.
+
+Conventions: :mod:`mpar_addon.geometry` (OpenCV pixels, ``dst_from_src``, H[2,2] = 1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from .errors import GeometryError
+from .geometry import apply_homography, estimate_homography, from_cv_points, to_cv_points
+from .rig import Intrinsics, plane_homography, pose_from_homography, rigid
+from .tags import TagLayout, aruco_dictionary
+
+# ---------------------------------------------------------------------------------------------
+# Detection
+
+
+@dataclass
+class Detections:
+    """Tags found in one frame: ``ids`` ``(N,)`` int and ``corners`` ``(N, 4, 2)`` float64 pixels."""
+
+    ids: np.ndarray
+    corners: np.ndarray
+
+    @classmethod
+    def empty(cls) -> Detections:
+        return cls(np.zeros(0, int), np.zeros((0, 4, 2)))
+
+    def __len__(self) -> int:
+        return int(self.ids.shape[0])
+
+    def subset(self, mask: np.ndarray) -> Detections:
+        return Detections(self.ids[mask], self.corners[mask])
+
+    def by_id(self) -> dict[int, np.ndarray]:
+        return {int(i): c for i, c in zip(self.ids, self.corners, strict=True)}
+
+
+def linear_lut(gamma: float) -> np.ndarray:
+    """1x256 float32 table: 8-bit encoded value -> linear light in 0..1."""
+    return ((np.arange(256, dtype=np.float64) / 255.0) ** float(gamma)).astype(np.float32).reshape(1, 256)
+
+
+class TagDetector:
+    """Finds tag36h11 tags in grey frames and measures their corners to a few hundredths of a pixel.
+
+    Args:
+        gamma: the camera's encoding gamma (2.2 for sRGB-like cameras, 1.0 for linear ones).
+        refine: ``"edges"`` (this module's line-fit refinement), ``"subpix"`` (OpenCV's
+            ``cornerSubPix``, the plain method) or ``"none"``.
+        fast: use aruco's ArUco3 detection (several times faster, may miss tags smaller than
+            ``min_marker_ratio`` of the frame).
+    """
+
+    def __init__(
+        self, gamma: float = 2.2, refine: str = "edges", fast: bool = False, min_marker_ratio: float = 0.02
+    ):
+        if refine not in ("edges", "subpix", "none"):
+            raise ValueError(f"refine must be 'edges', 'subpix' or 'none', got {refine!r}")
+        params = cv2.aruco.DetectorParameters()
+        params.cornerRefinementMethod = (
+            cv2.aruco.CORNER_REFINE_SUBPIX if refine == "subpix" else cv2.aruco.CORNER_REFINE_NONE
+        )
+        if fast:
+            params.useAruco3Detection = True
+            params.minMarkerLengthRatioOriginalImg = float(min_marker_ratio)
+        self._detector = cv2.aruco.ArucoDetector(aruco_dictionary(), params)
+        self.refine = refine
+        self.lut = linear_lut(gamma)
+
+    def detect(self, gray: np.ndarray) -> Detections:
+        """Detect and refine.  ``gray``: ``(H, W)`` uint8."""
+        check_gray(gray)
+        corners, ids, _ = self._detector.detectMarkers(gray)
+        if ids is None or len(ids) == 0:
+            return Detections.empty()
+        dets = Detections(
+            ids.reshape(-1).astype(int), np.stack([c.reshape(4, 2) for c in corners]).astype(np.float64)
+        )
+        if self.refine == "edges":
+            dets = Detections(dets.ids, refine_corners(self.linearize(gray), dets.corners))
+        return dets
+
+    def linearize(self, gray: np.ndarray) -> np.ndarray:
+        return cv2.LUT(gray, self.lut)
+
+
+def check_gray(gray: np.ndarray) -> None:
+    if not isinstance(gray, np.ndarray) or gray.ndim != 2 or gray.dtype != np.uint8 or gray.size == 0:
+        shape = getattr(gray, "shape", None)
+        dtype = getattr(gray, "dtype", type(gray).__name__)
+        raise GeometryError(f"frame must be a non-empty (H, W) uint8 grey image, got {shape} {dtype}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Corner refinement
+
+_M = 10  # samples along each edge
+_P = 15  # samples across each edge
+REACH_IN = 0.6
+REACH_OUT = 0.6
+
+
+def refine_corners(
+    linear: np.ndarray,
+    corners: np.ndarray,
+    iterations: int = 3,
+    max_shift_px: float = 3.0,
+    return_ok: bool = False,
+):
+    """Re-measure dark squares' corners by fitting lines to their four outer edges.
+
+    Args:
+        linear: ``(H, W)`` float32 frame in linear light (see :meth:`TagDetector.linearize`).
+        corners: ``(N, 4, 2)`` float64 initial corners in OpenCV order, within ~1 px.
+        iterations: passes (each re-samples around the previous estimate).
+        max_shift_px: a corner that would move further than this keeps its initial value.
+
+    Returns:
+        ``(N, 4, 2)`` float64 refined corners (and with ``return_ok`` an ``(N, 4)`` bool mask of
+        the corners that were really re-measured; the others keep their input value).
+    """
+    c0 = np.asarray(corners, dtype=np.float64)
+    if c0.ndim != 3 or c0.shape[1:] != (4, 2):
+        raise GeometryError(f"corners must have shape (N, 4, 2), got {c0.shape}")
+    if c0.shape[0] == 0:
+        return (c0.copy(), np.zeros((0, 4), bool)) if return_ok else c0.copy()
+    cur = c0.copy()
+    ok_all = np.zeros(c0.shape[:2], bool)
+    for k in range(iterations):
+        nxt, ok = _refine_once(linear, cur, coarse=(k == 0))
+        ok &= np.all(np.isfinite(nxt), axis=2)
+        cur = np.where(ok[..., None], nxt, cur)
+        ok_all = ok
+    # A corner that wandered off, or whose edges could not be measured in the last pass, keeps
+    # the detector's value.
+    keep = ok_all & (np.linalg.norm(cur - c0, axis=2) <= max_shift_px)
+    cur = np.where(keep[..., None], cur, c0)
+    return (cur, keep) if return_ok else cur
+
+
+def _refine_once(
+    linear: np.ndarray, corners: np.ndarray, coarse: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """One pass: sample across the four edges, locate each edge, fit lines, intersect.
+
+    ``coarse`` (the first pass, from a detector's corners that may be ~2 px off) uses a wide
+    window and the centroid of the rising gradient, which a neighbouring data cell cannot pull;
+    later passes use a narrow window and the unbiased area method.
+    """
+    n = corners.shape[0]
+    start = corners  # (N, 4, 2): edge k runs from corner k to corner k+1
+    end = np.roll(corners, -1, axis=1)
+    edge = end - start
+    length = np.linalg.norm(edge, axis=2, keepdims=True)  # (N, 4, 1)
+    d = edge / np.maximum(length, 1e-9)
+    normal = np.stack([d[..., 1], -d[..., 0]], axis=-1)
+    centre = corners.mean(axis=1, keepdims=True)
+    mid = (start + end) / 2.0
+    flip = np.sum(normal * (mid - centre), axis=2, keepdims=True) < 0
+    normal = np.where(flip, -normal, normal)  # outward
+
+    cell = length / 8.0  # the black square is 8 cells across
+    # Inside, stay within the 1-cell black border; outside, the quiet zone (>= 1 cell) and the
+    # white around it.  The window must hold the whole blurred transition (~ +-2 px).
+    if coarse:
+        reach_in = np.clip(1.2 * cell, 1.5, 4.0)
+        reach_out = np.clip(1.2 * cell, 2.0, 4.0)
+    else:
+        reach_in = np.clip(REACH_IN * cell, 1.2, 3.0)
+        reach_out = np.clip(REACH_OUT * cell, 2.0, 3.5)
+    t = np.linspace(0.12, 0.88, _M)
+    s = np.linspace(0.0, 1.0, _P)
+    base = start[:, :, None, :] + t[None, None, :, None] * edge[:, :, None, :]  # (N,4,M,2)
+    offs = -reach_in + s[None, None, :] * (reach_in + reach_out)  # (N,4,P)
+    pts = base[:, :, :, None, :] + offs[:, :, None, :, None] * normal[:, :, None, None, :]  # (N,4,M,P,2)
+    flat = pts.reshape(-1, _P, 2).astype(np.float32)
+    vals = cv2.remap(linear, flat[..., 0], flat[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    vals = vals.reshape(n, 4, _M, _P).astype(np.float64)
+    lo = vals[..., :2].mean(axis=-1, keepdims=True)
+    hi = vals[..., -2:].mean(axis=-1, keepdims=True)
+    contrast = hi - lo
+    valid = contrast[..., 0] > 0.15 * np.maximum(hi[..., 0], 1e-6)
+    f = np.clip((vals - lo) / np.where(np.abs(contrast) < 1e-9, 1e-9, contrast), -0.5, 1.5)
+    step = (reach_in + reach_out) / (_P - 1)  # (N,4,1)
+    if coarse:
+        grad = np.diff(vals, axis=-1)
+        grad = np.where(grad > 0.1 * grad.max(axis=-1, keepdims=True), grad, 0.0)
+        mids = 0.5 * (offs[..., 1:] + offs[..., :-1])  # (N,4,P-1)
+        pos = (grad * mids[:, :, None, :]).sum(-1) / np.maximum(grad.sum(-1), 1e-12)
+    else:
+        integral = (f[..., 1:-1].sum(axis=-1) + 0.5 * (f[..., 0] + f[..., -1])) * step  # trapezoid, (N,4,M)
+        pos = reach_out - integral  # edge offset from the base point along the outward normal
+    valid &= (pos > -0.8 * reach_in) & (pos < 0.8 * reach_out)
+    edge_pts = base + pos[..., None] * normal[:, :, None, :]  # (N,4,M,2)
+
+    # total least squares line per edge, with one pass of outlier rejection
+    p0, u = _fit_lines(edge_pts, valid)
+    resid = np.abs(
+        np.sum((edge_pts - p0[:, :, None, :]) * np.stack([u[..., 1], -u[..., 0]], -1)[:, :, None, :], axis=-1)
+    )
+    med = np.median(np.where(valid, resid, np.nan), axis=-1, keepdims=True)
+    valid &= ~(resid > np.maximum(4.0 * np.nan_to_num(med, nan=0.0), 0.15))
+    p0, u = _fit_lines(edge_pts, valid)
+    ok_edge = valid.sum(axis=-1) >= 4
+
+    # corner k = intersection of edge k-1 and edge k
+    pa, ua = np.roll(p0, 1, axis=1), np.roll(u, 1, axis=1)
+    pb, ub = p0, u
+    cross = ua[..., 0] * ub[..., 1] - ua[..., 1] * ub[..., 0]
+    diff = pb - pa
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = (diff[..., 0] * ub[..., 1] - diff[..., 1] * ub[..., 0]) / cross
+    out = pa + lam[..., None] * ua
+    ok = ok_edge & np.roll(ok_edge, 1, axis=1) & (np.abs(cross) > 0.2)
+    return out, ok
+
+
+def _fit_lines(pts: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted TLS lines through ``pts`` ``(..., M, 2)``: point ``(..., 2)``, unit direction ``(..., 2)``."""
+    w = valid.astype(np.float64)
+    sw = np.maximum(w.sum(axis=-1, keepdims=True), 1e-9)
+    mean = (pts * w[..., None]).sum(axis=-2) / sw
+    q = (pts - mean[..., None, :]) * np.sqrt(w)[..., None]
+    sxx = (q[..., 0] ** 2).sum(-1)
+    syy = (q[..., 1] ** 2).sum(-1)
+    sxy = (q[..., 0] * q[..., 1]).sum(-1)
+    angle = 0.5 * np.arctan2(2 * sxy, sxx - syy)
+    return mean, np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Robust homography from tag groups
+
+
+@dataclass
+class PlaneFit:
+    """A robust fit of ``dst_from_src`` and how good it is."""
+
+    dst_from_src: np.ndarray
+    rms_px: float
+    ids_used: list[int]
+    ids_rejected: list[int] = field(default_factory=list)
+    src_points: np.ndarray | None = None
+    dst_points: np.ndarray | None = None
+
+    @property
+    def count(self) -> int:
+        return len(self.ids_used)
+
+
+def fit_homography_robust(
+    ids: list[int],
+    src_groups: list[np.ndarray],
+    dst_groups: list[np.ndarray],
+    reject_px: float = 1.5,
+    model=None,
+) -> PlaneFit:
+    """``dst_from_src`` from per-tag corner groups, dropping whole tags that disagree.
+
+    Args:
+        ids: one id per group.
+        src_groups / dst_groups: ``(4, 2)`` corner arrays per group (src in the model's frame,
+            dst in pixels).
+        reject_px: a tag whose worst corner lies further than ``max(reject_px, 4 x median)`` px
+            from the fit is removed and the fit redone (one tag at a time, worst first).
+        model: optional callable ``(src (N,2), dst (N,2)) -> dst_from_src`` replacing the
+            unconstrained DLT (e.g. a pose-constrained fit).
+
+    Raises:
+        GeometryError: no group, or a degenerate configuration.
+    """
+    if not ids:
+        raise GeometryError("no tags to fit a homography to")
+    fit = model or estimate_homography
+    keep = list(range(len(ids)))
+    rejected: list[int] = []
+    while True:
+        src = np.vstack([src_groups[i] for i in keep])
+        dst = np.vstack([dst_groups[i] for i in keep])
+        m = fit(src, dst)
+        err = np.linalg.norm(apply_homography(m, src) - dst, axis=1).reshape(-1, 4)
+        worst = err.max(axis=1)
+        if len(keep) <= 2:
+            break  # cannot tell which of two tags is wrong; the quality figure shows it
+        limit = max(reject_px, 4.0 * float(np.median(worst)))
+        k = int(np.argmax(worst))
+        if worst[k] <= limit:
+            break
+        rejected.append(ids[keep[k]])
+        keep.pop(k)
+    rms = float(np.sqrt(np.mean(err**2)))
+    return PlaneFit(m, rms, [ids[i] for i in keep], rejected, src, dst)
+
+
+def pose_constrained_model(intrinsics: Intrinsics):
+    """A fit callable for :func:`fit_homography_robust`: the homography of a rigid plane pose.
+
+    Minimises the reprojection error over the pose (Levenberg-Marquardt from the DLT's
+    decomposition), so the result is ``K [r1 r2 t]`` exactly.
+    """
+    k = intrinsics.K
+
+    def model(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+        init = estimate_homography(src, dst)
+        pose = pose_from_homography(intrinsics, init)
+        rvec, _ = cv2.Rodrigues(pose[:3, :3])
+        tvec = pose[:3, 3].reshape(3, 1)
+        obj = np.hstack([src, np.zeros((len(src), 1))]).astype(np.float64).reshape(-1, 1, 3)
+        ok, rvec, tvec = cv2.solvePnP(
+            obj, to_cv_points(dst).astype(np.float64), k, None, rvec, tvec, True, cv2.SOLVEPNP_ITERATIVE
+        )
+        if not ok:
+            return init
+        r, _ = cv2.Rodrigues(rvec)
+        return plane_homography(intrinsics, rigid(r, tvec.reshape(3)))
+
+    return model
+
+
+def estimate_camera_from_wall(
+    layout: TagLayout,
+    detections: Detections,
+    intrinsics: Intrinsics | None = None,
+    reject_px: float = 1.5,
+) -> PlaneFit:
+    """``camera_from_wall`` from every visible layout tag (ids not in the layout are ignored)."""
+    tags = layout.by_id
+    ids, src, dst = [], [], []
+    for i, c in zip(detections.ids, detections.corners, strict=True):
+        t = tags.get(int(i))
+        if t is not None:
+            ids.append(int(i))
+            src.append(t.corners_mm())
+            dst.append(c)
+    if not ids:
+        raise GeometryError("no layout tag visible")
+    model = pose_constrained_model(intrinsics) if intrinsics is not None else None
+    return fit_homography_robust(ids, src, dst, reject_px, model)
+
+
+def cv_corners(detections: Detections) -> list[np.ndarray]:
+    """Corners in aruco's list-of-(1, 4, 2)-float32 form (for drawing with cv2.aruco)."""
+    return [to_cv_points(c).reshape(1, 4, 2) for c in detections.corners]
+
+
+__all__ = [
+    "Detections",
+    "TagDetector",
+    "refine_corners",
+    "PlaneFit",
+    "fit_homography_robust",
+    "pose_constrained_model",
+    "estimate_camera_from_wall",
+    "linear_lut",
+    "from_cv_points",
+]

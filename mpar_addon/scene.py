@@ -1,0 +1,209 @@
+"""The projection scene file: everything the worker needs to run a wall, as one JSON document.
+
+Written by the Blender extension's "export scene" operator or by hand; read by
+``run_projection.py``.  Paths inside are relative to the scene file's folder.  Format
+(``"mpar_scene": 1``)::
+
+    {
+      "mpar_scene": 1,
+      "name": "demo wall",
+      "layout": {"family": "tag36h11", "tags": [{"id": 0, "size_mm": 120, "center_mm": [0, 0]}, ...]}
+                or "layout_path": "demo_layout.json",
+      "projector": {"width": 1920, "height": 1080},
+      "camera": {"intrinsics": {"fx": .., "fy": .., "cx": .., "cy": .., "width": 1280, "height": 720},
+                 "gamma": 2.2},                                   (optional)
+      "rig": {RigModel.to_dict()},                                (optional: the simulator's rig)
+      "wall": {"origin_m": [..], "x_axis": [..], "normal": [..]}, (optional: where the wall is in the world)
+      "overlay": {"primitives": [...]} or "overlay_path": "pipes_overlay.json",
+      "ifc": {"path": "demo_wall.ifc", "wall_global_id": "...", ...},   (optional: BIM content)
+      "observers": [{"name": "eye", "eye_mm": [x, y, z]}],
+      "session": {SessionConfig fields},
+      "sim": {"noise_sigma": 2.0, "blur_px": 0.7, ...}            (optional: simulator settings)
+    }
+
+Every problem is a :class:`~mpar_addon.errors.ConfigError` naming the file and the field.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ConfigError, MparError
+from .fileio import atomic_write_json
+from .overlay import Overlay, load_overlay, overlay_from_dict, overlay_to_dict
+from .rig import Intrinsics, RigModel
+from .session import SessionConfig
+from .tags import TagLayout, load_layout
+from .wall import WallFrame
+
+FORMAT_VERSION = 1
+
+
+@dataclass
+class Observer:
+    name: str
+    eye_mm: np.ndarray  # (3,) wall mm, z > 0 in the room
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "eye_mm": np.asarray(self.eye_mm).tolist()}
+
+
+@dataclass
+class Scene:
+    layout: TagLayout
+    projector_size: tuple[int, int] = (1920, 1080)
+    camera_intrinsics: Intrinsics | None = None
+    camera_gamma: float = 2.2
+    rig: RigModel | None = None
+    wall: WallFrame | None = None
+    overlay: Overlay = field(default_factory=Overlay)
+    overlay_path: str | None = None
+    ifc: dict | None = None
+    observers: list[Observer] = field(default_factory=list)
+    session: SessionConfig = field(default_factory=SessionConfig)
+    sim: dict = field(default_factory=dict)
+    name: str = ""
+    base_dir: Path | None = None
+
+    def session_config(self) -> SessionConfig:
+        cfg = SessionConfig.from_dict(self.session.to_dict())
+        cfg.camera_gamma = self.camera_gamma
+        return cfg
+
+    def to_dict(self) -> dict:
+        d: dict = {"mpar_scene": FORMAT_VERSION, "name": self.name, "layout": self.layout.to_dict()}
+        d["projector"] = {"width": int(self.projector_size[0]), "height": int(self.projector_size[1])}
+        cam: dict = {"gamma": self.camera_gamma}
+        if self.camera_intrinsics is not None:
+            cam["intrinsics"] = self.camera_intrinsics.to_dict()
+        d["camera"] = cam
+        if self.rig is not None:
+            d["rig"] = self.rig.to_dict()
+        if self.wall is not None:
+            d["wall"] = self.wall.to_dict()
+        if self.overlay_path:
+            d["overlay_path"] = self.overlay_path
+        else:
+            d["overlay"] = overlay_to_dict(self.overlay)
+        if self.ifc:
+            d["ifc"] = dict(self.ifc)
+        d["observers"] = [o.to_dict() for o in self.observers]
+        d["session"] = self.session.to_dict()
+        if self.sim:
+            d["sim"] = dict(self.sim)
+        return d
+
+
+def _need(d: dict, key: str, where: str):
+    if key not in d:
+        raise ConfigError(f"{where}: missing {key!r}")
+    return d[key]
+
+
+def scene_from_dict(data, base_dir: Path | None = None, where: str = "scene") -> Scene:
+    """Build a :class:`Scene` from its JSON form; relative paths resolve against ``base_dir``."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: the scene must be a JSON object")
+    version = data.get("mpar_scene")
+    if version != FORMAT_VERSION:
+        raise ConfigError(
+            f'{where}: not an MPAR scene (expected "mpar_scene": {FORMAT_VERSION}, got {version!r})'
+        )
+    base = base_dir or Path(".")
+
+    def resolve(p: str) -> Path:
+        q = Path(p)
+        return q if q.is_absolute() else base / q
+
+    try:
+        if "layout" in data:
+            layout = TagLayout.from_dict(data["layout"])
+        elif "layout_path" in data:
+            layout = load_layout(resolve(data["layout_path"]))
+        else:
+            raise ConfigError("missing 'layout' (or 'layout_path')")
+        proj = data.get("projector", {"width": 1920, "height": 1080})
+        try:
+            size = (int(_need(proj, "width", "projector")), int(_need(proj, "height", "projector")))
+        except (TypeError, ValueError):
+            raise ConfigError("projector width/height must be integers") from None
+        if size[0] <= 0 or size[1] <= 0 or size[0] > 16384 or size[1] > 16384:
+            raise ConfigError(f"projector size {size[0]}x{size[1]} is out of range")
+        cam = data.get("camera") or {}
+        intr = Intrinsics.from_dict(cam["intrinsics"]) if cam.get("intrinsics") else None
+        gamma = float(cam.get("gamma", 2.2))
+        if not (math.isfinite(gamma) and 0.5 <= gamma <= 4.0):
+            raise ConfigError(f"camera gamma {gamma} is out of range (0.5..4)")
+        rig = RigModel.from_dict(data["rig"]) if data.get("rig") else None
+        wall = WallFrame.from_dict(data["wall"]) if data.get("wall") else None
+        overlay_path = data.get("overlay_path")
+        if overlay_path:
+            overlay = load_overlay(resolve(overlay_path))
+        else:
+            overlay = overlay_from_dict(data.get("overlay", {"primitives": []}), base)
+        observers = []
+        for i, o in enumerate(data.get("observers", []) or []):
+            eye = np.asarray(_need(o, "eye_mm", f"observer {i}"), dtype=np.float64)
+            if eye.shape != (3,) or not np.all(np.isfinite(eye)):
+                raise ConfigError(f"observer {i}: eye_mm must be 3 finite numbers")
+            observers.append(Observer(str(o.get("name", f"observer {i}")), eye))
+        session = SessionConfig.from_dict(data.get("session"))
+        sim = data.get("sim") or {}
+        if not isinstance(sim, dict):
+            raise ConfigError("'sim' must be an object")
+        ifc = data.get("ifc")
+        if ifc is not None:
+            if not isinstance(ifc, dict) or "path" not in ifc:
+                raise ConfigError("'ifc' must be an object with a 'path'")
+            ifc = dict(ifc)
+            ifc["path"] = str(resolve(ifc["path"]))
+    except ConfigError as e:
+        raise ConfigError(f"{where}: {e}") from None
+    except MparError as e:
+        raise ConfigError(f"{where}: {e}") from None
+    except (TypeError, ValueError, KeyError, AttributeError) as e:
+        raise ConfigError(f"{where}: malformed value ({type(e).__name__}: {e})") from None
+    return Scene(
+        layout,
+        size,
+        intr,
+        gamma,
+        rig,
+        wall,
+        overlay,
+        overlay_path,
+        ifc,
+        observers,
+        session,
+        sim,
+        str(data.get("name", "")),
+        base,
+    )
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Read a scene file.  Raises :class:`ConfigError` with the file's name on any problem."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"scene file not found: {path}") from None
+    except IsADirectoryError:
+        raise ConfigError(f"scene path is a folder, not a file: {path}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"cannot read scene file {path}: {e}") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"scene file {path} is not valid JSON (line {e.lineno}: {e.msg})") from None
+    return scene_from_dict(data, path.parent, where=str(path))
+
+
+def save_scene(scene: Scene, path: str | Path) -> Path:
+    """Write atomically (temporary file + rename)."""
+    return atomic_write_json(path, scene.to_dict())

@@ -1,0 +1,450 @@
+"""The projection session: one camera frame in, one projector frame out (paper §3.1–3.2, §4.1).
+
+Per frame::
+
+    camera_from_wall       <- the wall's printed tags (registration.estimate_camera_from_wall)
+    camera_from_projector  <- the markers the projector throws (projector_markers.MarkerTiles)
+    projector_from_wall     = inv(camera_from_projector) @ camera_from_wall        (equation 2)
+    projector frame         = overlay drawn through projector_from_wall            (equation 3)
+
+Both homographies come from the same camera frame, so they are consistent however the rig moves.
+
+Tracking: after a full detection, later frames re-measure the known tags and markers where the
+last estimate predicts them (no decoding), which is several times cheaper; a full detection runs
+every ``detect_every`` frames, and at once whenever tracking loses its grip.
+
+Safety: a frame whose estimate is missing or fails the quality gates never moves the content.
+The last good ``projector_from_wall`` is held for ``hold_s`` seconds (state ``"held"``), then the
+content is blanked (state ``"blank"``) while the markers stay on so the rig can re-acquire.
+
+Typical use::
+
+    session = ProjectionSession(layout, projector_size=(1920, 1080), overlay=overlay)
+    for frame, t in source:
+        result = session.step(frame, t)
+        sink.push(result.projector_frame, result.diag.as_dict())
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+from .errors import ConfigError, GeometryError
+from .geometry import apply_homography, check_homography, normalize_homography
+from .overlay import Overlay, draw_overlay
+from .projector_markers import MarkerTiles
+from .registration import (
+    Detections,
+    PlaneFit,
+    TagDetector,
+    check_gray,
+    estimate_camera_from_wall,
+    refine_corners,
+)
+from .rig import Intrinsics
+from .tags import TagLayout
+
+
+class OverlayProvider(Protocol):
+    def overlay_for(self, eye_mm: np.ndarray | None) -> Overlay: ...
+
+
+@dataclass
+class SessionConfig:
+    """Tunables of a session (all have working defaults).
+
+    hold_s: how long the last good pose is held when a frame gives none, before blanking.
+    marker_mode: ``"tiles"`` (border markers every frame, re-placed off the printed tags) or
+        ``"single"`` (the paper's one centred marker).
+    detect_every: full tag detection every N frames; tracking in between (1 = always detect).
+    max_rms_px: a fit with a larger reprojection RMS is not trusted.
+    min_wall_tags / min_markers: fewest wall tags / projected markers a pose may rest on.
+    camera_gamma: the camera's encoding gamma (corners are measured in linear light).
+    """
+
+    hold_s: float = 0.5
+    marker_mode: str = "tiles"
+    marker_cell_px: int = 14
+    max_active_markers: int = 12
+    detect_every: int = 10
+    max_rms_px: float = 0.8
+    min_wall_tags: int = 1
+    min_markers: int = 2
+    camera_gamma: float = 2.2
+    reject_px: float = 1.5
+    use_intrinsics: bool = True
+
+    def __post_init__(self):
+        if not (math.isfinite(self.hold_s) and self.hold_s >= 0):
+            raise ConfigError(f"hold_s must be >= 0, got {self.hold_s}")
+        if self.marker_mode not in ("tiles", "single"):
+            raise ConfigError(f"marker_mode must be 'tiles' or 'single', got {self.marker_mode!r}")
+        if int(self.detect_every) < 1:
+            raise ConfigError(f"detect_every must be >= 1, got {self.detect_every}")
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> SessionConfig:
+        d = dict(d or {})
+        known = {f for f in cls.__dataclass_fields__}
+        unknown = set(d) - known
+        if unknown:
+            raise ConfigError(f"unknown session setting(s): {', '.join(sorted(unknown))}")
+        try:
+            return cls(**d)
+        except TypeError as e:
+            raise ConfigError(f"bad session settings: {e}") from None
+
+    def to_dict(self) -> dict:
+        return {f: getattr(self, f) for f in self.__dataclass_fields__}
+
+
+@dataclass
+class Diagnostics:
+    """What one step measured and decided."""
+
+    state: str  # "fresh" | "held" | "blank"
+    projector_from_wall: np.ndarray | None
+    camera_from_wall: np.ndarray | None
+    camera_from_projector: np.ndarray | None
+    rms_px: float
+    marker_rms_px: float
+    tags_used: int
+    markers_used: int
+    tracked: bool
+    pose_age_s: float
+    reason: str = ""
+    stage_ms: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        def m(x):
+            return None if x is None else np.asarray(x).tolist()
+
+        return {
+            "state": self.state,
+            "projector_from_wall": m(self.projector_from_wall),
+            "camera_from_wall": m(self.camera_from_wall),
+            "camera_from_projector": m(self.camera_from_projector),
+            "rms_px": self.rms_px,
+            "marker_rms_px": self.marker_rms_px,
+            "tags_used": self.tags_used,
+            "markers_used": self.markers_used,
+            "tracked": self.tracked,
+            "pose_age_s": self.pose_age_s,
+            "reason": self.reason,
+            "stage_ms": dict(self.stage_ms),
+        }
+
+
+@dataclass
+class StepResult:
+    projector_frame: np.ndarray
+    diag: Diagnostics
+
+
+def to_gray(frame: np.ndarray) -> np.ndarray:
+    """Camera frame (``(H, W)`` or ``(H, W, 3)`` BGR, uint8) -> grey; raises ``GeometryError`` otherwise."""
+    if not isinstance(frame, np.ndarray):
+        raise GeometryError(f"camera frame must be a numpy array, got {type(frame).__name__}")
+    if frame.dtype != np.uint8:
+        raise GeometryError(f"camera frame must be uint8, got {frame.dtype}")
+    if frame.ndim == 3 and frame.shape[2] == 3 and frame.size:
+        return cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+    if frame.ndim == 3 and frame.shape[2] == 1 and frame.size:
+        return frame[..., 0]
+    check_gray(frame)
+    return frame
+
+
+class ProjectionSession:
+    """The observer-independent MPAR loop (observer-dependent content via an :class:`OverlayProvider`).
+
+    Args:
+        layout: the wall's tags (defines the wall frame).
+        projector_size: ``(width, height)`` of the projector's frames.
+        camera_intrinsics: the camera's pinhole model, when calibrated; constrains
+            ``camera_from_wall`` to a rigid pose.
+        overlay: an :class:`~mpar_addon.overlay.Overlay` (wall mm) or an :class:`OverlayProvider`.
+        config: :class:`SessionConfig`.
+    """
+
+    def __init__(
+        self,
+        layout: TagLayout,
+        projector_size: tuple[int, int] = (1920, 1080),
+        camera_intrinsics: Intrinsics | None = None,
+        overlay: Overlay | OverlayProvider | None = None,
+        config: SessionConfig | None = None,
+    ):
+        if not layout.tags:
+            raise ConfigError("the tag layout has no tags: nothing defines the wall frame")
+        self.layout = layout
+        self.config = config or SessionConfig()
+        self.intrinsics = camera_intrinsics if self.config.use_intrinsics else None
+        w, h = (int(v) for v in projector_size)
+        if w <= 0 or h <= 0:
+            raise ConfigError(f"projector size must be positive, got {projector_size}")
+        self.projector_size = (w, h)
+        self.markers = MarkerTiles(
+            (w, h),
+            cell_px=self.config.marker_cell_px,
+            max_active=self.config.max_active_markers,
+            mode="tiles" if self.config.marker_mode == "tiles" else "single",
+        )
+        self.detector = TagDetector(gamma=self.config.camera_gamma, refine="edges")
+        self._canvas = np.zeros((h, w, 3), np.uint8)
+        # each tag's black square grown by its 1-cell quiet zone and a little more (10/8 + 10 %)
+        quads = []
+        for t in layout.tags:
+            c = t.corners_mm()
+            quads.append(c.mean(axis=0) + (c - c.mean(axis=0)) * 1.4)
+        self._tag_mask_quads_mm = np.array(quads)
+        self._eye_mm: np.ndarray | None = None
+        self._provider: OverlayProvider | None = None
+        self._overlay = Overlay()
+        self.set_overlay(overlay)
+        self._last_good: np.ndarray | None = None
+        self._last_good_t = -math.inf
+        self._fit_hist: list[
+            tuple[np.ndarray, np.ndarray]
+        ] = []  # (camera_from_wall, camera_from_projector), last two
+        self._shown_tiles: list[list] = []  # tiles of the last frames sent out (the camera may see any)
+        self._layout_ids = [t.id for t in layout.tags]
+        self._layout_corners_mm = layout.all_corners_mm()
+        self._frames_since_detect = 0
+        self.frame_index = 0
+
+    # -- content ------------------------------------------------------------------------------
+
+    def set_overlay(self, overlay: Overlay | OverlayProvider | None) -> None:
+        if overlay is None:
+            self._provider, self._overlay = None, Overlay()
+        elif isinstance(overlay, Overlay):
+            self._provider, self._overlay = None, overlay
+        elif hasattr(overlay, "overlay_for"):
+            self._provider = overlay
+            self._overlay = overlay.overlay_for(self._eye_mm)
+        else:
+            raise ConfigError(
+                f"overlay must be an Overlay or have overlay_for(eye_mm), got {type(overlay).__name__}"
+            )
+
+    def set_eye(self, eye_mm) -> None:
+        """Move the observer (wall mm, z > 0 in the room) or ``None`` for observer-independent content."""
+        eye = None if eye_mm is None else np.asarray(eye_mm, dtype=np.float64).reshape(3)
+        if eye is not None and not np.all(np.isfinite(eye)):
+            raise GeometryError("eye position contains NaN or infinite values")
+        same = (eye is None and self._eye_mm is None) or (
+            eye is not None and self._eye_mm is not None and np.array_equal(eye, self._eye_mm)
+        )
+        self._eye_mm = eye
+        if self._provider is not None and not same:
+            self._overlay = self._provider.overlay_for(eye)
+
+    @property
+    def overlay(self) -> Overlay:
+        return self._overlay
+
+    # -- the step -----------------------------------------------------------------------------
+
+    def step(self, frame: np.ndarray, timestamp_s: float | None = None) -> StepResult:
+        """Process one camera frame; return the projector frame to show and the diagnostics."""
+        t_now = time.perf_counter() if timestamp_s is None else float(timestamp_s)
+        if not math.isfinite(t_now):
+            raise GeometryError(f"timestamp must be finite, got {timestamp_s}")
+        stage: dict[str, float] = {}
+        t0 = time.perf_counter()
+        gray = to_gray(frame)
+        linear = self.detector.linearize(gray)
+        stage["prepare"] = _ms(t0)
+
+        t0 = time.perf_counter()
+        tracked = False
+        dets = None
+        want_detect = not self._fit_hist or self._frames_since_detect + 1 >= self.config.detect_every
+        if not want_detect:
+            dets = self._track_refine(linear, gray.shape)
+            tracked = dets is not None
+        stage["track" if tracked else "detect"] = _ms(t0)
+
+        fit, reason = None, ""
+        if tracked:
+            t0 = time.perf_counter()
+            fit, reason = self._estimate(dets)
+            stage["estimate"] = _ms(t0)
+        if fit is None:  # detect (scheduled, or tracking failed)
+            t0 = time.perf_counter()
+            dets = self.detector.detect(gray)
+            tracked = False
+            self._frames_since_detect = 0
+            stage["detect"] = stage.get("detect", 0.0) + _ms(t0)
+            t0 = time.perf_counter()
+            fit, reason = self._estimate(dets)
+            stage["estimate"] = stage.get("estimate", 0.0) + _ms(t0)
+        else:
+            self._frames_since_detect += 1
+
+        t0 = time.perf_counter()
+        if fit is not None:
+            fcw, fcp, projector_from_wall = fit
+            self._last_good, self._last_good_t = projector_from_wall, t_now
+            self._fit_hist = (self._fit_hist + [(fcw.dst_from_src, fcp.dst_from_src)])[-2:]
+            state = "fresh"
+        else:
+            self._fit_hist = []
+            fcw = fcp = None
+            age = t_now - self._last_good_t
+            state = "held" if self._last_good is not None and age <= self.config.hold_s else "blank"
+        pose = self._last_good if state != "blank" else None
+
+        canvas = self._canvas
+        canvas[:] = 0
+        if pose is not None:
+            draw_overlay(self._overlay, pose, canvas)
+            self._mask_tags(pose, canvas)
+        if state == "fresh":
+            self.markers.select(pose, self.layout)
+        self.markers.stamp(canvas)
+        self._shown_tiles = (self._shown_tiles + [list(self.markers.tiles)])[-3:]
+        stage["draw"] = _ms(t0)
+        self.frame_index += 1
+        diag = Diagnostics(
+            state=state,
+            projector_from_wall=None if pose is None else pose.copy(),
+            camera_from_wall=None if fcw is None else fcw.dst_from_src,
+            camera_from_projector=None if fcp is None else fcp.dst_from_src,
+            rms_px=fcw.rms_px if fcw else float("nan"),
+            marker_rms_px=fcp.rms_px if fcp else float("nan"),
+            tags_used=fcw.count if fcw else 0,
+            markers_used=fcp.count if fcp else 0,
+            tracked=tracked,
+            pose_age_s=0.0
+            if state == "fresh"
+            else (t_now - self._last_good_t if self._last_good is not None else float("inf")),
+            reason=reason,
+            stage_ms=stage,
+        )
+        return StepResult(canvas, diag)
+
+    # -- internals ----------------------------------------------------------------------------
+
+    def _estimate(self, dets: Detections) -> tuple[tuple[PlaneFit, PlaneFit, np.ndarray] | None, str]:
+        cfg = self.config
+        try:
+            fcw = estimate_camera_from_wall(self.layout, dets, self.intrinsics, cfg.reject_px)
+        except GeometryError as e:
+            return None, f"wall: {e}"
+        try:
+            fcp = self.markers.estimate_camera_from_projector(dets, cfg.reject_px)
+        except GeometryError as e:
+            return None, f"projector markers: {e}"
+        if fcw.count < cfg.min_wall_tags:
+            return None, f"only {fcw.count} wall tag(s) usable"
+        if fcp.count < cfg.min_markers:
+            return None, f"only {fcp.count} projected marker(s) usable"
+        if fcw.rms_px > cfg.max_rms_px or fcp.rms_px > cfg.max_rms_px:
+            return None, f"fit too poor (wall {fcw.rms_px:.2f} px, markers {fcp.rms_px:.2f} px RMS)"
+        try:
+            projector_from_wall = normalize_homography(np.linalg.solve(fcp.dst_from_src, fcw.dst_from_src))
+            check_homography(projector_from_wall)
+        except (GeometryError, np.linalg.LinAlgError) as e:
+            return None, f"degenerate chain: {e}"
+        if not self._plausible(projector_from_wall):
+            return None, "estimate puts the wall behind the projector"
+        return (fcw, fcp, projector_from_wall), ""
+
+    def _mask_tags(self, projector_from_wall: np.ndarray, canvas: np.ndarray) -> None:
+        # Content edges crossing a printed tag would draw false edges into it and spoil its
+        # corners (and the tag is there to be seen, not lit over): keep each tag and its quiet
+        # zone dark in the projector frame.
+        quads = apply_homography(projector_from_wall, self._tag_mask_quads_mm.reshape(-1, 2)).reshape(
+            -1, 4, 2
+        )
+        w, h = self.projector_size
+        ok = np.all(np.isfinite(quads), axis=(1, 2))
+        ok &= (
+            (quads[..., 0].max(axis=1) > 0)
+            & (quads[..., 0].min(axis=1) < w)
+            & (quads[..., 1].max(axis=1) > 0)
+            & (quads[..., 1].min(axis=1) < h)
+        )
+        if np.any(ok):
+            pts = [np.round(q * 16).astype(np.int32).reshape(-1, 1, 2) for q in quads[ok]]
+            cv2.fillPoly(canvas, pts, (0, 0, 0), cv2.LINE_8, 4)
+
+    def _plausible(self, projector_from_wall: np.ndarray) -> bool:
+        # Every wall tag the picture shows must be in front of the projector (w > 0 for all of
+        # the picture's area): a sign flip would draw content mirrored through the horizon.
+        w, h = self.projector_size
+        corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], float)
+        try:
+            wall_pts = apply_homography(np.linalg.inv(projector_from_wall), corners)
+        except np.linalg.LinAlgError:
+            return False
+        if not np.all(np.isfinite(wall_pts)):
+            return False
+        hom = wall_pts @ projector_from_wall[2, :2] + projector_from_wall[2, 2]
+        return bool(np.all(hom > 0))
+
+    def _track_refine(self, linear: np.ndarray, shape: tuple[int, int]) -> Detections | None:
+        """Re-measure every layout tag and shown marker where the motion model puts it, or ``None``.
+
+        The last two frames' homographies give the image motion (constant velocity); each tag's
+        and each recently shown marker's corners are predicted through it and re-measured by the
+        edge refinement, with no decoding.  Tracking counts as lost when fewer than half of the
+        predicted tags, or fewer than 3 markers, are re-measured.
+        """
+        hist = self._fit_hist
+        if not hist:
+            return None
+        cw, cp = hist[-1]
+        if len(hist) == 2:
+            cw = cw @ np.linalg.solve(hist[0][0], cw)
+            cp = cp @ np.linalg.solve(hist[0][1], cp)
+        h, w = shape
+        ids, corners, is_tag = [], [], []
+        for tid, quad in zip(
+            self._layout_ids, apply_homography(cw, self._layout_corners_mm).reshape(-1, 4, 2), strict=True
+        ):
+            ids.append(tid)
+            corners.append(quad)
+            is_tag.append(True)
+        for t in self._recent_tiles():
+            ids.append(t.id)
+            corners.append(apply_homography(cp, t.corners_px()))
+            is_tag.append(False)
+        pred = np.array(corners)
+        ids_a, is_tag_a = np.array(ids), np.array(is_tag)
+        size = np.linalg.norm(pred[:, 1] - pred[:, 0], axis=1)
+        inside = np.all(np.isfinite(pred), axis=(1, 2)) & (size > 12)
+        inside &= np.all(
+            (pred[..., 0] > 4) & (pred[..., 0] < w - 5) & (pred[..., 1] > 4) & (pred[..., 1] < h - 5), axis=1
+        )
+        n_tags, n_markers = int((inside & is_tag_a).sum()), int((inside & ~is_tag_a).sum())
+        if n_tags < 4 or n_markers < 3:
+            return None
+        refined, ok_corner = refine_corners(
+            linear, pred[inside], iterations=2, max_shift_px=4.0, return_ok=True
+        )
+        ok = ok_corner.all(axis=1)  # a corner that was not re-measured is stale: drop its tag
+        tags_ok = int((ok & is_tag_a[inside]).sum())
+        markers_ok = int((ok & ~is_tag_a[inside]).sum())
+        if tags_ok < max(4, 0.5 * n_tags) or markers_ok < 3:
+            return None
+        return Detections(ids_a[inside][ok], refined[ok])
+
+    def _recent_tiles(self):
+        seen = {}
+        for tiles in self._shown_tiles:
+            for t in tiles:
+                seen[t.id] = t
+        return list(seen.values())
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1000.0
