@@ -160,7 +160,8 @@ def estimate_homography(
         if w.shape != (n,) or not np.all(np.isfinite(w)) or np.any(w < 0):
             raise GeometryError(f"weights must be ({n},) finite and non-negative, got shape {w.shape}")
         design *= np.repeat(np.sqrt(w), 2)[:, None]
-    _, _, vt = np.linalg.svd(design, full_matrices=False)
+    # with 4 points the 8x9 system's null vector is the 9th right-singular vector: ask for all
+    _, _, vt = np.linalg.svd(design, full_matrices=design.shape[0] < 9)
     h_norm = vt[-1].reshape(3, 3)
     dst_from_src = np.linalg.solve(t_dst, h_norm @ t_src)
     return normalize_homography(dst_from_src)

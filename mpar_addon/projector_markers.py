@@ -72,7 +72,7 @@ class MarkerTiles:
         projector_size: tuple[int, int],
         cell_px: int = 14,
         quiet_cells: float = 1.5,
-        max_active: int = 12,
+        max_active: int = 10,
         mode: str = "tiles",
         single_cell_px: int = 20,
     ):
@@ -95,21 +95,28 @@ class MarkerTiles:
         if mode == "single":
             slots.append(Tile(next(ids), (w - s) // 2, (h - s) // 2, cell))
         else:
-            # Slots overlap their neighbours by a quarter box, so a free spot is found next to a
-            # printed tag; the id budget (47) bounds how many there are.
-            spacing = 0.75 * box
-            nx = max(2, int((w - box) / spacing) + 1)
-            ny = max(2, int((h - box) / spacing) + 1)
-            while 2 * nx + 2 * (ny - 2) > len(PROJECTOR_ID_RANGE):
-                nx, ny = nx - 1, max(2, ny - 1)
-            xs = np.linspace(q, w - q - s, nx).round().astype(int)
-            ys = np.linspace(q, h - q - s, ny).round().astype(int)
-            spots = [(x, ys[0]) for x in xs] + [(x, ys[-1]) for x in xs]
-            spots += [(xs[0], y) for y in ys[1:-1]] + [(xs[-1], y) for y in ys[1:-1]]
-            slots = [Tile(next(ids), int(x), int(y), cell) for x, y in spots]
+            # Each picture corner gets a 3 x 3 cluster of overlapping slots (so one of them is
+            # clear of the printed tags wherever the rig stands), each edge's middle a few more;
+            # the id budget (47) bounds the count.
+            step = 0.6 * box
+            spots = []
+            for cx, cy in ((0, 0), (1, 0), (1, 1), (0, 1)):
+                for j in range(3):
+                    for i in range(3):
+                        x = q + i * step if cx == 0 else w - q - s - i * step
+                        y = q + j * step if cy == 0 else h - q - s - j * step
+                        spots.append((x, y))
+            for k in (-1, 0, 1):
+                spots.append(((w - s) / 2 + k * 0.75 * box, q))
+                spots.append(((w - s) / 2 + k * 0.75 * box, h - q - s))
+            for k in (-0.5, 0.5):
+                spots.append((q, (h - s) / 2 + k * 0.75 * box))
+                spots.append((w - q - s, (h - s) / 2 + k * 0.75 * box))
+            slots = [Tile(next(ids), int(round(x)), int(round(y)), cell) for x, y in spots]
         self.slots = slots
         self.by_id = {t.id: t for t in slots}
         self.max_active = int(max_active)
+        self._centres = np.array([[t.x0 + t.size_px / 2, t.y0 + t.size_px / 2] for t in slots]).reshape(-1, 2)
         self._slot_boxes = np.array([self._box(t) for t in slots], dtype=np.float64).reshape(-1, 4)
         self._layout_key = None
         self._layout_quads_mm = np.zeros((0, 2))
@@ -130,25 +137,28 @@ class MarkerTiles:
         )
 
     def _spread(self, candidates: list[int], keep: list[int] | None = None) -> list[int]:
-        """Farthest-point choice of up to ``max_active`` non-overlapping slots, corners first.
+        """Choose up to ``max_active`` non-overlapping slots: one in each corner zone, then spread.
 
-        Slots in ``keep`` (shown now and still usable) stay, so tiles do not hop around while the
-        rig moves a little.
+        Each picture corner's cluster must hold a tile, or the homography would be extrapolated
+        there; when no candidate (free) slot lies in a cluster, its corner slot is taken anyway (it may cover a printed tag, which then drops out: a lost tag costs less
+        than an extrapolated corner).  The rest are added farthest-point first.  Slots in
+        ``keep`` (shown now and still usable) stay, so tiles do not hop while the rig moves.
         """
         if self.mode == "single":
             return candidates[:1]
-        centres = np.array([[t.x0 + t.size_px / 2, t.y0 + t.size_px / 2] for t in self.slots])
+        centres = self._centres
         w, h = self.size
         chosen: list[int] = list(keep or [])
+        cand = set(candidates)
+        for k, a in enumerate(((0, 0), (w, 0), (w, h), (0, h))):
+            in_zone = list(range(9 * k, 9 * k + 9))  # the corner's cluster
+            if any(i in in_zone for i in chosen):
+                continue
+            usable = [i for i in in_zone if all(not self._overlap(i, c) for c in chosen)]
+            pool = [i for i in usable if i in cand] or usable
+            if pool:
+                chosen.append(min(pool, key=lambda i: float(np.hypot(*(centres[i] - a)))))
         free = [i for i in candidates if i not in chosen]
-        anchors = np.array([[0, 0], [w, 0], [w, h], [0, h]], float) if not chosen else np.zeros((0, 2))
-        for a in anchors:  # one slot nearest each picture corner
-            if not free:
-                break
-            k = min(free, key=lambda i: float(np.linalg.norm(centres[i] - a)))
-            if all(not self._overlap(k, c) for c in chosen):
-                chosen.append(k)
-            free.remove(k)
         while free and len(chosen) < self.max_active:
             free = [i for i in free if all(not self._overlap(i, c) for c in chosen)]
             if not free:

@@ -229,7 +229,7 @@ def _refine_once(
     diff = pb - pa
     with np.errstate(divide="ignore", invalid="ignore"):
         lam = (diff[..., 0] * ub[..., 1] - diff[..., 1] * ub[..., 0]) / cross
-    out = pa + lam[..., None] * ua
+        out = pa + lam[..., None] * ua
     ok = ok_edge & np.roll(ok_edge, 1, axis=1) & (np.abs(cross) > 0.2)
     return out, ok
 

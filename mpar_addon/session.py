@@ -71,7 +71,7 @@ class SessionConfig:
     hold_s: float = 0.5
     marker_mode: str = "tiles"
     marker_cell_px: int = 14
-    max_active_markers: int = 12
+    max_active_markers: int = 10
     detect_every: int = 10
     max_rms_px: float = 0.8
     min_wall_tags: int = 1

@@ -1,0 +1,99 @@
+"""The worker's command line: argument handling (plain Python and after Blender's `--`), bad input."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+import run_projection
+
+PY = sys.executable
+
+
+def run(root, *args, timeout=300):
+    return subprocess.run(
+        [PY, str(root / "run_projection.py"), *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=root,
+    )
+
+
+def test_script_argv_after_double_dash():
+    assert run_projection.script_argv(
+        ["blender", "-b", "x.blend", "--python", "run_projection.py", "--", "--sink", "null"]
+    ) == ["--sink", "null"]
+    assert run_projection.script_argv(["run_projection.py", "--frames", "3"]) == ["--frames", "3"]
+    assert run_projection.script_argv(["/opt/blender/blender", "-b", "--python", "run_projection.py"]) == []
+
+
+def test_sim_run_writes_frames_and_a_summary(root, tmp_path):
+    out = tmp_path / "frames"
+    summary = tmp_path / "summary.json"
+    r = run(root, "--frames", "6", "--sink", str(out), "--summary-json", str(summary), "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert "registration error on the wall" in r.stdout and "frames/s" in r.stdout
+    s = json.loads(summary.read_text())
+    assert s["frames"] == 6 and s["states"]["fresh"] >= 4
+    assert s["registration_error_mm"]["rms_mm"] < 1.0
+    assert len(list(out.glob("frame_*.png"))) == 6
+    assert not list(out.glob(".*tmp*"))
+
+
+def test_main_in_process_with_eye_and_null_sink(root, capsys):
+    code = run_projection.main(
+        ["run_projection.py", "--frames", "3", "--sink", "null", "--no-progress", "--eye", "1800,1600,1500"]
+    )
+    assert code == 0
+    assert "frames: 3" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "args, msg",
+    [
+        (["missing_scene.json"], "scene file not found"),
+        (["missing.blend"], "Blender file not found"),
+        (["--source", "nosuchthing"], "unknown source"),
+        (["--frames", "0"], "--frames must be positive"),
+        (["--eye", "1,2"], "--eye"),
+        (["--observer", "nobody"], "--observer"),
+    ],
+)
+def test_bad_input_one_line_nonzero(root, args, msg):
+    r = run(root, *args, "--sink", "null", "--no-progress")
+    assert r.returncode == 2
+    lines = [line for line in r.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and msg in lines[0], r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_malformed_scene_and_empty_folder_source(root, tmp_path):
+    bad = tmp_path / "scene.json"
+    bad.write_text('{"mpar_scene": 1, "layout": {"tags": "no"}}')
+    r = run(root, str(bad), "--sink", "null")
+    assert r.returncode == 2 and "tags" in r.stderr and "Traceback" not in r.stderr
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    r = run(root, "samples/pipes_scene.json", "--source", str(empty), "--sink", "null")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+
+
+def test_folder_source_of_recorded_frames(root, tmp_path):
+    # Record 4 simulated camera frames, then run the worker on the folder as a user would.
+    import cv2
+
+    from mpar_addon.sim import SimSource
+
+    src = SimSource(frames=4, seed=2)
+    from mpar_addon.projector_markers import MarkerTiles
+
+    src.observe_output(MarkerTiles((1920, 1080)).template.copy())
+    cams = tmp_path / "cams"
+    cams.mkdir()
+    for k, (img, _t) in enumerate(src):
+        cv2.imwrite(str(cams / f"cam_{k:03d}.png"), img)
+    r = run(root, "samples/pipes_scene.json", "--source", str(cams), "--sink", "null", "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert "frames: 4" in r.stdout

@@ -1,0 +1,57 @@
+import json
+
+import pytest
+
+from mpar_addon.errors import ConfigError
+from mpar_addon.scene import load_scene, save_scene
+
+
+def test_sample_scene_loads_and_round_trips(root, tmp_path):
+    s = load_scene(root / "samples" / "pipes_scene.json")
+    assert len(s.layout.tags) == 60 and s.projector_size == (1920, 1080) and s.camera_intrinsics is not None
+    assert len(s.overlay.primitives) >= 5 and s.observers
+    s.overlay_path = None
+    out = save_scene(s, tmp_path / "scene.json")
+    back = load_scene(out)
+    assert back.to_dict() == s.to_dict()
+    assert not list(tmp_path.glob(".*tmp*"))  # no temporary left behind
+
+
+@pytest.mark.parametrize(
+    "text, msg",
+    [
+        ("{", "not valid JSON"),
+        ("[]", "JSON object"),
+        ('{"mpar_scene": 2}', "not an MPAR scene"),
+        ('{"mpar_scene": 1}', "missing 'layout'"),
+        (
+            '{"mpar_scene": 1, "layout": {"tags": [{"id": 1, "size_mm": 100, "center_mm": [0, 0]}]}, "projector": {"width": "x", "height": 1}}',
+            "integers",
+        ),
+        (
+            '{"mpar_scene": 1, "layout": {"tags": [{"id": 1, "size_mm": 100, "center_mm": [0, 0]}, {"id": 1, "size_mm": 100, "center_mm": [5, 0]}]}}',
+            "used twice",
+        ),
+        ('{"mpar_scene": 1, "layout_path": "missing.json"}', "not found"),
+        ('{"mpar_scene": 1, "layout": {"tags": []}, "observers": [{"eye_mm": [1, 2]}]}', "eye_mm"),
+        ('{"mpar_scene": 1, "layout": {"tags": []}, "session": {"bogus": 1}}', "unknown session setting"),
+        (
+            '{"mpar_scene": 1, "layout": {"tags": []}, "overlay": {"primitives": [{"type": "circle"}]}}',
+            "unknown type",
+        ),
+    ],
+)
+def test_malformed_scenes_name_the_problem(tmp_path, text, msg):
+    p = tmp_path / "scene.json"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=msg) as e:
+        load_scene(p)
+    assert str(p) in str(e.value)
+
+
+def test_missing_scene_file(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_scene(tmp_path / "none.json")
+    with pytest.raises(ConfigError, match="folder"):
+        load_scene(tmp_path)
+    assert json  # keep the import honest

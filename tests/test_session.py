@@ -1,0 +1,148 @@
+import numpy as np
+import pytest
+
+from mpar_addon.errors import ConfigError, GeometryError
+from mpar_addon.evaluate import covered_tag_region, grid_in_polygon, wall_errors_mm
+from mpar_addon.geometry import apply_homography
+from mpar_addon.overlay import Overlay, Polyline
+from mpar_addon.session import ProjectionSession, SessionConfig
+from mpar_addon.sim import SimRig, default_layout, random_pose, trajectory
+
+SIZE = (1920, 1080)
+
+
+@pytest.fixture(scope="module")
+def rig():
+    layout = default_layout()
+    return layout, SimRig(layout, seed=11)
+
+
+def line_overlay():
+    return Overlay([Polyline(np.array([[0.0, 1000.0], [3600.0, 1000.0]]), (0, 255, 0), 30.0)])
+
+
+def run_pose(session, sim, pose, n=2, t0=0.0):
+    out = session.markers.template.copy()
+    r = None
+    for k in range(n):
+        r = session.step(sim.render(pose, out), t0 + k / 60)
+        out = r.projector_frame.copy()
+    return r
+
+
+def test_fresh_pose_draws_content_at_the_right_place(rig):
+    layout, sim = rig
+    pose = random_pose(np.random.default_rng(2), layout, sim.rig)
+    truth = sim.truth(pose)
+    centre = apply_homography(np.linalg.inv(truth.projector_from_wall), np.array([[960.0, 540.0]]))[0]
+    y = 200.0 + 400.0 * round((centre[1] - 200.0) / 400.0)  # between two tag rows
+    overlay = Overlay([Polyline(np.array([[-500.0, y], [4500.0, y]]), (0, 255, 0), 30.0)])
+    s = ProjectionSession(layout, SIZE, sim.rig.camera, overlay)
+    r = run_pose(s, sim, pose)
+    d = r.diag
+    assert d.state == "fresh" and d.tags_used >= 4 and d.markers_used >= 4
+    assert r.projector_frame.shape == (1080, 1920, 3) and r.projector_frame.dtype == np.uint8
+    pts = grid_in_polygon(covered_tag_region(layout, truth.projector_from_wall, SIZE), 20.0)
+    assert wall_errors_mm(d.projector_from_wall, truth.projector_from_wall, pts).max() < 1.0
+    # the green line's centre, where the true pose puts it, is lit green
+    x = np.linspace(-500, 4500, 400)
+    px = apply_homography(truth.projector_from_wall, np.column_stack([x, np.full_like(x, y)]))
+    inside = (px[:, 0] > 200) & (px[:, 0] < 1700) & (px[:, 1] > 200) & (px[:, 1] < 880)
+    assert inside.any()
+    green = [r.projector_frame[int(round(v)), int(round(u))] for u, v in px[inside]]
+    lit = np.mean([g[1] > 200 and g[0] < 50 for g in green])
+    assert lit > 0.8  # the rest falls under tiles
+
+
+def test_hold_then_blank_and_never_a_wrong_place(rig):
+    layout, sim = rig
+    pose = random_pose(np.random.default_rng(4), layout, sim.rig)
+    s = ProjectionSession(layout, SIZE, sim.rig.camera, line_overlay(), SessionConfig(hold_s=0.5))
+    good = run_pose(s, sim, pose)
+    assert good.diag.state == "fresh"
+    empty = np.full((720, 1280, 3), 128, np.uint8)  # tags occluded: nothing to register
+    held = s.step(empty, 1 / 60 + 0.2)
+    assert held.diag.state == "held" and np.allclose(
+        held.diag.projector_from_wall, good.diag.projector_from_wall
+    )
+    assert held.diag.reason
+    content = held.projector_frame.copy()
+    s.markers.stamp(content)
+    blank = s.step(empty, 1 / 60 + 0.9)
+    assert blank.diag.state == "blank" and blank.diag.projector_from_wall is None
+    # only the markers remain
+    assert np.array_equal(blank.projector_frame, np.ascontiguousarray(s.markers.template))
+    assert (content[..., 1] > 200).sum() > (blank.projector_frame[..., 1] > 200).sum()
+
+
+def test_wall_tags_without_projected_markers_is_not_fresh(rig):
+    layout, sim = rig
+    pose = random_pose(np.random.default_rng(6), layout, sim.rig)
+    s = ProjectionSession(layout, SIZE, sim.rig.camera, line_overlay())
+    r = s.step(sim.render(pose, np.zeros((1080, 1920, 3), np.uint8)), 0.0)
+    assert r.diag.state == "blank" and "projector markers" in r.diag.reason
+
+
+def test_tracking_on_a_sweep_stays_accurate(rig):
+    layout, sim = rig
+    s = ProjectionSession(layout, SIZE, sim.rig.camera, line_overlay())
+    out = s.markers.template.copy()
+    tracked, worst = 0, 0.0
+    for k, pose in enumerate(trajectory(12, layout, seed=3)):
+        r = s.step(sim.render(pose, out), k / 60)
+        out = r.projector_frame.copy()
+        if k == 0:
+            continue
+        assert r.diag.state == "fresh"
+        tracked += r.diag.tracked
+        truth = sim.truth(pose)
+        pts = grid_in_polygon(covered_tag_region(layout, truth.projector_from_wall, SIZE), 50.0)
+        worst = max(worst, wall_errors_mm(r.diag.projector_from_wall, truth.projector_from_wall, pts).max())
+    assert tracked >= 8 and worst < 1.0
+
+
+@pytest.mark.parametrize(
+    "frame",
+    [
+        np.zeros((720, 1280, 3), np.float32),
+        np.zeros((720, 1280, 4), np.uint8),
+        np.zeros((0, 0, 3), np.uint8),
+        "frame",
+    ],
+)
+def test_bad_frames_raise(rig, frame):
+    layout, _ = rig
+    s = ProjectionSession(layout, SIZE)
+    with pytest.raises(GeometryError):
+        s.step(frame, 0.0)
+
+
+def test_bad_config_and_layout():
+    with pytest.raises(ConfigError, match="no tags"):
+        from mpar_addon.tags import TagLayout
+
+        ProjectionSession(TagLayout([]), SIZE)
+    with pytest.raises(ConfigError, match="unknown session setting"):
+        SessionConfig.from_dict({"hold": 1})
+    with pytest.raises(ConfigError, match="hold_s"):
+        SessionConfig(hold_s=-1)
+    s = ProjectionSession(default_layout(), SIZE)
+    with pytest.raises(GeometryError, match="NaN"):
+        s.set_eye([0, np.nan, 1])
+    with pytest.raises(GeometryError, match="finite"):
+        s.step(np.zeros((720, 1280, 3), np.uint8), float("nan"))
+
+
+def test_overlay_provider_follows_the_eye():
+    calls = []
+
+    class Provider:
+        def overlay_for(self, eye_mm):
+            calls.append(None if eye_mm is None else tuple(eye_mm))
+            return line_overlay()
+
+    s = ProjectionSession(default_layout(), SIZE, overlay=Provider())
+    s.set_eye([100.0, 1600.0, 1500.0])
+    s.set_eye([100.0, 1600.0, 1500.0])  # unchanged: cached
+    s.set_eye(None)
+    assert calls == [None, (100.0, 1600.0, 1500.0), None]

@@ -1,0 +1,129 @@
+import cv2
+import numpy as np
+import pytest
+
+from mpar_addon.errors import ConfigError, GeometryError
+from mpar_addon.geometry import apply_homography
+from mpar_addon.registration import (
+    Detections,
+    TagDetector,
+    estimate_camera_from_wall,
+    fit_homography_robust,
+    refine_corners,
+)
+from mpar_addon.sim import SimRig, default_layout, random_pose
+from mpar_addon.tags import Tag, TagLayout, load_layout, tag_image
+
+
+def test_layout_validation():
+    with pytest.raises(ConfigError, match="used twice"):
+        TagLayout([Tag(1, 100, (0, 0)), Tag(1, 100, (500, 0))])
+    with pytest.raises(ConfigError, match="reserved"):
+        TagLayout([Tag(545, 100, (0, 0))])
+    with pytest.raises(ConfigError, match="positive"):
+        TagLayout([Tag(1, 0, (0, 0))])
+    with pytest.raises(ConfigError, match="missing field"):
+        TagLayout.from_dict({"tags": [{"id": 1}]})
+    with pytest.raises(ConfigError, match="not supported"):
+        TagLayout.from_dict({"family": "tag16h5", "tags": []})
+
+
+def test_layout_file_errors(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_layout(tmp_path / "nope.json")
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(ConfigError, match="not valid JSON"):
+        load_layout(bad)
+
+
+def test_corner_order_matches_opencv_on_a_printed_tag():
+    # A tag printed upright (image y down = wall y up): OpenCV's corner 0 is the image's top-left.
+    img = tag_image(7, cell_px=20, quiet_cells=2)
+    corners, ids, _ = cv2.aruco.ArucoDetector(
+        cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    ).detectMarkers(img)
+    assert ids is not None and int(ids[0, 0]) == 7
+    c = corners[0].reshape(4, 2)
+    tag = Tag(7, 160.0, (0.0, 0.0))
+    wall = tag.corners_mm()
+    # image pixel centres: the black square spans pixels 40..199 -> edges at 39.5 and 199.5
+    image_from_wall = np.array([[1.0, 0, 119.5], [0, -1.0, 119.5], [0, 0, 1]])
+    assert np.abs(apply_homography(image_from_wall, wall) - c).max() < 1.0
+
+
+@pytest.fixture(scope="module")
+def rendered():
+    layout = default_layout()
+    sim = SimRig(layout, seed=3)
+    rng = np.random.default_rng(3)
+    out = []
+    for _ in range(2):
+        pose = random_pose(rng, layout, sim.rig)
+        out.append((cv2.cvtColor(sim.render(pose), cv2.COLOR_BGR2GRAY), sim.truth(pose)))
+    return layout, sim, out
+
+
+def corner_errors(layout, dets, truth):
+    errs = []
+    for i, c in zip(dets.ids, dets.corners, strict=True):
+        errs.append(
+            np.linalg.norm(
+                c - apply_homography(truth.camera_from_wall, layout.by_id[int(i)].corners_mm()), axis=1
+            )
+        )
+    return np.concatenate(errs)
+
+
+def test_edge_refinement_beats_subpix_on_simulated_frames(rendered):
+    layout, _, frames = rendered
+    ours, plain = [], []
+    for gray, truth in frames:
+        ours.append(corner_errors(layout, TagDetector(refine="edges").detect(gray), truth))
+        plain.append(corner_errors(layout, TagDetector(refine="subpix").detect(gray), truth))
+    ours, plain = np.concatenate(ours), np.concatenate(plain)
+    assert np.median(ours) < 0.12, np.median(ours)
+    assert np.median(ours) < 0.3 * np.median(plain)
+
+
+def test_refine_corners_shapes_and_empty():
+    lin = np.zeros((50, 50), np.float32)
+    assert refine_corners(lin, np.zeros((0, 4, 2))).shape == (0, 4, 2)
+    with pytest.raises(GeometryError, match=r"\(N, 4, 2\)"):
+        refine_corners(lin, np.zeros((3, 2)))
+    # no edge anywhere: corners are kept, flagged as not re-measured
+    c = np.array([[[10, 10], [30, 10], [30, 30], [10, 30.0]]])
+    out, ok = refine_corners(lin, c, return_ok=True)
+    assert np.allclose(out, c) and not ok.any()
+
+
+def test_camera_from_wall_is_robust_to_a_misidentified_tag(rendered):
+    layout, _, frames = rendered
+    gray, truth = frames[0]
+    dets = TagDetector().detect(gray)
+    good = estimate_camera_from_wall(layout, dets)
+    # swap two tags' ids: both now sit at the wrong place on the wall
+    ids = dets.ids.copy()
+    ids[0], ids[1] = ids[1], ids[0]
+    bad = estimate_camera_from_wall(layout, Detections(ids, dets.corners))
+    assert set(bad.ids_rejected) == {int(ids[0]), int(ids[1])}
+    pts = np.vstack([layout.by_id[int(i)].corners_mm() for i in dets.ids])  # the visible area
+    assert (
+        np.abs(apply_homography(bad.dst_from_src, pts) - apply_homography(good.dst_from_src, pts)).max() < 0.5
+    )
+    assert good.rms_px < 0.3
+
+
+def test_camera_from_wall_errors():
+    layout = default_layout()
+    with pytest.raises(GeometryError, match="no layout tag"):
+        estimate_camera_from_wall(layout, Detections.empty())
+    with pytest.raises(GeometryError):
+        fit_homography_robust([], [], [])
+
+
+def test_detector_rejects_bad_frames():
+    det = TagDetector()
+    for bad in (np.zeros((10, 10, 3), np.uint8), np.zeros((10, 10), np.float32), np.zeros((0, 0), np.uint8)):
+        with pytest.raises(GeometryError, match="grey image"):
+            det.detect(bad)
