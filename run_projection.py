@@ -221,19 +221,34 @@ def run(args) -> dict:
     stage_ms: dict[str, list[float]] = {}
     step_ms, loop_ms, errors, states = [], [], [], {"fresh": 0, "held": 0, "blank": 0}
     n = 0
+    failures = 0
     got_any = False
     t_start = time.perf_counter()
     try:
         while not stop["flag"] and (frames is None or n < frames):
-            frame = source.read(2.0)
+            frame = source.read(0.25)
             if frame is None:
                 if source.ended:
                     break
-                continue  # live camera dropped out: the session holds, then blanks, on its own clock
+                # the camera dropped out (it is being reopened): hold, then blank, on the live clock
+                sink.push(
+                    session.no_frame(time.monotonic()).projector_frame, {"seq": n, "state": "no camera"}
+                )
+                continue
             got_any = True
             t_capture = time.monotonic() if getattr(source, "virtual_clock", is_sim) else frame.timestamp_s
             t0 = time.perf_counter()
-            result = session.step(frame.image, frame.timestamp_s)
+            try:
+                result = session.step(frame.image, frame.timestamp_s)
+            except Exception as e:  # one bad frame must not stop the projection: skip it
+                failures += 1
+                log.warning("frame %d skipped: %s: %s", n, type(e).__name__, e)
+                result = session.no_frame(frame.timestamp_s, reason=f"frame skipped: {e}")
+                sink.push(
+                    result.projector_frame, {"t_capture_s": t_capture, "seq": n, "state": result.diag.state}
+                )
+                n += 1
+                continue
             t1 = time.perf_counter()
             sink.push(
                 result.projector_frame, {"t_capture_s": t_capture, "seq": n, "state": result.diag.state}
@@ -282,6 +297,7 @@ def run(args) -> dict:
         "stage_ms_median": {k: float(np.median(v)) for k, v in stage_ms.items()},
         "wall_clock_s": wall,
         "sink": {k: v for k, v in sink_stats.items() if isinstance(v, (int, float, str))},
+        "frames_skipped": failures,
     }
     if errors:
         summary["registration_error_mm"] = summarize(np.concatenate(errors))

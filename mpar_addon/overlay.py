@@ -204,11 +204,81 @@ def _clip_to_front(points_mm: np.ndarray, projector_from_wall: np.ndarray, close
     return [r for r in runs if len(r) >= 2]
 
 
-def _to_fixed(points_px: np.ndarray, limit: float = 1e5) -> np.ndarray | None:
-    if not np.all(np.isfinite(points_px)):
+def _to_fixed(points_px: np.ndarray) -> np.ndarray | None:
+    if len(points_px) == 0 or not np.all(np.isfinite(points_px)):
         return None
-    p = np.clip(points_px, -limit, limit)
-    return np.round(p * (1 << _SHIFT)).astype(np.int32).reshape(-1, 1, 2)
+    return np.round(points_px * (1 << _SHIFT)).astype(np.int32).reshape(-1, 1, 2)
+
+
+def _clip_rect(canvas: np.ndarray) -> tuple[float, float, float, float]:
+    """A generous box around the canvas: drawing is clipped to it so vertices near the horizon
+    (mapped very far away) keep their direction and fit OpenCV's fixed-point coordinates."""
+    h, w = canvas.shape[:2]
+    return (-float(w), -float(h), 2.0 * w, 2.0 * h)
+
+
+def _clip_polyline_px(points: np.ndarray, rect) -> list[np.ndarray]:
+    """Liang-Barsky clipping of a pixel polyline to ``rect``; returns the visible runs."""
+    x0, y0, x1, y1 = rect
+    runs: list[np.ndarray] = []
+    cur: list[np.ndarray] = []
+    for a, b in zip(points[:-1], points[1:], strict=False):
+        d = b - a
+        t0, t1, ok = 0.0, 1.0, True
+        for p, q in ((-d[0], a[0] - x0), (d[0], x1 - a[0]), (-d[1], a[1] - y0), (d[1], y1 - a[1])):
+            if p == 0:
+                if q < 0:
+                    ok = False
+                    break
+                continue
+            r = q / p
+            if p < 0:
+                t0 = max(t0, r)
+            else:
+                t1 = min(t1, r)
+            if t0 > t1:
+                ok = False
+                break
+        if not ok:
+            if len(cur) >= 2:
+                runs.append(np.array(cur))
+            cur = []
+            continue
+        pa, pb = a + t0 * d, a + t1 * d
+        if cur and (t0 > 0 or np.any(np.abs(cur[-1] - pa) > 1e-9)):
+            if len(cur) >= 2:
+                runs.append(np.array(cur))
+            cur = []
+        if not cur:
+            cur = [pa]
+        cur.append(pb)
+        if t1 < 1:
+            runs.append(np.array(cur))
+            cur = []
+    if len(cur) >= 2:
+        runs.append(np.array(cur))
+    return runs
+
+
+def _clip_polygon_px(points: np.ndarray, rect) -> np.ndarray:
+    """Sutherland-Hodgman clipping of a pixel polygon to ``rect``."""
+    x0, y0, x1, y1 = rect
+    poly = [p for p in points]
+    for axis, bound, keep_less in ((0, x0, False), (0, x1, True), (1, y0, False), (1, y1, True)):
+        if not poly:
+            break
+        out = []
+        for i, cur in enumerate(poly):
+            prev = poly[i - 1]
+            cin = cur[axis] <= bound if keep_less else cur[axis] >= bound
+            pin = prev[axis] <= bound if keep_less else prev[axis] >= bound
+            if cin != pin:
+                t = (bound - prev[axis]) / (cur[axis] - prev[axis])
+                out.append(prev + t * (cur - prev))
+            if cin:
+                out.append(cur)
+        poly = out
+    return np.array(poly).reshape(-1, 2)
 
 
 def _dash(points: np.ndarray, dash_px: float) -> list[np.ndarray]:
@@ -259,9 +329,9 @@ def _draw_polygon(prim: Polygon, m: np.ndarray, canvas: np.ndarray) -> None:
     runs = _clip_to_front(prim.points_mm, m, True)
     if not runs:
         return
-    px = apply_homography(m, np.vstack(runs))
+    px = _clip_polygon_px(apply_homography(m, np.vstack(runs)), _clip_rect(canvas))
     fixed = _to_fixed(px)
-    if fixed is None:
+    if fixed is None or len(px) < 3:
         return
     cv2.fillPoly(canvas, [fixed], prim.color, cv2.LINE_AA, _SHIFT)
     if prim.outline is not None:

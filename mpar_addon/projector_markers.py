@@ -121,6 +121,7 @@ class MarkerTiles:
         self._layout_key = None
         self._layout_quads_mm = np.zeros((0, 2))
         self.tiles: list[Tile] = []
+        self._patches: dict[int, np.ndarray] = {}
         self._template = np.zeros((h, w, 3), np.uint8)
         self._activate(self._spread(list(range(len(slots)))))
 
@@ -175,15 +176,28 @@ class MarkerTiles:
         a, b = self._box(self.slots[i]), self._box(self.slots[j])
         return not (a[2] <= b[0] or b[2] <= a[0] or a[3] <= b[1] or b[3] <= a[1])
 
-    def _activate(self, slot_indices: list[int]) -> None:
-        self.tiles = [self.slots[i] for i in sorted(slot_indices)]
-        self._template[:] = 0
-        for t in self.tiles:
+    def _patch(self, t: Tile) -> np.ndarray:
+        """The tile's pixels (quiet zone included), rendered once per slot."""
+        p = self._patches.get(t.id)
+        if p is None:
             x0, y0, x1, y1 = self._box(t)
-            self._template[y0:y1, x0:x1] = 255
+            p = np.full((y1 - y0, x1 - x0, 3), 255, np.uint8)
             s = t.size_px
             cells = cv2.resize(tag_cells(t.id), (s, s), interpolation=cv2.INTER_NEAREST)
-            self._template[t.y0 : t.y0 + s, t.x0 : t.x0 + s] = cells[..., None]
+            p[t.y0 - y0 : t.y0 - y0 + s, t.x0 - x0 : t.x0 - x0 + s] = cells[..., None]
+            self._patches[t.id] = p
+        return p
+
+    def _activate(self, slot_indices: list[int]) -> None:
+        new = [self.slots[i] for i in sorted(slot_indices)]
+        for t in self.tiles:  # clear the tiles that go (only their boxes)
+            if t not in new:
+                x0, y0, x1, y1 = self._box(t)
+                self._template[y0:y1, x0:x1] = 0
+        for t in new:  # overlapping neighbours may have been cleared: redraw all shown tiles
+            x0, y0, x1, y1 = self._box(t)
+            self._template[y0:y1, x0:x1] = self._patch(t)
+        self.tiles = new
 
     def select(
         self, projector_from_wall: np.ndarray | None, layout: TagLayout, margin_px: float = 8.0

@@ -234,6 +234,49 @@ def _refine_once(
     return out, ok
 
 
+_CODES: dict[int, np.ndarray] = {}
+
+
+def _expected_code(tag_id: int) -> np.ndarray:
+    c = _CODES.get(tag_id)
+    if c is None:
+        from .tags import tag_cells
+
+        c = np.where(tag_cells(tag_id) > 127, 1.0, -1.0).reshape(-1)
+        _CODES[tag_id] = c
+    return c
+
+
+def verify_codes(
+    linear: np.ndarray, ids: np.ndarray, corners: np.ndarray, min_corr: float = 0.6
+) -> np.ndarray:
+    """Whether each quad really shows the tag its id says: ``(N,)`` bool.
+
+    Samples the 8 x 8 cell centres inside each quad (bilinear in the quad, enough for a tag's
+    size) and correlates them with the tag's known pattern.  The tracker uses it, since it
+    re-measures tags where it expects them without decoding: on a regular tag grid a jump of
+    one grid step would otherwise put every tag's neighbour where the tag was expected.
+    """
+    n = len(ids)
+    if n == 0:
+        return np.zeros(0, bool)
+    g = (np.arange(8) + 0.5) / 8.0
+    u, v = np.meshgrid(g, g)  # row-major: v (down) by u (right), as the cell image
+    u, v = u.reshape(-1), v.reshape(-1)
+    c = np.asarray(corners, dtype=np.float64)
+    w = np.stack([(1 - u) * (1 - v), u * (1 - v), u * v, (1 - u) * v], axis=1)  # (64, 4)
+    pts = np.einsum("kc,ncd->nkd", w, c).astype(np.float32)  # (N, 64, 2)
+    vals = cv2.remap(
+        linear, pts[..., 0], pts[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+    )
+    vals = vals.astype(np.float64)
+    expected = np.stack([_expected_code(int(i)) for i in ids])
+    a = vals - vals.mean(axis=1, keepdims=True)
+    b = expected - expected.mean(axis=1, keepdims=True)
+    corr = (a * b).sum(axis=1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12)
+    return corr >= min_corr
+
+
 def _fit_lines(pts: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Weighted TLS lines through ``pts`` ``(..., M, 2)``: point ``(..., 2)``, unit direction ``(..., 2)``."""
     w = valid.astype(np.float64)

@@ -46,6 +46,7 @@ from .registration import (
     check_gray,
     estimate_camera_from_wall,
     refine_corners,
+    verify_codes,
 )
 from .rig import Intrinsics
 from .tags import TagLayout
@@ -66,6 +67,9 @@ class SessionConfig:
     max_rms_px: a fit with a larger reprojection RMS is not trusted.
     min_wall_tags / min_markers: fewest wall tags / projected markers a pose may rest on.
     camera_gamma: the camera's encoding gamma (corners are measured in linear light).
+    jump_mm: a new pose whose picture corners land further than this on the wall from the last
+        pose's is a jump: it is shown only once the next frame confirms it (within ``jump_mm``).
+    confirm_first: also require confirmation of the very first pose (and after blanking).
     """
 
     hold_s: float = 0.5
@@ -79,6 +83,8 @@ class SessionConfig:
     camera_gamma: float = 2.2
     reject_px: float = 1.5
     use_intrinsics: bool = True
+    jump_mm: float = 60.0
+    confirm_first: bool = False
 
     def __post_init__(self):
         if not (math.isfinite(self.hold_s) and self.hold_s >= 0):
@@ -210,6 +216,7 @@ class ProjectionSession:
         self.set_overlay(overlay)
         self._last_good: np.ndarray | None = None
         self._last_good_t = -math.inf
+        self._candidate: np.ndarray | None = None  # an unconfirmed pose after a jump
         self._fit_hist: list[
             tuple[np.ndarray, np.ndarray]
         ] = []  # (camera_from_wall, camera_from_projector), last two
@@ -290,13 +297,20 @@ class ProjectionSession:
             self._frames_since_detect += 1
 
         t0 = time.perf_counter()
+        if fit is not None and not self._confirmed(fit[2], t_now):
+            # A jump: the pose moved further than the rig can move in one frame.  Nothing is
+            # projected with it (nor with the old pose, now wrong) until the next frame agrees.
+            self._fit_hist = [(fit[0].dst_from_src, fit[1].dst_from_src)]
+            fit, reason = None, "pose jumped; waiting for the next frame to confirm it"
+            self._last_good = None
         if fit is not None:
             fcw, fcp, projector_from_wall = fit
             self._last_good, self._last_good_t = projector_from_wall, t_now
             self._fit_hist = (self._fit_hist + [(fcw.dst_from_src, fcp.dst_from_src)])[-2:]
             state = "fresh"
         else:
-            self._fit_hist = []
+            if not reason.startswith("pose jumped"):
+                self._fit_hist = []
             fcw = fcp = None
             age = t_now - self._last_good_t
             state = "held" if self._last_good is not None and age <= self.config.hold_s else "blank"
@@ -357,6 +371,60 @@ class ProjectionSession:
         if not self._plausible(projector_from_wall):
             return None, "estimate puts the wall behind the projector"
         return (fcw, fcp, projector_from_wall), ""
+
+    def _confirmed(self, projector_from_wall: np.ndarray, t_now: float) -> bool:
+        """Whether a new estimate may be shown: close to the previous one (fresh or candidate)."""
+        ref = (
+            self._last_good
+            if self._last_good is not None and t_now - self._last_good_t <= self.config.hold_s
+            else None
+        )
+        if ref is None:
+            ref = self._candidate
+        self._candidate = projector_from_wall
+        if ref is None:
+            return self._last_good is None and not self.config.confirm_first
+        w, h = self.projector_size
+        corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], float)
+        try:
+            a = apply_homography(np.linalg.inv(ref), corners)
+            b = apply_homography(np.linalg.inv(projector_from_wall), corners)
+        except np.linalg.LinAlgError:
+            return False
+        moved = float(np.nanmax(np.linalg.norm(a - b, axis=1)))
+        return bool(np.isfinite(moved) and moved <= self.config.jump_mm)
+
+    def no_frame(self, timestamp_s: float, reason: str = "no camera frame") -> StepResult:
+        """What to project while the camera gives nothing (dropped out, or a stage failed):
+        the last good pose until ``hold_s`` has passed, then markers only."""
+        t_now = float(timestamp_s)
+        self._fit_hist = []
+        held = self._last_good is not None and t_now - self._last_good_t <= self.config.hold_s
+        canvas = self._canvas
+        canvas[:] = 0
+        if held:
+            draw_overlay(self._overlay, self._last_good, canvas)
+            self._mask_tags(self._last_good, canvas)
+        self.markers.stamp(canvas)
+        diag = Diagnostics(
+            state="held" if held else "blank",
+            projector_from_wall=self._last_good.copy() if held else None,
+            camera_from_wall=None,
+            camera_from_projector=None,
+            rms_px=float("nan"),
+            marker_rms_px=float("nan"),
+            tags_used=0,
+            markers_used=0,
+            tracked=False,
+            pose_age_s=t_now - self._last_good_t if self._last_good is not None else float("inf"),
+            reason=reason,
+        )
+        return StepResult(canvas, diag)
+
+    def blank_frame(self) -> np.ndarray:
+        """A projector frame with no content, only the markers (what to show when in doubt)."""
+        frame = np.zeros((self.projector_size[1], self.projector_size[0], 3), np.uint8)
+        return self.markers.stamp(frame)
 
     def _mask_tags(self, projector_from_wall: np.ndarray, canvas: np.ndarray) -> None:
         # Content edges crossing a printed tag would draw false edges into it and spoil its
@@ -432,6 +500,7 @@ class ProjectionSession:
             linear, pred[inside], iterations=2, max_shift_px=4.0, return_ok=True
         )
         ok = ok_corner.all(axis=1)  # a corner that was not re-measured is stale: drop its tag
+        ok &= verify_codes(linear, ids_a[inside], refined)  # and a quad showing another tag
         tags_ok = int((ok & is_tag_a[inside]).sum())
         markers_ok = int((ok & ~is_tag_a[inside]).sum())
         if tags_ok < max(4, 0.5 * n_tags) or markers_ok < 3:

@@ -146,3 +146,33 @@ def test_overlay_provider_follows_the_eye():
     s.set_eye([100.0, 1600.0, 1500.0])  # unchanged: cached
     s.set_eye(None)
     assert calls == [None, (100.0, 1600.0, 1500.0), None]
+
+
+def test_a_jump_is_not_shown_until_confirmed(rig):
+    layout, sim = rig
+    rng = np.random.default_rng(8)
+    a = random_pose(rng, layout, sim.rig)
+    b = a.copy()
+    b[0, 3] += 400.0  # the rig is knocked 40 cm sideways between two frames
+    s = ProjectionSession(layout, SIZE, sim.rig.camera, line_overlay())
+    first = run_pose(s, sim, a)
+    assert first.diag.state == "fresh"
+    jumped = s.step(sim.render(b, first.projector_frame.copy()), 0.1)
+    assert jumped.diag.state == "blank" and "jumped" in jumped.diag.reason
+    assert jumped.diag.projector_from_wall is None
+    confirmed = s.step(sim.render(b, jumped.projector_frame.copy()), 0.12)
+    assert confirmed.diag.state == "fresh"
+    truth = sim.truth(b)
+    pts = grid_in_polygon(covered_tag_region(layout, truth.projector_from_wall, SIZE), 40.0)
+    assert wall_errors_mm(confirmed.diag.projector_from_wall, truth.projector_from_wall, pts).max() < 1.0
+
+
+def test_no_frame_holds_then_blanks(rig):
+    layout, sim = rig
+    pose = random_pose(np.random.default_rng(9), layout, sim.rig)
+    s = ProjectionSession(layout, SIZE, sim.rig.camera, line_overlay(), SessionConfig(hold_s=0.3))
+    good = run_pose(s, sim, pose)
+    assert s.no_frame(1 / 60 + 0.1).diag.state == "held"
+    late = s.no_frame(1 / 60 + 0.5)
+    assert late.diag.state == "blank" and np.array_equal(late.projector_frame, s.blank_frame())
+    assert good.diag.state == "fresh"
