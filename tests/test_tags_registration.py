@@ -127,3 +127,17 @@ def test_detector_rejects_bad_frames():
     for bad in (np.zeros((10, 10, 3), np.uint8), np.zeros((10, 10), np.float32), np.zeros((0, 0), np.uint8)):
         with pytest.raises(GeometryError, match="grey image"):
             det.detect(bad)
+
+
+def test_verify_codes_tells_a_tag_from_its_neighbour(rendered):
+    from mpar_addon.registration import verify_codes
+
+    layout, _, frames = rendered
+    gray, _ = frames[0]
+    det = TagDetector()
+    dets = det.detect(gray)
+    lin = det.linearize(gray)
+    assert verify_codes(lin, dets.ids, dets.corners).mean() > 0.9
+    wrong = (dets.ids + 1) % 60  # each quad labelled as another tag of the grid
+    assert verify_codes(lin, wrong, dets.corners).mean() < 0.1
+    assert verify_codes(lin, np.zeros(0, int), np.zeros((0, 4, 2))).shape == (0,)

@@ -1,0 +1,124 @@
+"""Between Blender and the IFC core: the open IFC file (Bonsai's when Bonsai has one), element
+meshes in and out of Blender, silhouettes of the element objects on the wall.
+
+Element objects carry ``ifc_global_id``, ``ifc_class``, ``ifc_system`` (:mod:`.conventions`);
+their meshes are in world metres.  Silhouettes are computed by ``mpar_addon.silhouettes`` from
+the objects' *current* meshes (a user may have moved one), in wall millimetres.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+
+from . import _core as core
+from . import adapters
+from . import blender_tools as tools
+from . import conventions as cv
+
+
+def bonsai_ifc_path() -> str | None:
+    """The path of the IFC project Bonsai has open, or None (Bonsai not loaded / nothing open)."""
+    mod = sys.modules.get("bonsai.tool")
+    if mod is None:
+        return None
+    try:
+        return mod.Ifc.get_path() if mod.Ifc.get() is not None else None
+    except Exception:  # Bonsai present but not in a state to hand out its file
+        return None
+
+
+def load_elements(path: str) -> list:
+    """``mpar_addon.ifc_model`` element meshes (world m) of Bonsai's open project, else of ``path``.
+
+    Raises ``IfcError`` (missing, empty, truncated or unreadable file) before anything changes.
+    The geometry runs in this process: a worker process would re-run the ``__main__`` that
+    imported bpy (a script, or Blender itself), where bpy cannot start.
+    """
+    ifc_model = core.require("ifc_model", "the IFC core")
+    return ifc_model.load_model(bonsai_ifc_path() or path, processes=1).elements
+
+
+def add_element_objects(scene, elements) -> list:
+    coll = tools.ensure_collection(scene, cv.COLLECTION_IFC)
+    objs = []
+    for el in elements:
+        info = el.info
+        props = {
+            cv.ROLE: cv.ROLE_IFC,
+            cv.IFC_GLOBAL_ID: info.global_id,
+            cv.IFC_CLASS: info.ifc_class,
+            cv.IFC_SYSTEM: info.system_label or "",
+        }
+        objs.append(tools.make_mesh_object(coll, info.label, el.vertices_m, el.faces, props))
+    return objs
+
+
+def element_meshes(scene) -> list:
+    """Every IFC element object as an ``ifc_model.ElementMesh`` (current mesh, world metres)."""
+    ifc_model = core.require("ifc_model", "the IFC core")
+    out = []
+    for obj in tools.objects_with_role(scene, cv.ROLE_IFC):
+        if obj.type != "MESH":
+            continue
+        me = obj.data
+        me.calc_loop_triangles()
+        n = len(me.vertices)
+        co = np.empty(n * 3)
+        me.vertices.foreach_get("co", co)
+        m = tools.matrix(obj.matrix_world)
+        verts = co.reshape(n, 3) @ m[:3, :3].T + m[:3, 3]
+        tris = np.empty(len(me.loop_triangles) * 3, dtype=np.int64)
+        me.loop_triangles.foreach_get("vertices", tris)
+        system = obj.get(cv.IFC_SYSTEM, "")
+        info = ifc_model.ElementInfo(
+            global_id=str(obj.get(cv.IFC_GLOBAL_ID, obj.name)),
+            ifc_class=str(obj.get(cv.IFC_CLASS, "")),
+            name=obj.name,
+            systems=(ifc_model.SystemRef("", system),) if system else (),
+        )
+        out.append(ifc_model.ElementMesh(info, verts, tris.reshape(-1, 3)))
+    return out
+
+
+def wall_window_mm(wall_obj) -> tuple[float, float, float, float]:
+    """The wall mesh's extent on its face, wall mm ``(x0, y0, x1, y1)`` (its local frame x 1000)."""
+    n = len(wall_obj.data.vertices)
+    co = np.empty(n * 3)
+    wall_obj.data.vertices.foreach_get("co", co)
+    xy = co.reshape(n, 3)[:, :2] * 1000.0
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+
+
+def silhouettes(scene, wall_obj, eye_mm: np.ndarray | None, max_depth_mm: float):
+    """``[(meta, [(N, 2) wall-mm outline, ...]), ...]`` of the element objects behind the wall
+    object's face (inside its extent): orthographic when ``eye_mm`` is None, else as seen from
+    the eye through the wall (paper equation 4)."""
+    sil = core.require("silhouettes", "the silhouette core")
+    meshes = element_meshes(scene)
+    if not meshes:
+        raise core.ConfigError("no IFC elements in the scene (import an IFC first)")
+    wall = adapters.wall_frame(wall_obj)
+    ws = sil.WallScene.build(meshes, wall, window_mm=wall_window_mm(wall_obj))
+    result = sil.silhouettes(ws, eye_mm=eye_mm, max_depth_mm=max_depth_mm)
+    return [
+        (
+            {"global_id": o.global_id, "ifc_class": o.info.ifc_class, "name": o.info.name or o.global_id},
+            list(o.polygons_mm),
+        )
+        for o in result.outlines
+    ]
+
+
+def wall_face(path: str, global_id: str = ""):
+    """``ifc_model.WallFace`` of the file's ``IfcWall`` ``global_id`` (or its only wall)."""
+    ifc_model = core.require("ifc_model", "the IFC core")
+    f = ifc_model.open_ifc(path)
+    if not global_id:
+        walls = f.by_type("IfcWall")
+        if len(walls) != 1:
+            raise core.IfcError(f"{path} has {len(walls)} IfcWall elements; give the wall's GlobalId")
+        global_id = walls[0].GlobalId
+    return ifc_model.wall_face_from_file(f, global_id)

@@ -1,0 +1,619 @@
+"""MPAR operators (``mpar.*``): gather inputs, call the core or a tool function, write back, report.
+
+Every operator validates everything it needs *before* changing anything, so a bad input (an IFC
+that fails to load, a wall without tags, a tag id used twice, an observer behind the wall) ends
+in one error report and an unchanged scene.  Errors are turned into reports in one place,
+:class:`MparOperatorMixin`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import bpy
+import numpy as np
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, StringProperty
+
+from . import _core as core
+from . import adapters, blend_scene, ifc_bridge, optics, rig_sim, tag_sheet
+from . import blender_tools as tools
+from . import conventions as cv
+
+SIL_COLORS = {"orthographic": "#00e0ff", "observer": "#ffb000"}
+
+
+class MparOperatorMixin:
+    """``execute`` runs ``self.run(context)``; an ``MparError`` (or an OS error writing a file)
+    becomes one ERROR report and CANCELLED.  ``run`` returns an INFO message or None."""
+
+    def execute(self, context):
+        try:
+            message = self.run(context)
+        except core.MparError as e:
+            self.report({"ERROR"}, str(e))
+            return {"CANCELLED"}
+        except OSError as e:
+            self.report({"ERROR"}, f"{e.strerror or e}: {e.filename or ''}".strip(": "))
+            return {"CANCELLED"}
+        if message:
+            self.report({"INFO"}, message)
+        return {"FINISHED"}
+
+
+# -- poll helpers: cheap, read-only, they say why an operator is unavailable ---------------------
+
+
+def _has(context, role: str) -> bool:
+    return any(o.get(cv.ROLE) == role for o in context.scene.objects)
+
+
+def _poll_needs(cls, context, *roles: str) -> bool:
+    if context.scene is None or not hasattr(context.scene, "mpar"):
+        cls.poll_message_set("MPAR is not registered for this scene")
+        return False
+    why = {
+        cv.ROLE_WALL: "Add a wall first (MPAR > Add Wall)",
+        cv.ROLE_TAG: "The wall has no tags yet (MPAR > Tag Grid)",
+        cv.ROLE_RIG: "Add a projector rig first (MPAR > Add Rig)",
+        cv.ROLE_OBSERVER: "Add an observer first (MPAR > Add Observer)",
+        cv.ROLE_IFC: "Import an IFC model first",
+    }
+    for role in roles:
+        if not _has(context, role):
+            cls.poll_message_set(why[role])
+            return False
+    return True
+
+
+def _poll_absent(cls, context, role: str, why: str) -> bool:
+    """False (saying ``why``) when the scene already has an object of ``role``."""
+    if _has(context, role):
+        cls.poll_message_set(why)
+        return False
+    return True
+
+
+ONE_WALL = "The scene has a wall already (MPAR uses one wall)"
+
+
+def _out_dir(context) -> Path:
+    raw = context.scene.mpar.output_dir or "//mpar_out/"
+    if raw.startswith("//") and not bpy.data.filepath:
+        raise core.ConfigError(
+            "save the .blend first, or set an absolute output folder (relative '//' paths need a saved file)"
+        )
+    return Path(bpy.path.abspath(raw))
+
+
+def _active_observer(context):
+    props = context.scene.mpar
+    obj = context.active_object
+    if obj is not None and obj.get(cv.ROLE) == cv.ROLE_OBSERVER:
+        return obj
+    if props.observer is not None:
+        return props.observer
+    obs = tools.objects_with_role(context.scene, cv.ROLE_OBSERVER)
+    if not obs:
+        raise core.ConfigError("no observer in the scene (MPAR > Add Observer)")
+    return obs[0]
+
+
+# -- IFC ------------------------------------------------------------------------------------------
+
+
+class MPAR_OT_import_ifc(MparOperatorMixin, bpy.types.Operator):
+    """Import the IFC model's elements as meshes (GlobalId, class and system as custom properties);
+    with Bonsai loaded, its open IFC file is used instead of a second copy"""
+
+    bl_idname = "mpar.import_ifc"
+    bl_label = "Import IFC"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filepath: StringProperty(subtype="FILE_PATH", default="")
+    filter_glob: StringProperty(default="*.ifc", options={"HIDDEN"})
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_needs(cls, context)
+
+    def invoke(self, context, event):
+        if ifc_bridge.bonsai_ifc_path() is not None:
+            return self.execute(context)
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def run(self, context):
+        path = self.filepath or context.scene.mpar.ifc_path
+        bonsai = ifc_bridge.bonsai_ifc_path() is not None
+        if not path and not bonsai:
+            raise core.ConfigError("choose an IFC file to import")
+        if not bonsai and not Path(bpy.path.abspath(path)).is_file():
+            raise core.IfcError(f"IFC file not found: {bpy.path.abspath(path)}")
+        elements = ifc_bridge.load_elements(bpy.path.abspath(path))  # raises before anything changes
+        if not elements:
+            raise core.IfcError(f"{path} has no elements with geometry")
+        tools.remove_objects(tools.objects_with_role(context.scene, cv.ROLE_IFC))
+        ifc_bridge.add_element_objects(context.scene, elements)
+        if path:
+            context.scene.mpar.ifc_path = path
+        return f"imported {len(elements)} IFC elements" + (" from Bonsai's open file" if bonsai else "")
+
+
+# -- wall, tags, rig, observers -------------------------------------------------------------------
+
+
+class MPAR_OT_add_wall(MparOperatorMixin, bpy.types.Operator):
+    """Add the wall: a plane whose face is the projection plane (origin = wall mm 0, 0 at its
+    bottom-left corner, normal into the room), at the 3D cursor"""
+
+    bl_idname = "mpar.add_wall"
+    bl_label = "Add Wall"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_needs(cls, context) and _poll_absent(cls, context, cv.ROLE_WALL, ONE_WALL)
+
+    def run(self, context):
+        p = context.scene.mpar
+        obj = tools.make_wall(
+            context.scene, p.wall_width_m, p.wall_height_m, tuple(context.scene.cursor.location), 0.0
+        )
+        context.view_layer.objects.active = obj
+        return f"added wall {p.wall_width_m:.2f} x {p.wall_height_m:.2f} m"
+
+
+class MPAR_OT_load_layout(MparOperatorMixin, bpy.types.Operator):
+    """Add the tags of a layout file (JSON, e.g. samples/demo_layout.json) to the wall; without a
+    wall, first make one covering the tags at the 3D cursor (or at the file's wall frame)"""
+
+    bl_idname = "mpar.load_layout"
+    bl_label = "Load Layout"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filepath: StringProperty(subtype="FILE_PATH", default="")
+    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_needs(cls, context)
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def run(self, context):
+        import json
+
+        path = Path(bpy.path.abspath(self.filepath))
+        layout = core.tags.load_layout(path)  # raises ConfigError on a bad file, before any change
+        if not layout.tags:
+            raise core.ConfigError(f"{path} has no tags")
+        scene = context.scene
+        if _has(context, cv.ROLE_WALL):
+            existing = adapters.tag_layout(scene).tags if adapters.tags_of(scene) else []
+            core.tags.TagLayout(existing + layout.tags)  # a clash with the wall's tags: refused here
+        else:
+            data = json.loads(path.read_text())
+            raw = (data.get("wall_frame") or data.get("wall")) if isinstance(data, dict) else None
+            frame = core.wall.WallFrame.from_dict(raw) if isinstance(raw, dict) and "normal" in raw else None
+            corners = layout.all_corners_mm()
+            margin = max(t.size_mm for t in layout.tags) * 2.0
+            lo, hi = corners.min(axis=0) - margin, corners.max(axis=0) + margin
+            size = (hi - lo) / 1000.0
+            obj = tools.make_wall(scene, float(size[0]), float(size[1]), tuple(scene.cursor.location), 0.0)
+            tools.offset_wall_mesh(obj, lo / 1000.0)  # the mesh covers the tags; the origin stays wall (0, 0)
+            if frame is not None:
+                obj.matrix_world = tools.to_blender_matrix(tools.wall_object_matrix(frame))
+            context.view_layer.update()
+        _add_tags(context, layout.tags)
+        scene.mpar.tag_id = min(max(layout.ids()) + 1, core.tags.MAX_ID)
+        return f"loaded {len(layout.tags)} tags from {path.name}"
+
+
+class MPAR_OT_add_wall_from_ifc(MparOperatorMixin, bpy.types.Operator):
+    """Add the wall at the room-side face of the IFC model's wall (its only IfcWall, or the one
+    whose GlobalId is given), the size of that face"""
+
+    bl_idname = "mpar.add_wall_from_ifc"
+    bl_label = "Wall from IFC"
+    bl_options = {"REGISTER", "UNDO"}
+
+    global_id: StringProperty(name="Wall GlobalId", default="")
+
+    @classmethod
+    def poll(cls, context):
+        if not (_poll_needs(cls, context) and _poll_absent(cls, context, cv.ROLE_WALL, ONE_WALL)):
+            return False
+        if not context.scene.mpar.ifc_path:
+            cls.poll_message_set("Import an IFC model first")
+            return False
+        return True
+
+    def run(self, context):
+        scene = context.scene
+        face = ifc_bridge.wall_face(bpy.path.abspath(scene.mpar.ifc_path), self.global_id)
+        obj = tools.make_wall(scene, face.length_mm / 1000.0, face.height_mm / 1000.0, (0.0, 0.0, 0.0), 0.0)
+        obj.matrix_world = tools.to_blender_matrix(tools.wall_object_matrix(face.frame))
+        obj["ifc_global_id"] = face.global_id
+        return f"added the wall at the room face of {face.name or face.global_id}"
+
+
+def _add_tags(context, new_tags: list) -> list:
+    """Validate the wall's layout with ``new_tags`` added (duplicate ids, reserved ids, sizes),
+    then create them.  Nothing is created when the check fails."""
+    scene = context.scene
+    wall_obj = adapters.the_wall(scene)
+    wall = adapters.wall_frame(wall_obj)
+    existing = adapters.tag_layout(scene, wall).tags if adapters.tags_of(scene) else []
+    for t in new_tags:
+        clash = next((e for e in existing if e.id == t.id), None)
+        if clash is not None:
+            raise core.ConfigError(f"tag id {t.id} is used twice: the wall already has it")
+    core.tags.TagLayout(existing + new_tags)  # ids in range, not reserved, unique, sizes valid
+    return [tools.make_tag(scene, wall_obj, t, core.tags.FAMILY) for t in new_tags]
+
+
+class MPAR_OT_add_tag(MparOperatorMixin, bpy.types.Operator):
+    """Add one tag anchor on the wall where the 3D cursor projects onto it"""
+
+    bl_idname = "mpar.add_tag"
+    bl_label = "Add Tag"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_needs(cls, context, cv.ROLE_WALL)
+
+    def run(self, context):
+        p = context.scene.mpar
+        wall = adapters.wall_frame(adapters.the_wall(context.scene))
+        at = wall.to_wall_mm(np.array([tuple(context.scene.cursor.location)]))[0]
+        tag = core.tags.Tag(int(p.tag_id), float(p.tag_size_mm), (float(at[0]), float(at[1])))
+        _add_tags(context, [tag])
+        p.tag_id = min(p.tag_id + 1, core.tags.MAX_ID)
+        return f"added tag {tag.id} at ({at[0]:.0f}, {at[1]:.0f}) mm"
+
+
+class MPAR_OT_add_tag_grid(MparOperatorMixin, bpy.types.Operator):
+    """Lay out a grid of tags on the wall (ids row by row from the bottom-left)"""
+
+    bl_idname = "mpar.add_tag_grid"
+    bl_label = "Tag Grid"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_needs(cls, context, cv.ROLE_WALL)
+
+    def run(self, context):
+        p = context.scene.mpar
+        grid = core.tags.TagLayout.grid(
+            p.grid_cols,
+            p.grid_rows,
+            p.grid_pitch_mm,
+            p.tag_size_mm,
+            (p.grid_origin_x_mm, p.grid_origin_y_mm),
+            p.tag_id,
+        )
+        _add_tags(context, grid.tags)
+        p.tag_id = min(grid.tags[-1].id + 1, core.tags.MAX_ID)
+        return f"added {len(grid.tags)} tags, ids {grid.tags[0].id}..{grid.tags[-1].id}"
+
+
+class MPAR_OT_add_rig(MparOperatorMixin, bpy.types.Operator):
+    """Add the projector rig (the built-in camera-on-projector model) in front of the wall's
+    tagged area, facing it, its picture centred on the tags"""
+
+    bl_idname = "mpar.add_rig"
+    bl_label = "Add Rig"
+    bl_options = {"REGISTER", "UNDO"}
+
+    distance_m: FloatProperty(name="Distance", default=2.0, min=0.3, max=20.0, unit="LENGTH")
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_needs(cls, context, cv.ROLE_WALL) and _poll_absent(
+            cls, context, cv.ROLE_RIG, "The scene has a rig already"
+        )
+
+    def run(self, context):
+        scene = context.scene
+        wall = adapters.wall_frame(adapters.the_wall(scene))
+        sim = core.load("sim")
+        model = core.rig.RigModel.default()
+        if adapters.tags_of(scene):
+            corners = adapters.tag_layout(scene, wall).all_corners_mm()
+            target = (corners.min(axis=0) + corners.max(axis=0)) / 2.0
+        else:
+            target = np.array([scene.mpar.wall_width_m, scene.mpar.wall_height_m]) * 500.0
+        pose = sim.pose_facing_wall([target[0], target[1], self.distance_m * 1000.0])
+        fp = sim.footprint_mm(model, pose)
+        pose[:2, 3] += target - fp.mean(axis=0)  # centre the picture on the tags
+        tools.make_rig(scene, model, optics.local_from_device(pose, wall))
+        return f"added the projector rig {self.distance_m:.2f} m from the wall"
+
+
+class MPAR_OT_add_observer(MparOperatorMixin, bpy.types.Operator):
+    """Add an observer (an empty at eye height) at the 3D cursor; it must stand in front of the wall"""
+
+    bl_idname = "mpar.add_observer"
+    bl_label = "Add Observer"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_needs(cls, context, cv.ROLE_WALL)
+
+    def run(self, context):
+        scene = context.scene
+        wall_obj = adapters.the_wall(scene)
+        wall = adapters.wall_frame(wall_obj)
+        x, y, _ = scene.cursor.location
+        floor_z = float(tools.matrix(wall_obj.matrix_world)[2, 3])
+        loc = (x, y, floor_z + cv.EYE_HEIGHT_M)
+        eye = wall.to_wall_mm(np.array([loc]))[0]
+        if not eye[2] > 0:
+            raise core.ConfigError(
+                f"an observer at the 3D cursor would stand on the wrong side of the wall ({-eye[2]:.0f} mm behind its face)"
+            )
+        n = len(tools.objects_with_role(scene, cv.ROLE_OBSERVER)) + 1
+        obj = tools.make_observer(scene, loc, f"Observer {n}")
+        scene.mpar.observer = obj
+        return f"added {obj.name} {eye[2] / 1000.0:.2f} m in front of the wall"
+
+
+# -- silhouettes ----------------------------------------------------------------------------------
+
+
+class MPAR_OT_compute_silhouettes(MparOperatorMixin, bpy.types.Operator):
+    """Outline the IFC elements behind the wall as curves on the wall plane: orthographic, or as
+    the active observer sees them through the wall (paper equation 4)"""
+
+    bl_idname = "mpar.compute_silhouettes"
+    bl_label = "Compute Silhouettes"
+    bl_options = {"REGISTER", "UNDO"}
+
+    mode: EnumProperty(
+        name="Mode",
+        items=[
+            ("SCENE", "From Settings", ""),
+            ("ORTHOGRAPHIC", "Orthographic", ""),
+            ("OBSERVER", "Observer", ""),
+        ],
+        default="SCENE",
+    )
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_needs(cls, context, cv.ROLE_WALL, cv.ROLE_IFC)
+
+    def run(self, context):
+        scene = context.scene
+        mode = scene.mpar.silhouette_mode if self.mode == "SCENE" else self.mode
+        wall_obj = adapters.the_wall(scene)
+        wall = adapters.wall_frame(wall_obj)
+        kind = mode.lower()
+        observer = _active_observer(context) if mode == "OBSERVER" else None
+        eye = adapters.eye_mm(observer, wall) if observer is not None else None
+        result = ifc_bridge.silhouettes(scene, wall_obj, eye, scene.mpar.max_depth_mm)  # before any change
+        old = [o for o in adapters.overlay_curves(scene) if o.get(cv.OVERLAY_KIND) == kind]
+        if observer is not None:
+            old = [o for o in old if o.get("mpar_observer") == observer.name]
+        tools.remove_objects(old)
+        coll = tools.ensure_collection(scene, cv.COLLECTION_OVERLAY)
+        made = 0
+        lift = np.array([0.0, 0.0, 2 * cv.TAG_LIFT_M * 1000.0])
+        for meta, outlines in result:
+            if not outlines:
+                continue
+            world = [wall.to_world_m(np.hstack([o, np.zeros((len(o), 1))]) + lift) for o in outlines]
+            props = {
+                cv.ROLE: cv.ROLE_OVERLAY,
+                cv.OVERLAY_KIND: kind,
+                cv.OVERLAY_COLOR: SIL_COLORS[kind],
+                cv.OVERLAY_WIDTH_MM: 6.0,
+                cv.IFC_GLOBAL_ID: meta.get("global_id", ""),
+                cv.IFC_CLASS: meta.get("ifc_class", ""),
+            }
+            if eye is not None:
+                props["mpar_observer"] = observer.name
+                props[cv.OVERLAY_EYE_MM] = str([round(float(v), 3) for v in eye])
+            suffix = f" @ {observer.name}" if observer is not None else ""
+            tools.make_polyline_curves(
+                coll,
+                f"Silhouette {meta.get('ifc_class', '')} {meta.get('global_id', '')}{suffix}",
+                world,
+                props,
+            )
+            made += 1
+        return f"{made} {kind} silhouettes" + (f" for {observer.name}" if observer is not None else "")
+
+
+# -- outputs --------------------------------------------------------------------------------------
+
+
+class MPAR_OT_print_tag_sheet(MparOperatorMixin, bpy.types.Operator):
+    """Write the wall's tags as printable pages at true scale (PNG with DPI, and a PDF), each with
+    a 100 mm scale bar to check the print"""
+
+    bl_idname = "mpar.print_tag_sheet"
+    bl_label = "Print Tag Sheet"
+    bl_options = {"REGISTER"}
+
+    directory: StringProperty(subtype="DIR_PATH", default="", options={"SKIP_SAVE"})
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_needs(cls, context, cv.ROLE_WALL, cv.ROLE_TAG)
+
+    def run(self, context):
+        p = context.scene.mpar
+        layout = adapters.tag_layout(context.scene)
+        out = Path(bpy.path.abspath(self.directory)) if self.directory else _out_dir(context)
+        paths = tag_sheet.write_sheets(layout, out, p.sheet_page, p.sheet_dpi, p.sheet_pdf)
+        return f"wrote {len(paths)} files to {out}"
+
+
+class MPAR_OT_export_scene(MparOperatorMixin, bpy.types.Operator):
+    """Export the projection scene (wall, tags, rig, observers, orthographic overlay) as the JSON
+    file the worker reads"""
+
+    bl_idname = "mpar.export_scene"
+    bl_label = "Export Scene"
+    bl_options = {"REGISTER"}
+
+    filepath: StringProperty(subtype="FILE_PATH", default="", options={"SKIP_SAVE"})
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_needs(cls, context, cv.ROLE_WALL, cv.ROLE_TAG)
+
+    def run(self, context):
+        raw = self.filepath or context.scene.mpar.scene_path
+        if raw.startswith("//") and not bpy.data.filepath:
+            raise core.ConfigError("save the .blend first, or give an absolute scene file path")
+        data = blend_scene.scene_dict(context.scene)
+        path = blend_scene.save_scene_file(data, bpy.path.abspath(raw))
+        return f"exported the scene to {path}"
+
+
+def _ideal_projector_frame(scene, wall, overlay) -> tuple[np.ndarray, object]:
+    """The overlay drawn at the rig's true pose: what a perfectly registered projector shows."""
+    rig_obj = adapters.the_rig(scene)
+    model = adapters.rig_model(rig_obj)
+    pose = adapters.rig_pose(rig_obj, wall)
+    projector_from_wall = core.rig.plane_homography(model.projector, core.rig.invert_rigid(pose))
+    w, h = model.projector.size
+    canvas = np.zeros((h, w, 3), np.uint8)
+    return core.overlay.draw_overlay(overlay, projector_from_wall, canvas), model
+
+
+def _observer_overlay(scene, wall_obj, wall, eye) -> core.overlay.Overlay:
+    """What the observer-dependent system projects for this eye: the IFC outlines seen from it
+    (computed now), else the overlay curves already in the scene."""
+    if any(o.get(cv.ROLE) == cv.ROLE_IFC for o in scene.objects):
+        prims = []
+        color = core.overlay.parse_color(SIL_COLORS["observer"])
+        for _meta, outlines in ifc_bridge.silhouettes(scene, wall_obj, eye, scene.mpar.max_depth_mm):
+            prims += [core.overlay.Polyline(o, color, 6.0, True) for o in outlines]
+        return core.overlay.Overlay(prims, "observer silhouettes")
+    return adapters.overlay_from_curves(scene, wall)
+
+
+class MPAR_OT_preview_observer(MparOperatorMixin, bpy.types.Operator):
+    """Render the wall from the active observer's eye with the projector showing the overlay for
+    that eye (Cycles; the wall drawn see-through so the hidden elements show behind it)"""
+
+    bl_idname = "mpar.preview_observer"
+    bl_label = "Preview Observer View"
+    bl_options = {"REGISTER"}
+
+    xray: BoolProperty(name="See-through Wall", default=True)
+    filepath: StringProperty(subtype="FILE_PATH", default="", options={"SKIP_SAVE"})
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_needs(cls, context, cv.ROLE_WALL, cv.ROLE_TAG, cv.ROLE_RIG, cv.ROLE_OBSERVER)
+
+    def run(self, context):
+        scene = context.scene
+        p = scene.mpar
+        wall_obj = adapters.the_wall(scene)
+        wall = adapters.wall_frame(wall_obj)
+        observer = _active_observer(context)
+        eye = adapters.eye_mm(observer, wall)
+        overlay = _observer_overlay(scene, wall_obj, wall, eye)
+        frame, model = _ideal_projector_frame(scene, wall, overlay)
+        out = (
+            Path(bpy.path.abspath(self.filepath))
+            if self.filepath
+            else _out_dir(context) / f"preview_{bpy.path.clean_name(observer.name)}.png"
+        )
+        bounds = overlay.bounds_mm()
+        if bounds is None:
+            bounds = adapters.tag_layout(scene, wall).all_corners_mm()
+        target = np.append((np.min(bounds, axis=0) + np.max(bounds, axis=0)) / 2.0, 0.0)
+        size = (1280 * p.preview_percent // 100, 720 * p.preview_percent // 100)
+        eye_intr = core.rig.Intrinsics.from_hfov(size[0], size[1], 70.0)
+        cam_local = optics.local_from_device(core.rig.look_at(eye, target), wall)
+        rig_obj = adapters.the_rig(scene)
+        distance_m = adapters.rig_pose(rig_obj, wall)[2, 3] / 1000.0
+        # as bright on the wall as at the 2 m the default power is set for: a readable preview
+        _light, _cam, img = rig_sim.ensure_sim_rig(
+            rig_obj, rig_sim.DEFAULT_ENERGY_W * max(1.0, distance_m / 2.0) ** 2
+        )
+        rig_sim.set_projector_frame(img, frame)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with (
+            rig_sim.eye_camera(scene, cam_local, eye_intr) as cam,
+            rig_sim.xray_wall(wall_obj, enabled=self.xray),
+        ):
+            with rig_sim.render_settings(scene, cam, size, max(p.sim_samples, 16), rig_sim.DEFAULT_AMBIENT):
+                rig_sim.render_to_array(scene, out)
+        name = f"MPAR Preview {observer.name}"
+        old = bpy.data.images.get(name)
+        if old is not None:
+            bpy.data.images.remove(old)
+        bpy.data.images.load(str(out)).name = name
+        return f"rendered {observer.name}'s view to {out}"
+
+
+class MPAR_OT_simulate_rig(MparOperatorMixin, bpy.types.Operator):
+    """Render the rig camera's view in Cycles with the projector as a spot light projecting the
+    current projector frame; saves camera frames for the worker to run against"""
+
+    bl_idname = "mpar.simulate_rig"
+    bl_label = "Simulate Rig"
+    bl_options = {"REGISTER"}
+
+    directory: StringProperty(subtype="DIR_PATH", default="", options={"SKIP_SAVE"})
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_needs(cls, context, cv.ROLE_WALL, cv.ROLE_TAG, cv.ROLE_RIG)
+
+    def run(self, context):
+        import cv2
+
+        scene = context.scene
+        p = scene.mpar
+        wall = adapters.wall_frame(adapters.the_wall(scene))
+        out = Path(bpy.path.abspath(self.directory)) if self.directory else _out_dir(context) / "rig"
+        if p.projector_image_path:
+            path = bpy.path.abspath(p.projector_image_path)
+            frame = cv2.imread(path, cv2.IMREAD_COLOR)
+            if frame is None:
+                raise core.ConfigError(f"cannot read the projector frame image {path}")
+            size = adapters.rig_model(adapters.the_rig(scene)).projector.size
+            frame = (
+                cv2.resize(frame, size, interpolation=cv2.INTER_AREA) if frame.shape[1::-1] != size else frame
+            )
+        else:
+            frame, _ = _ideal_projector_frame(
+                scene, wall, adapters.overlay_from_curves(scene, wall, ("orthographic",))
+            )
+        source = rig_sim.BlenderRigSource(scene, p.sim_frames, samples=p.sim_samples, save_dir=out)
+        source.observe_output(frame)
+        out.mkdir(parents=True, exist_ok=True)
+        core.fileio.atomic_write_image(out / "projector.png", frame)
+        for _ in source:
+            pass
+        return f"rendered {p.sim_frames} camera frame(s) to {out} ({np.median(source.render_s):.1f} s each)"
+
+
+CLASSES = (
+    MPAR_OT_import_ifc,
+    MPAR_OT_add_wall,
+    MPAR_OT_load_layout,
+    MPAR_OT_add_wall_from_ifc,
+    MPAR_OT_add_tag,
+    MPAR_OT_add_tag_grid,
+    MPAR_OT_add_rig,
+    MPAR_OT_add_observer,
+    MPAR_OT_compute_silhouettes,
+    MPAR_OT_print_tag_sheet,
+    MPAR_OT_export_scene,
+    MPAR_OT_preview_observer,
+    MPAR_OT_simulate_rig,
+)
