@@ -7,7 +7,8 @@ whole picture is the largest error of the plain method.
 
 :class:`MarkerTiles` instead keeps a few tag36h11 markers (ids 540..586, never used on the wall)
 in the picture's border, every frame: at its corners and along its edges, each on a white quiet
-zone.  Tiles are moved off the printed tags as the rig moves (:meth:`MarkerTiles.select`).  The camera sees them together with the wall tags in one detection pass, the homography is
+zone.  Tiles are moved off the printed tags as the rig moves (:meth:`MarkerTiles.select`).  The
+camera sees them together with the wall tags in one detection pass, the homography is
 fitted to all their corners (spanning the whole picture, so content is interpolated, never
 extrapolated) and re-estimated in every frame as the rig moves.  Content is drawn everywhere but
 on the tiles, so the picture stays readable.
@@ -52,19 +53,24 @@ class Tile:
 class MarkerTiles:
     """The projected marker pattern, its template image and its ``camera_from_projector`` fit.
 
-    Tiles live in fixed *slots* along the picture's border, each slot with its own marker id, so a
-    detected id always says where its marker was drawn, whatever frame the camera happened to
-    see.  :meth:`select` activates, among the slots, a spread-out set that does not cover any
-    printed wall tag (the session calls it with its latest ``projector_from_wall``): a projected
-    marker on a printed tag spoils both.
+    Tiles are placed on a fine grid of candidate positions in the picture's four corner zones and
+    along its edges.  :meth:`select` (called by the session with its latest
+    ``projector_from_wall``) keeps one tile in every corner zone and spreads the rest, all on
+    positions clear of the printed wall tags: a projected marker on a printed tag spoils both.
+
+    A tile's id says where it was drawn: an id keeps its position while shown and is not given a
+    new position until it has been off the picture for ``cooldown_frames`` frames, longer than
+    the camera's latency, so a detection always maps to the right place whatever frame the
+    camera happened to see.
 
     Args:
         projector_size: ``(width, height)`` pixels.
         cell_px: projector pixels per tag cell (the black square is 8 cells).
         quiet_cells: white margin around each black square, in cells.
         max_active: how many tiles are shown at once (content is hidden under them).
-        mode: ``"tiles"`` (border tiles, every frame) or ``"single"`` (one centred marker, the
-            paper's plain variant).
+        mode: ``"tiles"`` (tiles every frame) or ``"single"`` (one centred marker, the paper's
+            plain variant).
+        cooldown_frames: frames an id stays retired before it may move.
     """
 
     def __init__(
@@ -75,6 +81,7 @@ class MarkerTiles:
         max_active: int = 10,
         mode: str = "tiles",
         single_cell_px: int = 20,
+        cooldown_frames: int = 12,
     ):
         w, h = (int(v) for v in projector_size)
         if w < 64 or h < 64:
@@ -83,47 +90,52 @@ class MarkerTiles:
             raise ConfigError(f"marker mode must be 'tiles' or 'single', got {mode!r}")
         self.size = (w, h)
         self.mode = mode
-        cell = cell_px if mode == "tiles" else single_cell_px
-        self.quiet_px = int(round(quiet_cells * cell))
-        s = CELLS_BLACK * cell
+        self.cell_px = int(cell_px if mode == "tiles" else single_cell_px)
+        self.quiet_px = int(round(quiet_cells * self.cell_px))
+        s = CELLS_BLACK * self.cell_px
         q = self.quiet_px
         box = s + 2 * q
         if box * 3 > min(w, h):
             raise ConfigError(f"projected markers of {box} px do not fit a {w}x{h} picture; lower cell_px")
-        ids = iter(PROJECTOR_ID_RANGE)
-        slots: list[Tile] = []
-        if mode == "single":
-            slots.append(Tile(next(ids), (w - s) // 2, (h - s) // 2, cell))
-        else:
-            # Each picture corner gets a 3 x 3 cluster of overlapping slots (so one of them is
-            # clear of the printed tags wherever the rig stands), each edge's middle a few more;
-            # the id budget (47) bounds the count.
-            step = 0.6 * box
-            spots = []
-            for cx, cy in ((0, 0), (1, 0), (1, 1), (0, 1)):
-                for j in range(3):
-                    for i in range(3):
-                        x = q + i * step if cx == 0 else w - q - s - i * step
-                        y = q + j * step if cy == 0 else h - q - s - j * step
-                        spots.append((x, y))
-            for k in (-1, 0, 1):
-                spots.append(((w - s) / 2 + k * 0.75 * box, q))
-                spots.append(((w - s) / 2 + k * 0.75 * box, h - q - s))
-            for k in (-0.5, 0.5):
-                spots.append((q, (h - s) / 2 + k * 0.75 * box))
-                spots.append((w - q - s, (h - s) / 2 + k * 0.75 * box))
-            slots = [Tile(next(ids), int(round(x)), int(round(y)), cell) for x, y in spots]
-        self.slots = slots
-        self.by_id = {t.id: t for t in slots}
         self.max_active = int(max_active)
-        self._centres = np.array([[t.x0 + t.size_px / 2, t.y0 + t.size_px / 2] for t in slots]).reshape(-1, 2)
-        self._slot_boxes = np.array([self._box(t) for t in slots], dtype=np.float64).reshape(-1, 4)
+        self.cooldown_frames = int(cooldown_frames)
+        # candidate top-left corners of the black square, and their zone (0..3 corners, 4 edges)
+        # Corner zones reach ~600 px in: on a regular tag grid (~460 px pitch at 2 m) a clear spot
+        # then always exists along each axis.
+        step = 0.4 * box
+        cand, zone = [], []
+        for k, (cx, cy) in enumerate(((0, 0), (1, 0), (1, 1), (0, 1))):
+            for j in range(8):
+                for i in range(8):
+                    cand.append(
+                        (
+                            q + i * step if cx == 0 else w - q - s - i * step,
+                            q + j * step if cy == 0 else h - q - s - j * step,
+                        )
+                    )
+                    zone.append(k)
+        for k in range(-3, 4):
+            cand += [((w - s) / 2 + k * step, q), ((w - s) / 2 + k * step, h - q - s)]
+            zone += [4, 4]
+        for k in range(-2, 3):
+            cand += [(q, (h - s) / 2 + k * step), (w - q - s, (h - s) / 2 + k * step)]
+            zone += [4, 4]
+        self._cand = np.round(np.array(cand)).astype(int)
+        self._cand_zone = np.array(zone)
+        self._cand_boxes = np.column_stack([self._cand - q, self._cand + s + q]).astype(np.float64)
+        self._corner_of_zone = np.array([[0, 0], [w, 0], [w, h], [0, h]], float)
+        self._ids = list(PROJECTOR_ID_RANGE)
+        self._frame = 0
+        self._history: dict[int, tuple[Tile, int]] = {}  # id -> (tile, last frame it was drawn)
+        self.tiles: list[Tile] = []
+        self._patches: dict[tuple[int, int], np.ndarray] = {}
+        self._template = np.zeros((h, w, 3), np.uint8)
         self._layout_key = None
         self._layout_quads_mm = np.zeros((0, 2))
-        self.tiles: list[Tile] = []
-        self._patches: dict[int, np.ndarray] = {}
-        self._template = np.zeros((h, w, 3), np.uint8)
-        self._activate(self._spread(list(range(len(slots)))))
+        if mode == "single":
+            self._set([((w - s) // 2, (h - s) // 2)])
+        else:
+            self._set([tuple(p) for p in self._choose(np.ones(len(self._cand), bool), [])])
 
     # -- layout -----------------------------------------------------------------------------
 
@@ -137,72 +149,93 @@ class MarkerTiles:
             min(t.y0 + t.size_px + q, h),
         )
 
-    def _spread(self, candidates: list[int], keep: list[int] | None = None) -> list[int]:
-        """Choose up to ``max_active`` non-overlapping slots: one in each corner zone, then spread.
+    def _choose(self, free: np.ndarray, keep: list[tuple[int, int]]) -> list[tuple[int, int]]:
+        """Positions to show: ``keep`` plus one free position per empty corner zone (nearest its
+        corner), then free positions farthest from those chosen, up to ``max_active``."""
+        s, q = CELLS_BLACK * self.cell_px, self.quiet_px
+        chosen = [np.array(p, float) for p in keep]
 
-        Each picture corner's cluster must hold a tile, or the homography would be extrapolated
-        there; when no candidate (free) slot lies in a cluster, its corner slot is taken anyway (it may cover a printed tag, which then drops out: a lost tag costs less
-        than an extrapolated corner).  The rest are added farthest-point first.  Slots in
-        ``keep`` (shown now and still usable) stay, so tiles do not hop while the rig moves.
-        """
-        if self.mode == "single":
-            return candidates[:1]
-        centres = self._centres
-        w, h = self.size
-        chosen: list[int] = list(keep or [])
-        cand = set(candidates)
-        for k, a in enumerate(((0, 0), (w, 0), (w, h), (0, h))):
-            in_zone = list(range(9 * k, 9 * k + 9))  # the corner's cluster
-            if any(i in in_zone for i in chosen):
-                continue
-            usable = [i for i in in_zone if all(not self._overlap(i, c) for c in chosen)]
-            pool = [i for i in usable if i in cand] or usable
-            if pool:
-                chosen.append(min(pool, key=lambda i: float(np.hypot(*(centres[i] - a)))))
-        free = [i for i in candidates if i not in chosen]
-        while free and len(chosen) < self.max_active:
-            free = [i for i in free if all(not self._overlap(i, c) for c in chosen)]
-            if not free:
-                break
-            d = (
-                np.min(np.linalg.norm(centres[free][:, None] - centres[chosen][None], axis=2), axis=1)
-                if chosen
-                else np.zeros(len(free))
+        def clear(i: int) -> bool:
+            b = self._cand_boxes[i]
+            return all(
+                b[2] <= c[0] - q or c[0] + s + q <= b[0] or b[3] <= c[1] - q or c[1] + s + q <= b[1]
+                for c in chosen
             )
-            chosen.append(free.pop(int(np.argmax(d))))
-        return chosen
 
-    def _overlap(self, i: int, j: int) -> bool:
-        a, b = self._box(self.slots[i]), self._box(self.slots[j])
-        return not (a[2] <= b[0] or b[2] <= a[0] or a[3] <= b[1] or b[3] <= a[1])
+        def zone_of(p) -> int:
+            return int(self._cand_zone[int(np.argmin(np.abs(self._cand - p).sum(axis=1)))])
+
+        have = {zone_of(p) for p in chosen}
+        for k in range(4):
+            if k in have:
+                continue
+            idx = [i for i in np.flatnonzero(free & (self._cand_zone == k)) if clear(i)]
+            if idx:
+                d = np.linalg.norm(self._cand[idx] + s / 2 - self._corner_of_zone[k], axis=1)
+                chosen.append(self._cand[idx[int(np.argmin(d))]].astype(float))
+        while len(chosen) < self.max_active:
+            idx = [i for i in np.flatnonzero(free) if clear(i)]
+            if not idx:
+                break
+            if chosen:
+                d = np.min(np.linalg.norm(self._cand[idx][:, None] - np.array(chosen)[None], axis=2), axis=1)
+                pick = idx[int(np.argmax(d))]
+            else:
+                pick = idx[0]
+            chosen.append(self._cand[pick].astype(float))
+        return [(int(p[0]), int(p[1])) for p in chosen]
+
+    def _free_ids(self) -> list[int]:
+        active = {t.id for t in self.tiles}
+        return [
+            i
+            for i in self._ids
+            if i not in active
+            and (i not in self._history or self._frame - self._history[i][1] > self.cooldown_frames)
+        ]
+
+    def _set(self, positions: list[tuple[int, int]]) -> bool:
+        """Show tiles at ``positions``: tiles already there keep their ids, new ones get free ids."""
+        current = {(t.x0, t.y0): t for t in self.tiles}
+        free_ids = self._free_ids()
+        new: list[Tile] = []
+        for p in positions:
+            if p in current:
+                new.append(current[p])
+            elif free_ids:
+                new.append(Tile(free_ids.pop(0), p[0], p[1], self.cell_px))
+        changed = {(t.id, t.x0, t.y0) for t in new} != {(t.id, t.x0, t.y0) for t in self.tiles}
+        if changed:
+            for t in self.tiles:
+                if t not in new:
+                    x0, y0, x1, y1 = self._box(t)
+                    self._template[y0:y1, x0:x1] = 0
+            for t in new:
+                x0, y0, x1, y1 = self._box(t)
+                self._template[y0:y1, x0:x1] = self._patch(t)
+            self.tiles = new
+        for t in self.tiles:
+            self._history[t.id] = (t, self._frame)
+        return changed
 
     def _patch(self, t: Tile) -> np.ndarray:
-        """The tile's pixels (quiet zone included), rendered once per slot."""
-        p = self._patches.get(t.id)
+        """The tile's pixels (quiet zone included), rendered once per id and size."""
+        key = (t.id, t.cell_px)
+        p = self._patches.get(key)
         if p is None:
-            x0, y0, x1, y1 = self._box(t)
-            p = np.full((y1 - y0, x1 - x0, 3), 255, np.uint8)
-            s = t.size_px
+            s, q = t.size_px, self.quiet_px
+            p = np.full((s + 2 * q, s + 2 * q, 3), 255, np.uint8)
             cells = cv2.resize(tag_cells(t.id), (s, s), interpolation=cv2.INTER_NEAREST)
-            p[t.y0 - y0 : t.y0 - y0 + s, t.x0 - x0 : t.x0 - x0 + s] = cells[..., None]
-            self._patches[t.id] = p
-        return p
-
-    def _activate(self, slot_indices: list[int]) -> None:
-        new = [self.slots[i] for i in sorted(slot_indices)]
-        for t in self.tiles:  # clear the tiles that go (only their boxes)
-            if t not in new:
-                x0, y0, x1, y1 = self._box(t)
-                self._template[y0:y1, x0:x1] = 0
-        for t in new:  # overlapping neighbours may have been cleared: redraw all shown tiles
-            x0, y0, x1, y1 = self._box(t)
-            self._template[y0:y1, x0:x1] = self._patch(t)
-        self.tiles = new
+            p[q : q + s, q : q + s] = cells[..., None]
+            self._patches[key] = p
+        x0, y0, x1, y1 = self._box(t)
+        ox, oy = x0 - (t.x0 - self.quiet_px), y0 - (t.y0 - self.quiet_px)
+        return p[oy : oy + (y1 - y0), ox : ox + (x1 - x0)]
 
     def select(
         self, projector_from_wall: np.ndarray | None, layout: TagLayout, margin_px: float = 8.0
     ) -> bool:
-        """Re-choose the active tiles so none covers a printed tag; returns whether they changed."""
+        """Re-place the tiles clear of every printed tag; returns whether they changed."""
         if projector_from_wall is None or self.mode == "single":
             return False
         key = id(layout)
@@ -216,32 +249,30 @@ class MarkerTiles:
             return False
         p = apply_homography(projector_from_wall, self._layout_quads_mm).reshape(-1, 4, 2)
         p = p[np.all(np.isfinite(p), axis=(1, 2))]
-        tag_lo = p.min(axis=1) - margin_px  # (T, 2)
-        tag_hi = p.max(axis=1) + margin_px
-        slot_boxes = self._slot_boxes  # (S, 4)
-        overlap = (
-            (slot_boxes[:, None, 0] < tag_hi[None, :, 0])
-            & (tag_lo[None, :, 0] < slot_boxes[:, None, 2])
-            & (slot_boxes[:, None, 1] < tag_hi[None, :, 1])
-            & (tag_lo[None, :, 1] < slot_boxes[:, None, 3])
+        lo = p.min(axis=1) - margin_px
+        hi = p.max(axis=1) + margin_px
+
+        def overlaps(boxes: np.ndarray) -> np.ndarray:
+            return (
+                (boxes[:, None, 0] < hi[None, :, 0])
+                & (lo[None, :, 0] < boxes[:, None, 2])
+                & (boxes[:, None, 1] < hi[None, :, 1])
+                & (lo[None, :, 1] < boxes[:, None, 3])
+            ).any(axis=1)
+
+        free = ~overlaps(self._cand_boxes)
+        q, s = self.quiet_px, CELLS_BLACK * self.cell_px
+        act = np.array([[t.x0 - q, t.y0 - q, t.x0 + s + q, t.y0 + s + q] for t in self.tiles], float).reshape(
+            -1, 4
         )
-        free = [int(i) for i in np.flatnonzero(~overlap.any(axis=1))]
-        active = [self.slots.index(t) for t in self.tiles]
-        chosen = self._spread(free, keep=[i for i in active if i in free])
-        if len(chosen) < 4:  # too crowded: keep what works best, even over a tag
-            chosen = self._spread(list(range(len(self.slots))))
-        new = sorted(chosen)
-        old = sorted(self.slots.index(t) for t in self.tiles)
-        if new == old:
-            return False
-        self._activate(new)
-        return True
+        keep = [(t.x0, t.y0) for t, bad in zip(self.tiles, overlaps(act), strict=True) if not bad]
+        return self._set(self._choose(free, keep))
 
     # -- frames and fits --------------------------------------------------------------------
 
     @property
     def template(self) -> np.ndarray:
-        """BGR uint8 projector frame holding only the active markers (read-only view)."""
+        """BGR uint8 projector frame holding only the shown markers (read-only view)."""
         v = self._template.view()
         v.flags.writeable = False
         return v
@@ -251,22 +282,32 @@ class MarkerTiles:
         return [self._box(t) for t in self.tiles]
 
     def stamp(self, frame: np.ndarray) -> np.ndarray:
-        """Put the active tiles onto ``frame`` (projector BGR uint8) in place."""
+        """Put the shown tiles onto ``frame`` (projector BGR uint8) in place; counts a shown frame."""
         if frame.shape[:2] != (self.size[1], self.size[0]):
             raise GeometryError(f"frame {frame.shape[:2]} does not match the projector size {self.size}")
         for x0, y0, x1, y1 in self.tile_boxes():
             frame[y0:y1, x0:x1] = self._template[y0:y1, x0:x1]
+        self._frame += 1
+        for t in self.tiles:
+            self._history[t.id] = (t, self._frame)
         return frame
 
-    def estimate_camera_from_projector(self, detections: Detections, reject_px: float = 1.5) -> PlaneFit:
-        """``camera_from_projector`` from the projected markers among ``detections``.
+    def tile_for(self, marker_id: int) -> Tile | None:
+        """Where marker ``marker_id`` was drawn in the last ``cooldown_frames`` frames, if it was."""
+        rec = self._history.get(int(marker_id))
+        if rec is None or self._frame - rec[1] > self.cooldown_frames:
+            return None
+        return rec[0]
 
-        Any slot's id counts (not only the active ones): the camera may see a frame shown
-        before the last re-selection.
-        """
+    def recent_tiles(self) -> list[Tile]:
+        """Every tile the camera may still be seeing (shown within ``cooldown_frames``)."""
+        return [t for t, f in self._history.values() if self._frame - f <= self.cooldown_frames]
+
+    def estimate_camera_from_projector(self, detections: Detections, reject_px: float = 1.5) -> PlaneFit:
+        """``camera_from_projector`` from the projected markers among ``detections``."""
         ids, src, dst = [], [], []
         for i, c in zip(detections.ids, detections.corners, strict=True):
-            t = self.by_id.get(int(i))
+            t = self.tile_for(int(i)) if int(i) in PROJECTOR_ID_RANGE else None
             if t is not None:
                 ids.append(int(i))
                 src.append(t.corners_px())

@@ -66,6 +66,8 @@ class SessionConfig:
     detect_every: full tag detection every N frames; tracking in between (1 = always detect).
     max_rms_px: a fit with a larger reprojection RMS is not trusted.
     min_wall_tags / min_markers: fewest wall tags / projected markers a pose may rest on.
+    min_marker_coverage: the seen markers' convex hull must cover this share of the picture, or
+        ``camera_from_projector`` would be extrapolated too far.
     camera_gamma: the camera's encoding gamma (corners are measured in linear light).
     jump_mm: a new pose whose picture corners land further than this on the wall from the last
         pose's is a jump: it is shown only once the next frame confirms it (within ``jump_mm``).
@@ -79,7 +81,8 @@ class SessionConfig:
     detect_every: int = 10
     max_rms_px: float = 0.8
     min_wall_tags: int = 1
-    min_markers: int = 2
+    min_markers: int = 3
+    min_marker_coverage: float = 0.2
     camera_gamma: float = 2.2
     reject_px: float = 1.5
     use_intrinsics: bool = True
@@ -216,11 +219,10 @@ class ProjectionSession:
         self.set_overlay(overlay)
         self._last_good: np.ndarray | None = None
         self._last_good_t = -math.inf
-        self._candidate: np.ndarray | None = None  # an unconfirmed pose after a jump
+        self._candidate: tuple[np.ndarray, float] | None = None  # the last estimate and its time
         self._fit_hist: list[
             tuple[np.ndarray, np.ndarray]
         ] = []  # (camera_from_wall, camera_from_projector), last two
-        self._shown_tiles: list[list] = []  # tiles of the last frames sent out (the camera may see any)
         self._layout_ids = [t.id for t in layout.tags]
         self._layout_corners_mm = layout.all_corners_mm()
         self._frames_since_detect = 0
@@ -324,7 +326,6 @@ class ProjectionSession:
         if state == "fresh":
             self.markers.select(pose, self.layout)
         self.markers.stamp(canvas)
-        self._shown_tiles = (self._shown_tiles + [list(self.markers.tiles)])[-3:]
         stage["draw"] = _ms(t0)
         self.frame_index += 1
         diag = Diagnostics(
@@ -361,6 +362,9 @@ class ProjectionSession:
             return None, f"only {fcw.count} wall tag(s) usable"
         if fcp.count < cfg.min_markers:
             return None, f"only {fcp.count} projected marker(s) usable"
+        coverage = _hull_fraction(fcp.src_points, self.projector_size)
+        if coverage < cfg.min_marker_coverage:
+            return None, f"projected markers seen cover only {coverage:.0%} of the picture"
         if fcw.rms_px > cfg.max_rms_px or fcp.rms_px > cfg.max_rms_px:
             return None, f"fit too poor (wall {fcw.rms_px:.2f} px, markers {fcp.rms_px:.2f} px RMS)"
         try:
@@ -379,11 +383,11 @@ class ProjectionSession:
             if self._last_good is not None and t_now - self._last_good_t <= self.config.hold_s
             else None
         )
+        if ref is None and self._candidate is not None and t_now - self._candidate[1] <= self.config.hold_s:
+            ref = self._candidate[0]
+        self._candidate = (projector_from_wall, t_now)
         if ref is None:
-            ref = self._candidate
-        self._candidate = projector_from_wall
-        if ref is None:
-            return self._last_good is None and not self.config.confirm_first
+            return not self.config.confirm_first
         w, h = self.projector_size
         corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], float)
         try:
@@ -482,7 +486,7 @@ class ProjectionSession:
             ids.append(tid)
             corners.append(quad)
             is_tag.append(True)
-        for t in self._recent_tiles():
+        for t in self.markers.recent_tiles():
             ids.append(t.id)
             corners.append(apply_homography(cp, t.corners_px()))
             is_tag.append(False)
@@ -507,12 +511,12 @@ class ProjectionSession:
             return None
         return Detections(ids_a[inside][ok], refined[ok])
 
-    def _recent_tiles(self):
-        seen = {}
-        for tiles in self._shown_tiles:
-            for t in tiles:
-                seen[t.id] = t
-        return list(seen.values())
+
+def _hull_fraction(points_px: np.ndarray | None, size: tuple[int, int]) -> float:
+    if points_px is None or len(points_px) < 3:
+        return 0.0
+    hull = cv2.convexHull(np.asarray(points_px, np.float32).reshape(-1, 1, 2))
+    return float(cv2.contourArea(hull)) / float(size[0] * size[1])
 
 
 def _ms(t0: float) -> float:

@@ -10,9 +10,9 @@ from mpar_addon.sim import SimRig, default_layout, random_pose
 from mpar_addon.tags import PROJECTOR_ID_RANGE
 
 
-def test_slots_ids_and_template():
+def test_tiles_ids_and_template():
     m = MarkerTiles((1920, 1080))
-    ids = [t.id for t in m.slots]
+    ids = [t.id for t in m.tiles]
     assert len(set(ids)) == len(ids) and all(i in PROJECTOR_ID_RANGE for i in ids)
     assert 4 <= len(m.tiles) <= m.max_active
     tpl = m.template
@@ -30,6 +30,8 @@ def test_bad_sizes():
         MarkerTiles((1920, 1080), mode="flash")
     with pytest.raises(GeometryError, match="no projected marker"):
         MarkerTiles((1920, 1080)).estimate_camera_from_projector(Detections.empty())
+    with pytest.raises(ConfigError, match="do not fit"):
+        MarkerTiles((200, 200), cell_px=14)
 
 
 def test_select_moves_tiles_off_printed_tags_and_keeps_corners():
@@ -37,23 +39,41 @@ def test_select_moves_tiles_off_printed_tags_and_keeps_corners():
     sim = SimRig(layout)
     rng = np.random.default_rng(5)
     m = MarkerTiles((1920, 1080))
-    for _ in range(5):
+    for _ in range(8):
         pose = random_pose(rng, layout, sim.rig)
         pfw = sim.truth(pose).projector_from_wall
         m.select(pfw, layout)
-        boxes = m.tile_boxes()
-        covered = 0
         for tag in layout.tags:
             p = apply_homography(pfw, tag.corners_mm())
-            for x0, y0, x1, y1 in boxes:
-                if p[:, 0].max() > x0 and p[:, 0].min() < x1 and p[:, 1].max() > y0 and p[:, 1].min() < y1:
-                    covered += 1
-        assert covered <= 2  # only forced corner tiles may cover a tag
-        # one tile in each corner cluster
-        clusters = {
-            (t.id - PROJECTOR_ID_RANGE.start) // 9 for t in m.tiles if t.id - PROJECTOR_ID_RANGE.start < 36
-        }
-        assert clusters == {0, 1, 2, 3}
+            for x0, y0, x1, y1 in m.tile_boxes():
+                assert not (
+                    p[:, 0].max() > x0 and p[:, 0].min() < x1 and p[:, 1].max() > y0 and p[:, 1].min() < y1
+                )
+        centres = np.array([[t.x0 + t.size_px / 2, t.y0 + t.size_px / 2] for t in m.tiles])
+        for corner in ([0, 0], [1920, 0], [1920, 1080], [0, 1080]):
+            assert np.linalg.norm(centres - corner, axis=1).min() < 700  # a tile near every corner
+
+
+def test_ids_keep_their_place_until_cooled_down():
+    layout = default_layout()
+    sim = SimRig(layout)
+    m = MarkerTiles((1920, 1080), cooldown_frames=5)
+    first = {t.id: (t.x0, t.y0) for t in m.tiles}
+    pose = random_pose(np.random.default_rng(3), layout, sim.rig)
+    m.select(sim.truth(pose).projector_from_wall, layout)
+    frame = np.zeros((1080, 1920, 3), np.uint8)
+    m.stamp(frame)
+    for t in m.tiles:
+        if t.id in first:
+            assert first[t.id] == (t.x0, t.y0)  # a reused id was never moved while it could be seen
+    # a retired id still maps to where it was drawn, for the camera frames still in flight
+    gone = [i for i in first if i not in {t.id for t in m.tiles}]
+    for i in gone:
+        assert (m.tile_for(i).x0, m.tile_for(i).y0) == first[i]
+    for _ in range(7):
+        m.stamp(frame)
+    for i in gone:
+        assert m.tile_for(i) is None
 
 
 def test_camera_from_projector_against_ground_truth():
