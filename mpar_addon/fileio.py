@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .errors import MparError
+from .errors import ConfigError, MparError
 
 
 def atomic_write(path: str | Path, write: Callable[[Path], None]) -> Path:
@@ -63,3 +63,20 @@ def atomic_write_image(path: str | Path, image: np.ndarray, params: list[int] | 
     if not ok:
         raise MparError(f"cannot encode image for {path}")
     return atomic_write_bytes(path, buf.tobytes())
+
+
+def read_json(path: str | Path, what: str = "file"):
+    """Parse a JSON file; any problem is one ``ConfigError`` naming ``what`` and the path."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{what} not found: {path}") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{what} path is a folder, not a file: {path}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"cannot read {what} {path}: {e}") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{what} {path} is not valid JSON (line {e.lineno}: {e.msg})") from None

@@ -13,7 +13,6 @@ wall millimetres, so content keeps its physical size when the projector moves cl
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +21,7 @@ import cv2
 import numpy as np
 
 from .errors import ConfigError, GeometryError
+from .fileio import read_json
 from .geometry import apply_homography, as_points2
 
 _SHIFT = 4  # cv2 drawing with 4 fractional bits: 1/16 px vertex precision
@@ -508,10 +508,4 @@ def overlay_to_dict(overlay: Overlay) -> dict:
 
 def load_overlay(path: str | Path) -> Overlay:
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"overlay file not found: {path}") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ConfigError(f"overlay file {path} is not valid JSON: {e}") from None
-    return overlay_from_dict(data, path.parent)
+    return overlay_from_dict(read_json(path, "overlay file"), path.parent)

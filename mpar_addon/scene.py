@@ -26,7 +26,6 @@ Every problem is a :class:`~mpar_addon.errors.ConfigError` naming the file and t
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ConfigError, MparError
-from .fileio import atomic_write_json
+from .fileio import atomic_write_json, read_json
 from .overlay import Overlay, load_overlay, overlay_from_dict, overlay_to_dict
 from .rig import Intrinsics, RigModel
 from .session import SessionConfig
@@ -189,18 +188,7 @@ def scene_from_dict(data, base_dir: Path | None = None, where: str = "scene") ->
 def load_scene(path: str | Path) -> Scene:
     """Read a scene file.  Raises :class:`ConfigError` with the file's name on any problem."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"scene file not found: {path}") from None
-    except IsADirectoryError:
-        raise ConfigError(f"scene path is a folder, not a file: {path}") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(f"cannot read scene file {path}: {e}") from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise ConfigError(f"scene file {path} is not valid JSON (line {e.lineno}: {e.msg})") from None
+    data = read_json(path, "scene file")
     return scene_from_dict(data, path.parent, where=str(path))
 
 

@@ -15,7 +15,6 @@ Ids 540..586 of tag36h11 are reserved for the markers the projector throws
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +23,7 @@ import cv2
 import numpy as np
 
 from .errors import ConfigError
+from .fileio import read_json
 
 FAMILY = "tag36h11"
 ARUCO_DICT = cv2.aruco.DICT_APRILTAG_36h11
@@ -162,13 +162,7 @@ def validate_layout(layout: TagLayout) -> None:
 
 
 def load_layout(path: str | Path) -> TagLayout:
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"tag layout file not found: {path}") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ConfigError(f"tag layout file {path} is not valid JSON: {e}") from None
+    data = read_json(path, "tag layout file")
     if isinstance(data, dict) and "layout" in data and "tags" not in data:
         data = data["layout"]
     return TagLayout.from_dict(data)
