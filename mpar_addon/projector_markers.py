@@ -70,7 +70,8 @@ class MarkerTiles:
         max_active: how many tiles are shown at once (content is hidden under them).
         mode: ``"tiles"`` (tiles every frame) or ``"single"`` (one centred marker, the paper's
             plain variant).
-        cooldown_frames: frames an id stays retired before it may move.
+        cooldown_frames: frames an id stays retired before it may move (when ids run short, ids
+            retired for at least ``min_cooldown_frames``, longer than a camera's latency, move).
     """
 
     def __init__(
@@ -82,6 +83,7 @@ class MarkerTiles:
         mode: str = "tiles",
         single_cell_px: int = 20,
         cooldown_frames: int = 12,
+        min_cooldown_frames: int = 4,
     ):
         w, h = (int(v) for v in projector_size)
         if w < 64 or h < 64:
@@ -99,6 +101,7 @@ class MarkerTiles:
             raise ConfigError(f"projected markers of {box} px do not fit a {w}x{h} picture; lower cell_px")
         self.max_active = int(max_active)
         self.cooldown_frames = int(cooldown_frames)
+        self.min_cooldown_frames = int(min(min_cooldown_frames, cooldown_frames))
         # candidate top-left corners of the black square, and their zone (0..3 corners, 4 edges)
         # Corner zones reach ~600 px in: on a regular tag grid (~460 px pitch at 2 m) a clear spot
         # then always exists along each axis.
@@ -186,13 +189,16 @@ class MarkerTiles:
         return [(int(p[0]), int(p[1])) for p in chosen]
 
     def _free_ids(self) -> list[int]:
+        """Ids that may take a new position: never shown, or retired longest ago first.
+
+        An id retired for fewer than ``cooldown_frames`` frames is given out only when no other is
+        left, and never one retired for fewer than ``min_cooldown_frames`` (the camera's latency).
+        """
         active = {t.id for t in self.tiles}
-        return [
-            i
-            for i in self._ids
-            if i not in active
-            and (i not in self._history or self._frame - self._history[i][1] > self.cooldown_frames)
-        ]
+        age = {i: (self._frame - self._history[i][1]) if i in self._history else 1 << 30 for i in self._ids if i not in active}
+        ready = sorted((i for i, a in age.items() if a > self.cooldown_frames), key=lambda i: -age[i])
+        late = sorted((i for i, a in age.items() if self.min_cooldown_frames < a <= self.cooldown_frames), key=lambda i: -age[i])
+        return ready + late
 
     def _set(self, positions: list[tuple[int, int]]) -> bool:
         """Show tiles at ``positions``: tiles already there keep their ids, new ones get free ids."""
