@@ -128,6 +128,7 @@ class MarkerTiles:
         self._cand_boxes = np.column_stack([self._cand - q, self._cand + s + q]).astype(np.float64)
         self._corner_of_zone = np.array([[0, 0], [w, 0], [w, h], [0, h]], float)
         self._ids = list(PROJECTOR_ID_RANGE)
+        self._rng = np.random.default_rng(0)
         self._frame = 0
         self._history: dict[int, tuple[Tile, int]] = {}  # id -> (tile, last frame it was drawn)
         self.tiles: list[Tile] = []
@@ -273,6 +274,14 @@ class MarkerTiles:
         )
         keep = [(t.x0, t.y0) for t, bad in zip(self.tiles, overlaps(act), strict=True) if not bad]
         return self._set(self._choose(free, keep))
+
+    def shuffle(self) -> bool:
+        """Show tiles at other positions (one random spot per zone), when none is seen at all and
+        no pose tells where the printed tags are."""
+        if self.mode == "single":
+            return False
+        free = self._rng.random(len(self._cand)) < 0.5
+        return self._set(self._choose(free, []))
 
     # -- frames and fits --------------------------------------------------------------------
 

@@ -220,6 +220,7 @@ class ProjectionSession:
         self._last_good: np.ndarray | None = None
         self._last_good_t = -math.inf
         self._candidate: tuple[np.ndarray, float] | None = None  # the last estimate and its time
+        self._rough: np.ndarray | None = None  # this frame's untrusted estimate (for tile placement)
         self._fit_hist: list[
             tuple[np.ndarray, np.ndarray]
         ] = []  # (camera_from_wall, camera_from_projector), last two
@@ -282,6 +283,7 @@ class ProjectionSession:
         stage["track" if tracked else "detect"] = _ms(t0)
 
         fit, reason = None, ""
+        self._rough = None
         if tracked:
             t0 = time.perf_counter()
             fit, reason = self._estimate(dets)
@@ -325,6 +327,8 @@ class ProjectionSession:
             self._mask_tags(pose, canvas)
         if state == "fresh":
             self.markers.select(pose, self.layout)
+        elif self._rough is not None:
+            self.markers.select(self._rough, self.layout)
         self.markers.stamp(canvas)
         stage["draw"] = _ms(t0)
         self.frame_index += 1
@@ -357,7 +361,15 @@ class ProjectionSession:
         try:
             fcp = self.markers.estimate_camera_from_projector(dets, cfg.reject_px)
         except GeometryError as e:
+            self.markers.shuffle()  # none seen: the tiles may all sit on printed tags; move them
             return None, f"projector markers: {e}"
+        self._rough = None
+        try:  # good enough to move the tiles off the printed tags, even when not to project
+            rough = normalize_homography(np.linalg.solve(fcp.dst_from_src, fcw.dst_from_src))
+            if self._plausible(rough):
+                self._rough = rough
+        except (GeometryError, np.linalg.LinAlgError):
+            pass
         if fcw.count < cfg.min_wall_tags:
             return None, f"only {fcw.count} wall tag(s) usable"
         if fcp.count < cfg.min_markers:
