@@ -70,6 +70,8 @@ class MarkerTiles:
         max_active: how many tiles are shown at once (content is hidden under them).
         mode: ``"tiles"`` (tiles every frame) or ``"single"`` (one centred marker, the paper's
             plain variant).
+        adaptive: re-place tiles as the rig moves (``False``: the initial tiles stay, e.g. to
+            replay camera frames recorded while the projector showed them).
         cooldown_frames: frames an id stays retired before it may move (when ids run short, ids
             retired for at least ``min_cooldown_frames``, longer than a camera's latency, move).
     """
@@ -84,6 +86,7 @@ class MarkerTiles:
         single_cell_px: int = 20,
         cooldown_frames: int = 12,
         min_cooldown_frames: int = 4,
+        adaptive: bool = True,
     ):
         w, h = (int(v) for v in projector_size)
         if w < 64 or h < 64:
@@ -100,6 +103,7 @@ class MarkerTiles:
         if box * 3 > min(w, h):
             raise ConfigError(f"projected markers of {box} px do not fit a {w}x{h} picture; lower cell_px")
         self.max_active = int(max_active)
+        self.adaptive = bool(adaptive)
         self.cooldown_frames = int(cooldown_frames)
         self.min_cooldown_frames = int(min(min_cooldown_frames, cooldown_frames))
         # candidate top-left corners of the black square, and their zone (0..3 corners, 4 edges)
@@ -196,9 +200,16 @@ class MarkerTiles:
         left, and never one retired for fewer than ``min_cooldown_frames`` (the camera's latency).
         """
         active = {t.id for t in self.tiles}
-        age = {i: (self._frame - self._history[i][1]) if i in self._history else 1 << 30 for i in self._ids if i not in active}
+        age = {
+            i: (self._frame - self._history[i][1]) if i in self._history else 1 << 30
+            for i in self._ids
+            if i not in active
+        }
         ready = sorted((i for i, a in age.items() if a > self.cooldown_frames), key=lambda i: -age[i])
-        late = sorted((i for i, a in age.items() if self.min_cooldown_frames < a <= self.cooldown_frames), key=lambda i: -age[i])
+        late = sorted(
+            (i for i, a in age.items() if self.min_cooldown_frames < a <= self.cooldown_frames),
+            key=lambda i: -age[i],
+        )
         return ready + late
 
     def _set(self, positions: list[tuple[int, int]]) -> bool:
@@ -278,7 +289,7 @@ class MarkerTiles:
     def shuffle(self) -> bool:
         """Show tiles at other positions (one random spot per zone), when none is seen at all and
         no pose tells where the printed tags are."""
-        if self.mode == "single":
+        if self.mode == "single" or not self.adaptive:
             return False
         free = self._rng.random(len(self._cand)) < 0.5
         return self._set(self._choose(free, []))
@@ -308,11 +319,10 @@ class MarkerTiles:
         return frame
 
     def tile_for(self, marker_id: int) -> Tile | None:
-        """Where marker ``marker_id`` was drawn in the last ``cooldown_frames`` frames, if it was."""
+        """Where marker ``marker_id`` was last drawn (an id moves only after its cool-down, so a
+        camera frame within the camera's latency always maps it right), or ``None``."""
         rec = self._history.get(int(marker_id))
-        if rec is None or self._frame - rec[1] > self.cooldown_frames:
-            return None
-        return rec[0]
+        return None if rec is None else rec[0]
 
     def recent_tiles(self) -> list[Tile]:
         """Every tile the camera may still be seeing (shown within ``cooldown_frames``)."""

@@ -63,6 +63,8 @@ class SessionConfig:
     hold_s: how long the last good pose is held when a frame gives none, before blanking.
     marker_mode: ``"tiles"`` (border markers every frame, re-placed off the printed tags) or
         ``"single"`` (the paper's one centred marker).
+    adaptive_markers: move the projected markers off the printed tags as the rig moves (turn off
+        to replay camera frames recorded while the default markers were shown).
     detect_every: full tag detection every N frames; tracking in between (1 = always detect).
     max_rms_px: a fit with a larger reprojection RMS is not trusted.
     min_wall_tags / min_markers: fewest wall tags / projected markers a pose may rest on.
@@ -77,6 +79,7 @@ class SessionConfig:
     hold_s: float = 0.5
     marker_mode: str = "tiles"
     marker_cell_px: int = 14
+    adaptive_markers: bool = True
     max_active_markers: int = 10
     detect_every: int = 10
     max_rms_px: float = 0.8
@@ -203,6 +206,7 @@ class ProjectionSession:
             (w, h),
             cell_px=self.config.marker_cell_px,
             max_active=self.config.max_active_markers,
+            adaptive=self.config.adaptive_markers,
             mode="tiles" if self.config.marker_mode == "tiles" else "single",
         )
         self.detector = TagDetector(gamma=self.config.camera_gamma, refine="edges")
