@@ -18,7 +18,8 @@ Geometry
     Extraction runs in ``processes`` worker processes (default 2, forkserver on POSIX, spawn
     elsewhere); each opens the file itself and runs ``ifcopenshell.geom.iterator`` over its share
     of the elements (``include=``).  ifcopenshell's own threads gave no speed-up here, processes
-    do.  The kernel is ifcopenshell's ``hybrid-cgal-simple-opencascade`` when available (CGAL for
+    do.  Models of fewer than :data:`MIN_PARALLEL` elements are meshed in the calling process
+    (starting a worker costs more than they take).  The kernel is ifcopenshell's ``hybrid-cgal-simple-opencascade`` when available (CGAL for
     what it can do, OpenCASCADE for the rest), which on Duplex_A gives the same meshes as the
     default OpenCASCADE kernel to 0.2 mm in 2.3x less time; ``kernel="opencascade"`` forces the
     default.  An element whose geometry fails is listed in :attr:`IfcModel.skipped` with the
@@ -65,7 +66,9 @@ __all__ = [
     "load_model",
     "wall_face",
     "wall_face_from_file",
+    "auto_wall_frame",
     "default_kernel",
+    "check_kernel",
 ]
 
 #: Classes loaded when none are given: what a worker cares about behind a wall.
@@ -79,6 +82,8 @@ DEFAULT_CLASSES: tuple[str, ...] = (
 NEVER_LOADED: tuple[str, ...] = ("IfcOpeningElement", "IfcVirtualElement")
 
 ProgressCallback = Callable[[int, int], None]
+#: Below this many elements, geometry runs in the calling process (see :func:`extract_meshes`).
+MIN_PARALLEL = 24
 
 _LENGTH_MEASURES = {"IfcLengthMeasure", "IfcPositiveLengthMeasure", "IfcNonNegativeLengthMeasure"}
 _TRUNCATION_TAIL = 4096
@@ -150,10 +155,12 @@ class ElementInfo:
         for key in ("outerdiameter", "diameter"):
             if key in s:
                 return f"D{_fmt(s[key])}"
-        w = s.get("nominalwidth", s.get("width"))
+        w = s.get("nominalwidth", s.get("nominaldiameterorwidth", s.get("width")))
         h = s.get("nominalheight", s.get("height"))
         if w is not None and h is not None:
             return f"{_fmt(w)}x{_fmt(h)}"
+        if "nominaldiameterorwidth" in s:
+            return f"D{_fmt(s['nominaldiameterorwidth'])}"
         return None
 
     def to_dict(self) -> dict:
@@ -215,7 +222,12 @@ class SkippedElement:
     reason: str
 
     def to_dict(self) -> dict:
-        return {"global_id": self.global_id, "ifc_class": self.ifc_class, "name": self.name, "reason": self.reason}
+        return {
+            "global_id": self.global_id,
+            "ifc_class": self.ifc_class,
+            "name": self.name,
+            "reason": self.reason,
+        }
 
 
 @dataclass
@@ -239,6 +251,7 @@ class IfcModel:
     timings_s: dict[str, float]
     kernel: str
     processes: int
+    notes: list[str] = field(default_factory=list)
     file: Any = field(default=None, repr=False)
 
     def by_global_id(self, global_id: str) -> ElementMesh:
@@ -274,6 +287,7 @@ class IfcModel:
             "counts": self.counts,
             "skipped": [s.to_dict() for s in self.skipped],
             "timings_s": self.timings_s,
+            "notes": list(self.notes),
         }
 
 
@@ -350,7 +364,11 @@ def check_classes(schema: str, classes: Iterable[str]) -> tuple[str, ...]:
     for cls in classes:
         decl = _schema_declaration(schema, str(cls))
         if decl is None:
-            hint = " (IFC2X3 has only the generic IfcFlowSegment/IfcFlowFitting...)" if schema == "IFC2X3" else ""
+            hint = (
+                " (IFC2X3 has only the generic IfcFlowSegment/IfcFlowFitting...)"
+                if schema == "IFC2X3"
+                else ""
+            )
             raise IfcError(f"class {cls!r} does not exist in schema {schema}{hint}")
         name = decl.name()
         d = decl
@@ -395,7 +413,7 @@ def select_elements(f, classes: Sequence[str] | None = None, systems: Sequence[s
 
     ``classes`` default to :data:`DEFAULT_CLASSES`.  ``systems``: names, GlobalIds or predefined
     types of systems (case-insensitive); an element is kept if it belongs to any of them.
-    Returns ``(elements, counts, classes, membership)``: the products (each once, file order),
+    Returns ``(elements, counts, classes, membership)``: the products (each once),
     ``counts`` as in :class:`IfcModel` (``loaded``/``skipped`` still 0, the geometry pass fills
     them in), the checked classes, and ``membership[step_id]`` = the selected classes an element
     counts under.
@@ -444,7 +462,11 @@ _KIND_BY_CLASS = (
 def _kind(element, type_obj, predefined: str | None) -> tuple[str, str]:
     """(kind, role) of an element: kind from the class (IFC4) or the type object (IFC2X3)."""
     role = "element"
-    for base, r in (("IfcFlowSegment", "segment"), ("IfcFlowFitting", "fitting"), ("IfcFlowTerminal", "terminal")):
+    for base, r in (
+        ("IfcFlowSegment", "segment"),
+        ("IfcFlowFitting", "fitting"),
+        ("IfcFlowTerminal", "terminal"),
+    ):
         if element.is_a(base):
             role = r
     names = [element.is_a()] + ([type_obj.is_a()] if type_obj is not None else [])
@@ -481,43 +503,94 @@ def _material_name(element) -> str | None:
     import ifcopenshell.util.element as uel
 
     try:
-        mats = uel.get_materials(element)
+        mats = uel.get_materials(element, should_inherit=False)
     except Exception:  # a malformed material set is not worth failing an element for
         return None
     names = [m.Name for m in mats if m is not None and getattr(m, "Name", None)]
     return " / ".join(dict.fromkeys(names)) or None
 
 
-def _length_props(definitions, unit_scale_m: float, out: dict[str, float]) -> None:
-    """Collect length-measure properties and quantities into ``out`` (mm), first one wins."""
+def _unit_scale_of(obj, default: float) -> float:
+    unit = getattr(obj, "Unit", None)
+    if unit is None:
+        return default
     import ifcopenshell.util.unit as uu
 
+    try:
+        return float(uu.get_unit_scale(unit))
+    except Exception:  # an odd unit definition: fall back to the project's
+        return default
+
+
+_QUANTITY_VALUE = {
+    "IfcQuantityLength": "LengthValue",
+    "IfcQuantityArea": "AreaValue",
+    "IfcQuantityVolume": "VolumeValue",
+    "IfcQuantityCount": "CountValue",
+    "IfcQuantityWeight": "WeightValue",
+    "IfcQuantityTime": "TimeValue",
+}
+
+
+def _read_definitions(definitions, unit_scale_m: float):
+    """Property sets and quantity sets in one walk: ``(properties, sizes_mm)``.
+
+    ``properties[set][name]`` holds the raw values (file units, JSON-able); ``sizes_mm``
+    the length-measure properties and length quantities scaled to millimetres.  Reads each set
+    with ifcopenshell's C++ ``get_info`` (one call per set instead of several Python attribute
+    lookups per property: 6x faster on Revit exports with their dozens of properties).
+    """
+    properties: dict[str, dict] = {}
+    sizes: dict[str, float] = {}
     for d in definitions:
-        if d.is_a("IfcPropertySet"):
-            for p in d.HasProperties or ():
-                if not p.is_a("IfcPropertySingleValue") or p.NominalValue is None:
-                    continue
-                if p.NominalValue.is_a() not in _LENGTH_MEASURES:
-                    continue
-                scale = unit_scale_m
-                if getattr(p, "Unit", None) is not None:
-                    try:
-                        scale = uu.get_unit_scale(p.Unit)
-                    except Exception:
+        cls = d.is_a()
+        if cls not in ("IfcPropertySet", "IfcElementQuantity"):
+            continue
+        info = d.get_info(recursive=True, include_identifier=False)
+        target = properties.setdefault(str(d.Name), {})
+        if cls == "IfcPropertySet":
+            for i, p in enumerate(info.get("HasProperties") or ()):
+                ptype = p.get("type")
+                if ptype == "IfcPropertySingleValue":
+                    nv = p.get("NominalValue")
+                    if not nv:
+                        continue
+                    value = nv.get("wrappedValue")
+                    if (
+                        nv.get("type") in _LENGTH_MEASURES
+                        and isinstance(value, (int, float))
+                        and math.isfinite(value)
+                    ):
                         scale = unit_scale_m
-                value = p.NominalValue.wrappedValue
-                if isinstance(value, (int, float)) and math.isfinite(value):
-                    out.setdefault(p.Name, float(value) * scale * 1000.0)
-        elif d.is_a("IfcElementQuantity"):
-            for q in d.Quantities or ():
-                if q.is_a("IfcQuantityLength") and q.LengthValue is not None:
+                        if p.get("Unit") is not None:
+                            scale = _unit_scale_of(d.HasProperties[i], unit_scale_m)
+                        sizes.setdefault(p["Name"], float(value) * scale * 1000.0)
+                elif ptype == "IfcPropertyEnumeratedValue":
+                    value = [_wrapped_info(x) for x in p.get("EnumerationValues") or ()]
+                elif ptype == "IfcPropertyListValue":
+                    value = [_wrapped_info(x) for x in p.get("ListValues") or ()]
+                else:
+                    continue
+                value = _jsonable(value)
+                if value is not None:
+                    target.setdefault(p["Name"], value)
+        else:
+            for i, q in enumerate(info.get("Quantities") or ()):
+                attr = _QUANTITY_VALUE.get(q.get("type"))
+                value = q.get(attr) if attr else None
+                if value is None:
+                    continue
+                target.setdefault(q["Name"], _jsonable(value))
+                if attr == "LengthValue":
                     scale = unit_scale_m
-                    if getattr(q, "Unit", None) is not None:
-                        try:
-                            scale = uu.get_unit_scale(q.Unit)
-                        except Exception:
-                            scale = unit_scale_m
-                    out.setdefault(q.Name, float(q.LengthValue) * scale * 1000.0)
+                    if q.get("Unit") is not None:
+                        scale = _unit_scale_of(d.Quantities[i], unit_scale_m)
+                    sizes.setdefault(q["Name"], float(value) * scale * 1000.0)
+    return properties, sizes
+
+
+def _wrapped_info(v):
+    return v.get("wrappedValue") if isinstance(v, dict) else v
 
 
 def _property_definitions(obj) -> list:
@@ -532,34 +605,43 @@ def _property_definitions(obj) -> list:
     return defs
 
 
-def element_info(element, unit_scale_m: float) -> ElementInfo:
-    """Metadata of one ``ifcopenshell`` product (see :class:`ElementInfo`)."""
+def element_info(element, unit_scale_m: float, cache: dict | None = None) -> ElementInfo:
+    """Metadata of one ``ifcopenshell`` product (see :class:`ElementInfo`).
+
+    ``cache``: a dict shared over the elements of one file; what comes from a type object (its
+    property sets, material) is then read once per type, not once per occurrence.
+    """
     import ifcopenshell.util.element as uel
 
+    cache = {} if cache is None else cache
     type_obj = uel.get_type(element)
     predefined = uel.get_predefined_type(element)
     if predefined in ("NOTDEFINED", "USERDEFINED"):
         predefined = None
     kind, role = _kind(element, type_obj, predefined)
-    sizes: dict[str, float] = {}
-    _length_props(_property_definitions(element), unit_scale_m, sizes)
+    properties, sizes = _read_definitions(_property_definitions(element), unit_scale_m)
     if type_obj is not None:
-        _length_props(_property_definitions(type_obj), unit_scale_m, sizes)
-    try:
-        psets = uel.get_psets(element, psets_only=True)
-    except Exception:
-        psets = {}
-    properties = {
-        str(name): {k: _jsonable(v) for k, v in props.items() if k != "id" and _jsonable(v) is not None}
-        for name, props in psets.items()
-    }
+        key = ("type", type_obj.id())
+        if key not in cache:
+            cache[key] = _read_definitions(_property_definitions(type_obj), unit_scale_m)
+        t_props, t_sizes = cache[key]
+        for name, props in t_props.items():
+            merged = dict(props)
+            merged.update(properties.get(name, {}))  # the occurrence overrides its type
+            properties[name] = merged
+        for k, v in t_sizes.items():
+            sizes.setdefault(k, v)
+    properties = {k: v for k, v in properties.items() if v}
     storey = None
-    try:
-        container = uel.get_container(element)
-        if container is not None:
-            storey = container.Name
-    except Exception:
-        storey = None
+    for rel in getattr(element, "ContainedInStructure", None) or ():
+        storey = rel.RelatingStructure.Name
+        break
+    material = _material_name(element)
+    if material is None and type_obj is not None:
+        key = ("material", type_obj.id())
+        if key not in cache:
+            cache[key] = _material_name(type_obj)
+        material = cache[key]
     return ElementInfo(
         global_id=element.GlobalId,
         ifc_class=element.is_a(),
@@ -570,7 +652,7 @@ def element_info(element, unit_scale_m: float) -> ElementInfo:
         type_class=type_obj.is_a() if type_obj is not None else None,
         type_name=type_obj.Name if type_obj is not None else None,
         systems=_systems_of(element),
-        material=_material_name(element),
+        material=material,
         storey=storey,
         sizes_mm=sizes,
         properties=properties,
@@ -652,7 +734,29 @@ def _extract_in_process(path: str, ids: Sequence[int], kernel: str, emit: Callab
     for e in elements:
         if e.id() in done:
             continue
-        emit(("skip", e.id(), _failure_reason(e, settings, kernel)))
+        shape, reason = _retry_or_reason(e, settings, kernel)
+        if shape is not None:
+            emit(
+                ("shapes", [(e.id(), bytes(shape.geometry.verts_buffer), bytes(shape.geometry.faces_buffer))])
+            )
+        else:
+            emit(("skip", e.id(), reason))
+
+
+def _retry_or_reason(element, settings, kernel: str):
+    """An element the iterator gave no shape for: ``(shape, None)`` if plain OpenCASCADE can
+    make one after all, else ``(None, reason)`` with the kernel's own error message."""
+    import ifcopenshell.geom
+
+    reason = _failure_reason(element, settings, kernel)
+    if kernel != "opencascade" and reason.startswith("geometry failed"):
+        try:
+            shape = ifcopenshell.geom.create_shape(settings, element, geometry_library="opencascade")
+            if shape is not None and len(shape.geometry.faces):
+                return shape, None
+        except Exception:
+            pass
+    return None, reason
 
 
 def _failure_reason(element, settings, kernel: str) -> str:
@@ -665,7 +769,8 @@ def _failure_reason(element, settings, kernel: str) -> str:
     reps = [r for r in rep.Representations or () if r.ContextOfItems is not None]
     if not any(
         getattr(r.ContextOfItems, "ContextType", None) in ("Model", None)
-        and getattr(r, "RepresentationIdentifier", None) not in ("Axis", "FootPrint", "Box", "Annotation", "Profile")
+        and getattr(r, "RepresentationIdentifier", None)
+        not in ("Axis", "FootPrint", "Box", "Annotation", "Profile")
         for r in reps
     ):
         return "no 3D body representation"
@@ -673,18 +778,38 @@ def _failure_reason(element, settings, kernel: str) -> str:
         shape = ifcopenshell.geom.create_shape(settings, element, geometry_library=kernel)
     except Exception as e:  # the kernel's message is the reason
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        msg = msg.split(" Product: ")[0].rstrip(".")  # the product is named by the caller anyway
         return f"geometry failed: {msg}"
     if shape is None or not len(shape.geometry.faces):
         return "geometry is empty"
     return "the iterator produced no shape"
 
 
-def _worker_main(path: str, ids: list[int], kernel: str, q, worker: int) -> None:  # pragma: no cover - child
+#: Tests only: a worker running this kernel kills itself (SIGSEGV) after its first batch, as a
+#: crashing geometry kernel would.  Passed to the worker explicitly, never read from the environment.
+_TEST_CRASH_KERNEL: str | None = None
+
+
+def _worker_main(
+    path: str, ids: list[int], kernel: str, q, worker: int, crash: bool = False
+) -> None:  # pragma: no cover - child
+    t0 = time.perf_counter()
+    emit = q.put
+    if crash:
+
+        def emit(msg, _put=q.put):
+            _put(msg)
+            if msg[0] == "shapes":
+                time.sleep(0.2)  # let the queue's feeder thread flush the batch first
+                import signal
+
+                os.kill(os.getpid(), signal.SIGSEGV)
+
     try:
-        _extract_in_process(path, ids, kernel, q.put)
+        _extract_in_process(path, ids, kernel, emit)
     except BaseException as e:  # report, the parent decides
         q.put(("error", worker, f"{type(e).__name__}: {e}"))
-    q.put(("done", worker))
+    q.put(("done", worker, time.perf_counter() - t0, time.process_time()))
 
 
 def _mp_context():
@@ -717,8 +842,7 @@ def _cost_estimate(element) -> float:
     if rep is not None:
         for r in rep.Representations or ():
             cost += len(r.Items or ())
-    for rel in getattr(element, "HasOpenings", None) or ():
-        cost += 4.0
+    cost += 4.0 * len(getattr(element, "HasOpenings", None) or ())
     return cost
 
 
@@ -735,6 +859,9 @@ def extract_meshes(
     progress: ProgressCallback | None = None,
     kernel: str | None = None,
     on_started: Callable[[], None] | None = None,
+    worker_times: list | None = None,
+    notes: list | None = None,
+    min_parallel: int = MIN_PARALLEL,
 ) -> tuple[dict[int, tuple[np.ndarray, np.ndarray]], dict[int, str]]:
     """Triangle meshes of ``elements`` (ifcopenshell products of the file at ``path``).
 
@@ -745,12 +872,16 @@ def extract_meshes(
         progress: called as ``progress(done, total)`` as shapes arrive.
         kernel: ifcopenshell geometry library; ``None`` = :func:`default_kernel`.
         on_started: called once the workers run (the caller may do its own work meanwhile).
+        worker_times: if given, each worker's ``(wall s, CPU s)`` is appended to it.
+        notes: if given, what went wrong along the way (a crashed worker) is appended to it.
+        min_parallel: fewer elements than this are meshed in this process: starting a worker
+            (~0.2 s) costs more than a handful of elements take.
 
     Returns:
         ``(meshes, failures)``: ``meshes[step_id] = (vertices_m (V, 3) float64, faces (F, 3)
         int32)`` in world metres; ``failures[step_id] = reason``.
     """
-    kernel = kernel or default_kernel()
+    kernel = check_kernel(kernel)
     path = str(Path(path))
     meshes: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     failures: dict[int, str] = {}
@@ -782,26 +913,59 @@ def extract_meshes(
             note(1)
 
     processes = max(1, int(processes))
-    if processes == 1 or len(todo) <= 1:
+    if processes == 1 or len(todo) < max(2, int(min_parallel)):
         if on_started is not None:
             on_started()
         _extract_in_process(path, [e.id() for e in todo], kernel, handle)
         return meshes, failures
 
     shares = [s for s in _split([e.id() for e in todo], [_cost_estimate(e) for e in todo], processes) if s]
-    pending = _run_workers(path, shares, kernel, handle, on_started)
+    crashed: list[str] = []
+    pending = _run_workers(path, shares, kernel, handle, on_started, worker_times, crashed)
     if pending:
         # A worker died (a kernel crash): retry what it left once, with plain OpenCASCADE.
         retry = sorted(pending - meshes.keys() - failures.keys())
         if retry:
-            left = _run_workers(path, [retry], "opencascade", handle, None)
+            if notes is not None:
+                notes.append(f"{'; '.join(crashed)}: {len(retry)} element(s) retried with opencascade")
+            left = _run_workers(path, [retry], "opencascade", handle, None, None, crashed)
             for sid in sorted(left - meshes.keys() - failures.keys()):
                 failures[sid] = "geometry kernel crashed on this element or one processed with it"
                 note(1)
     return meshes, failures
 
 
-def _run_workers(path: str, shares: list[list[int]], kernel: str, handle, on_started) -> set[int]:
+def check_kernel(kernel: str | None) -> str:
+    """``kernel`` (``None``: :func:`default_kernel`) if this ifcopenshell has it, else ``IfcError``."""
+    import ifcopenshell.geom
+
+    if kernel is None:
+        return default_kernel()
+    parts = ("cgal-simple", "opencascade") if kernel == "hybrid-cgal-simple-opencascade" else (kernel,)
+    try:
+        ok = all(ifcopenshell.geom.has_geometry_library(k) for k in parts)
+    except Exception:
+        ok = False
+    if not ok:
+        known = ("opencascade", "cgal", "cgal-simple", "hybrid-cgal-simple-opencascade")
+        have = [
+            k
+            for k in known
+            if k == "hybrid-cgal-simple-opencascade" or ifcopenshell.geom.has_geometry_library(k)
+        ]
+        raise IfcError(f"geometry kernel {kernel!r} is not available (available: {', '.join(have)})")
+    return kernel
+
+
+def _run_workers(
+    path: str,
+    shares: list[list[int]],
+    kernel: str,
+    handle,
+    on_started,
+    worker_times: list | None = None,
+    crashed: list | None = None,
+) -> set[int]:
     """Run one worker per share; return the ids of shares whose worker did not finish."""
     if getattr(multiprocessing.current_process(), "_inheriting", False):
         raise IfcError(
@@ -813,7 +977,8 @@ def _run_workers(path: str, shares: list[list[int]], kernel: str, handle, on_sta
     procs = []
     try:
         for i, share in enumerate(shares):
-            p = ctx.Process(target=_worker_main, args=(path, share, kernel, q, i), daemon=True)
+            crash = _TEST_CRASH_KERNEL is not None and kernel == _TEST_CRASH_KERNEL
+            p = ctx.Process(target=_worker_main, args=(path, share, kernel, q, i, crash), daemon=True)
             p.start()
             procs.append(p)
     except Exception as e:  # no processes here (a sandbox, an embedded interpreter): do it inline
@@ -849,6 +1014,8 @@ def _run_workers(path: str, shares: list[list[int]], kernel: str, handle, on_sta
                 continue
         if msg[0] == "done":
             finished.add(msg[1])
+            if worker_times is not None:
+                worker_times.append((float(msg[2]), float(msg[3])))
         elif msg[0] == "error":
             errors[msg[1]] = msg[2]
         else:
@@ -870,6 +1037,8 @@ def _run_workers(path: str, shares: list[list[int]], kernel: str, handle, on_sta
                 f"geometry worker {i} exited with code {code} before finishing; if this runs from a "
                 "script, guard its entry point with if __name__ == '__main__': (or use processes=1)"
             )
+        if crashed is not None:
+            crashed.append(f"geometry worker {i} ({kernel}) failed: {msg}")
         pending.update(shares[i])
     return pending
 
@@ -886,6 +1055,7 @@ def load_model(
     progress: ProgressCallback | None = None,
     kernel: str | None = None,
     keep_file: bool = True,
+    min_parallel: int = MIN_PARALLEL,
 ) -> IfcModel:
     """Load the selected elements of an IFC file as world-metre meshes with their metadata.
 
@@ -898,6 +1068,7 @@ def load_model(
         progress: ``progress(done, total)`` during geometry extraction.
         kernel: ifcopenshell geometry library (default :func:`default_kernel`).
         keep_file: keep the opened ``ifcopenshell.file`` on the model (for :func:`wall_face`).
+        min_parallel: models with fewer elements are meshed in this process.
 
     Returns:
         :class:`IfcModel`.  Elements in file order; failures in ``skipped`` with reasons.
@@ -912,22 +1083,28 @@ def load_model(
     elements, counts, classes, membership = select_elements(f, classes, systems)
     t_select = time.perf_counter()
     infos: dict[int, ElementInfo] = {}
+    info_cache: dict = {}
 
     def metadata() -> None:
         # Runs while the workers mesh: the parent is otherwise idle.
         for e in elements:
             if e.id() not in infos:
-                infos[e.id()] = element_info(e, unit_scale)
+                infos[e.id()] = element_info(e, unit_scale, info_cache)
 
-    meta_time = [0.0]
+    meta_time = [0.0, 0.0]
 
     def on_started() -> None:
-        tm = time.perf_counter()
+        tm, cm = time.perf_counter(), time.process_time()
         metadata()
         meta_time[0] = time.perf_counter() - tm
+        meta_time[1] = time.process_time() - cm
 
-    kernel = kernel or default_kernel()
-    meshes, failures = extract_meshes(path, elements, processes, progress, kernel, on_started)
+    kernel = check_kernel(kernel)
+    worker_times: list[tuple[float, float]] = []
+    notes: list[str] = []
+    meshes, failures = extract_meshes(
+        path, elements, processes, progress, kernel, on_started, worker_times, notes, min_parallel
+    )
     metadata()
     t_geom = time.perf_counter()
 
@@ -967,11 +1144,16 @@ def load_model(
             "select": t_select - t_open,
             "geometry": t_geom - t_select,
             "metadata_overlapped": meta_time[0],
+            "metadata_cpu": meta_time[1],
+            "workers": max((w for w, _ in worker_times), default=0.0),
+            "workers_cpu": max((c for _, c in worker_times), default=0.0),
+            "workers_cpu_total": sum(c for _, c in worker_times),
             "assemble": t_end - t_geom,
             "total": t_end - t0,
         },
         kernel=kernel,
-        processes=max(1, int(processes)),
+        processes=1 if int(processes) <= 1 or len(elements) < max(2, int(min_parallel)) else int(processes),
+        notes=notes,
         file=f if keep_file else None,
     )
 
@@ -1037,7 +1219,11 @@ def wall_face_from_file(
     try:
         wall = f.by_guid(global_id)
     except RuntimeError:
-        raise IfcError(f"no element with GlobalId {global_id!r} in the file") from None
+        named = [w for w in f.by_type("IfcWall") if w.Name == global_id]
+        if len(named) != 1:
+            why = "several walls have that name" if named else "no wall has that GlobalId or name"
+            raise IfcError(f"wall {global_id!r} not found in the file: {why}") from None
+        wall = named[0]
     if not wall.is_a("IfcWall"):
         raise IfcError(f"{global_id} is an {wall.is_a()}, not an IfcWall")
     if wall.ObjectPlacement is None:
@@ -1047,10 +1233,14 @@ def wall_face_from_file(
     axes = m[:3, :3] / np.linalg.norm(m[:3, :3], axis=0)
     origin_m = m[:3, 3] * scale
     try:
-        shape = ifcopenshell.geom.create_shape(_geom_settings(), wall, geometry_library=kernel or default_kernel())
+        shape = ifcopenshell.geom.create_shape(
+            _geom_settings(), wall, geometry_library=kernel or default_kernel()
+        )
         verts = np.frombuffer(shape.geometry.verts_buffer, dtype=np.float64).reshape(-1, 3)
     except Exception as e:
-        raise IfcError(f"wall {global_id}: its geometry failed ({str(e).strip() or type(e).__name__})") from None
+        raise IfcError(
+            f"wall {global_id}: its geometry failed ({str(e).strip() or type(e).__name__})"
+        ) from None
     if len(verts) < 4:
         raise IfcError(f"wall {global_id}: its geometry is empty")
     local = (verts - origin_m) @ axes  # columns: along, across, up
@@ -1066,7 +1256,7 @@ def wall_face_from_file(
             behind_if_room_plus = int(np.sum(y < lo[1]))
             if behind_if_room_plus > behind_if_room_minus:
                 side = "+y"
-    ax, ay, az = axes[:, 0], axes[:, 1], axes[:, 2]
+    ax, ay = axes[:, 0], axes[:, 1]
     if side == "-y":
         normal, x_axis = -ay, ax
         corner_local = np.array([lo[0], lo[1], lo[2]])
@@ -1079,7 +1269,7 @@ def wall_face_from_file(
     except GeometryError as e:
         raise IfcError(f"wall {global_id}: {e}") from None
     return WallFace(
-        global_id=global_id,
+        global_id=wall.GlobalId,
         name=wall.Name,
         frame=frame,
         thickness_mm=thickness_m * 1000.0,
@@ -1094,3 +1284,28 @@ def wall_face(model: IfcModel, global_id: str, side: str = "auto") -> WallFace:
     f = model.file if model.file is not None else open_ifc(model.path)
     centroids = np.array([e.vertices_m.mean(axis=0) for e in model.elements]) if model.elements else None
     return wall_face_from_file(f, global_id, side, centroids, model.kernel)
+
+
+def auto_wall_frame(model: IfcModel, normal_xy: tuple[float, float] = (0.0, -1.0)):
+    """A vertical wall just in front of the whole model, for files without a wall to pick.
+
+    The plane touches the model's bounding box on the side ``normal_xy`` points to (default: the
+    world -Y side, looking at the model from the front), x runs along world +X (for the default
+    normal).  Returns ``(WallFrame, window_mm)`` with the window covering the model.
+    """
+    b = model.bounds_m()
+    if b is None:
+        raise IfcError(
+            f"{model.path.name}: no elements loaded, so there is nothing to put a wall in front of"
+        )
+    n = np.array([float(normal_xy[0]), float(normal_xy[1]), 0.0])
+    if not np.linalg.norm(n) > 0:
+        raise IfcError("normal_xy must not be zero")
+    n /= np.linalg.norm(n)
+    frame0 = WallFrame.vertical(np.zeros(3), n[:2])
+    corners = np.array([[x, y, z] for x in b[:, 0] for y in b[:, 1] for z in b[:, 2]])
+    local = frame0.to_wall_mm(corners)
+    lo, hi = local.min(axis=0), local.max(axis=0)
+    origin = frame0.to_world_m(np.array([[lo[0], lo[1], hi[2]]]))[0]
+    frame = WallFrame(origin, frame0.x_axis, frame0.normal)
+    return frame, (0.0, 0.0, float(hi[0] - lo[0]), float(hi[1] - lo[1]))
