@@ -7,6 +7,8 @@ Endpoints (nothing else is served; no path from a request ever touches the file 
   when started with ``--kiosk``/``--start-fullscreen``), reconnects with back-off when the stream
   drops, goes black when no new frame came for ``?hold=`` ms (default 2000: a stale overlay must
   not stay on the wall when the worker stops), and reports when each frame was painted.
+  Frames are decoded off the main thread (``createImageBitmap``) and handed to a
+  ``bitmaprenderer`` canvas without a copy (``?canvas=2d`` uses a 2D context's ``drawImage``).
 * ``GET /stream`` — ``multipart/x-mixed-replace; boundary=mparframe`` of JPEG parts.  Each part
   carries ``X-Frame-Seq`` (the sink's own increasing frame number) and ``X-Capture-Timestamp``
   (the frame's capture time, seconds on the worker's :func:`time.monotonic` clock).  Plain MJPEG
@@ -70,13 +72,18 @@ _PAGE_SCRIPT = r"""
   const holdMs = Number(P.get("hold")) || 2000;
   const q = token ? "?token=" + encodeURIComponent(token) : "";
   const canvas = document.getElementById("c");
-  const ctx = canvas.getContext("2d", { alpha: false });
+  // "bitmaprenderer" hands the decoded bitmap to the canvas without a copy; a 2D context's
+  // drawImage copies 1920x1080 pixels per frame (several ms in software rendering).
+  const bmr = P.get("canvas") === "2d" ? null : canvas.getContext("bitmaprenderer");
+  const ctx = bmr ? null : canvas.getContext("2d", { alpha: false });
   const msg = document.getElementById("msg");
   const S = (window.mpar = {
     state: "connecting", connects: 0, received: 0, frames: 0, painted: 0, skipped: 0,
     lastSeq: -1, lastCaptureS: null, offsetMs: null, rttMs: null, blank: true, errors: 0,
     lastError: null, fullscreen: false, fullscreenRequested: false, fullscreenError: null,
+    renderer: bmr ? "bitmaprenderer" : "2d", decodeMs: null, presentLagMs: null,
   });
+  const ema = (old, v) => (old === null ? v : old + 0.05 * (v - old));
   let lastFrameAt = -1e9, reports = [], pending = null, decoding = false;
   let toDraw = null, rafPending = false, backoff = 250;
   const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
@@ -166,7 +173,11 @@ _PAGE_SCRIPT = r"""
     while (pending) {
       const f = pending; pending = null;
       try {
-        const bmp = await createImageBitmap(new Blob([f.jpeg], { type: "image/jpeg" }));
+        const t0 = performance.now();
+        const bmp = await createImageBitmap(new Blob([f.jpeg], { type: "image/jpeg" }), {
+          colorSpaceConversion: "none", premultiplyAlpha: "none", imageOrientation: "none",
+        });
+        S.decodeMs = ema(S.decodeMs, performance.now() - t0);
         if (toDraw) { toDraw.bmp.close(); S.skipped++; }
         toDraw = { bmp, f };
         if (!rafPending) { rafPending = true; requestAnimationFrame(drawNow); }
@@ -182,15 +193,33 @@ _PAGE_SCRIPT = r"""
     if (canvas.width !== d.bmp.width || canvas.height !== d.bmp.height) {
       canvas.width = d.bmp.width; canvas.height = d.bmp.height;
     }
-    ctx.drawImage(d.bmp, 0, 0);
-    d.bmp.close();
+    if (bmr) {
+      bmr.transferFromImageBitmap(d.bmp);  // the canvas now owns the bitmap
+    } else {
+      ctx.drawImage(d.bmp, 0, 0);
+      d.bmp.close();
+    }
     S.frames++; S.lastSeq = d.f.seq; S.lastCaptureS = d.f.cap; S.blank = false;
     lastFrameAt = performance.now();
-    // The next animation frame starts once this one has been presented: take that as paint time.
-    requestAnimationFrame(() => {
+    // A task queued from an animation-frame callback runs once that frame's rendering (style,
+    // layout, paint, commit to the compositor) is done: that is the paint time reported.  The
+    // next animation frame (the frame after, when the compositor has presented this one) is
+    // kept as presentLagMs, for benchmarks that want the more conservative figure.
+    setTimeout(() => {
+      const tPaint = performance.now();
       S.painted++;
-      if (S.offsetMs !== null && reports.length < 1000) reports.push([d.f.seq, (performance.now() + S.offsetMs) / 1000]);
-    });
+      if (S.offsetMs !== null && reports.length < 1000) reports.push([d.f.seq, (tPaint + S.offsetMs) / 1000]);
+      requestAnimationFrame(() => { S.presentLagMs = ema(S.presentLagMs, performance.now() - tPaint); });
+    }, 0);
+  }
+
+  function blank() {
+    if (bmr) {
+      bmr.transferFromImageBitmap(null);  // transparent: the black page shows through
+    } else {
+      ctx.fillStyle = "#000"; ctx.fillRect(0, 0, canvas.width, canvas.height);
+    }
+    S.blank = true;
   }
 
   setInterval(() => {
@@ -202,7 +231,7 @@ _PAGE_SCRIPT = r"""
 
   setInterval(() => {
     if (!S.blank && performance.now() - lastFrameAt > holdMs) {
-      ctx.fillStyle = "#000"; ctx.fillRect(0, 0, canvas.width, canvas.height); S.blank = true;
+      blank();
     }
     msg.textContent = S.state === "streaming" ? "" : "MPAR: " + S.state;
   }, 100);

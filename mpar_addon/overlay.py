@@ -220,6 +220,8 @@ def _clip_rect(canvas: np.ndarray) -> tuple[float, float, float, float]:
 def _clip_polyline_px(points: np.ndarray, rect) -> list[np.ndarray]:
     """Liang-Barsky clipping of a pixel polyline to ``rect``; returns the visible runs."""
     x0, y0, x1, y1 = rect
+    if np.all((points[:, 0] >= x0) & (points[:, 0] <= x1) & (points[:, 1] >= y0) & (points[:, 1] <= y1)):
+        return [points]  # the usual case: nothing to clip
     runs: list[np.ndarray] = []
     cur: list[np.ndarray] = []
     for a, b in zip(points[:-1], points[1:], strict=False):
@@ -263,6 +265,8 @@ def _clip_polyline_px(points: np.ndarray, rect) -> list[np.ndarray]:
 def _clip_polygon_px(points: np.ndarray, rect) -> np.ndarray:
     """Sutherland-Hodgman clipping of a pixel polygon to ``rect``."""
     x0, y0, x1, y1 = rect
+    if np.all((points[:, 0] >= x0) & (points[:, 0] <= x1) & (points[:, 1] >= y0) & (points[:, 1] <= y1)):
+        return points
     poly = [p for p in points]
     for axis, bound, keep_less in ((0, x0, False), (0, x1, True), (1, y0, False), (1, y1, True)):
         if not poly:
@@ -282,14 +286,15 @@ def _clip_polygon_px(points: np.ndarray, rect) -> np.ndarray:
 
 
 def _dash(points: np.ndarray, dash_px: float) -> list[np.ndarray]:
-    out = []
-    for a, b in zip(points[:-1], points[1:], strict=False):
-        length = float(np.linalg.norm(b - a))
-        n = max(1, int(length / dash_px))
-        for k in range(0, n, 2):
-            t0, t1 = k / n, min(1.0, (k + 1) / n)
-            out.append(np.array([a + t0 * (b - a), a + t1 * (b - a)]))
-    return out
+    """Dashes of about ``dash_px`` along the polyline, as 2-point pieces (vectorised)."""
+    a, b = points[:-1], points[1:]
+    n = np.maximum(1, (np.linalg.norm(b - a, axis=1) / dash_px).astype(int))
+    seg = np.repeat(np.arange(len(a)), (n + 1) // 2)
+    k = np.concatenate([np.arange(0, m, 2) for m in n]) if len(n) else np.zeros(0, int)
+    t0 = (k / n[seg])[:, None]
+    t1 = (np.minimum(k + 1, n[seg]) / n[seg])[:, None]
+    d = b[seg] - a[seg]
+    return list(np.stack([a[seg] + t0 * d, a[seg] + t1 * d], axis=1))
 
 
 def draw_overlay(overlay: Overlay, projector_from_wall: np.ndarray, canvas: np.ndarray) -> np.ndarray:

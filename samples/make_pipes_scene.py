@@ -1,4 +1,5 @@
-"""Writes samples/pipes_overlay.json and samples/pipes_scene.json: the loop's built-in demo.
+"""Writes the built-in scenes: samples/demo_scene.json (the demo IFC model, the main job's default),
+samples/pipes_scene.json and samples/pipes_overlay.json (a hand-drawn pipe overlay).
 
 A small pipe layout in wall millimetres over the simulator's default tag grid (10 x 6 tags of
 120 mm on a 400 mm pitch, origin at the bottom-left tag's centre).  Run from the repository root:
@@ -107,7 +108,23 @@ def scene() -> dict:
     }
 
 
+def demo_scene() -> dict:
+    """The main job's default: the demo IFC model (samples/demo_wall.ifc, made by
+    make_demo_ifc.py) behind its wall, with the tag anchors of samples/demo_layout.json."""
+    d = scene()
+    d.update(
+        name="built-in simulated rig: the demo IFC model behind its wall",
+        layout_path="demo_layout.json",
+        ifc={"path": "demo_wall.ifc"},
+        overlay={"name": "", "primitives": []},
+        observers=[{"name": "standing worker", "eye_mm": [1900.0, 1650.0, 1500.0]}],
+    )
+    del d["layout"], d["overlay_path"]
+    return d
+
+
 if __name__ == "__main__":
     atomic_write_json(ROOT / "samples" / "pipes_overlay.json", overlay())
     atomic_write_json(ROOT / "samples" / "pipes_scene.json", scene())
-    print("wrote samples/pipes_overlay.json and samples/pipes_scene.json")
+    atomic_write_json(ROOT / "samples" / "demo_scene.json", demo_scene())
+    print("wrote samples/pipes_overlay.json, samples/pipes_scene.json and samples/demo_scene.json")
