@@ -254,7 +254,7 @@ class MarkerTiles:
         self, projector_from_wall: np.ndarray | None, layout: TagLayout, margin_px: float = 8.0
     ) -> bool:
         """Re-place the tiles clear of every printed tag; returns whether they changed."""
-        if projector_from_wall is None or self.mode == "single":
+        if projector_from_wall is None or self.mode == "single" or not self.adaptive:
             return False
         key = id(layout)
         if self._layout_key != key:

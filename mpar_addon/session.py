@@ -85,7 +85,7 @@ class SessionConfig:
     max_rms_px: float = 0.8
     min_wall_tags: int = 1
     min_markers: int = 3
-    min_marker_coverage: float = 0.2
+    min_marker_coverage: float = 0.15
     camera_gamma: float = 2.2
     reject_px: float = 1.5
     use_intrinsics: bool = True

@@ -37,12 +37,13 @@ def scene():
     return load_scene(ROOT / "samples" / "pipes_scene.json")
 
 
-def make_session(scene, hold_s: float = HOLD_S) -> ProjectionSession:
+def make_session(scene, hold_s: float = HOLD_S, adaptive: bool = False) -> ProjectionSession:
     cfg = scene.session_config()
     cfg.hold_s = hold_s
-    # The frames are rendered once and replayed into fresh sessions: the markers must stay where
-    # the rendering session showed them (adaptive placement follows one session's history).
-    cfg.adaptive_markers = False
+    # Frames rendered once and replayed into fresh sessions need the markers to stay where the
+    # rendering session showed them (adaptive placement follows one session's history); a live
+    # closed loop (adaptive=True) moves them off the printed tags.
+    cfg.adaptive_markers = adaptive
     rig = scene.rig or RigModel.default()
     return ProjectionSession(
         scene.layout, scene.projector_size, scene.camera_intrinsics or rig.camera, scene.overlay, cfg
@@ -203,7 +204,11 @@ def test_half_the_tags_occluded_stays_fresh(scene):
     sim = SimSource(layout=scene.layout, rig=rig, poses=[pose] * 9, seed=2, sim_options=scene.sim)
     rec = Recorder()
     run_projection.run_loop(
-        HalfOccluded(sim, 4), NullSink(), make_session(scene), observer=rec, status_interval_s=0
+        HalfOccluded(sim, 4),
+        NullSink(),
+        make_session(scene, adaptive=True),
+        observer=rec,
+        status_interval_s=0,
     )
     detail = [(d.state, d.reason) for d in rec.diags]
     # The session may hold for a frame while it moves its projected markers into the visible
