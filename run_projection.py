@@ -437,6 +437,18 @@ def run_loop(
 
     last_t: float | None = None
     n = 0
+
+    def instead_of_frame(t_now: float, reason: str, t_capture: float) -> None:
+        """A frame that cannot be used: project what the session holds (then blank) instead."""
+        nonlocal n
+        result = session.no_frame(t_now, reason=reason)
+        push(result, {"t_capture_s": t_capture, "seq": n})
+        res.states[result.diag.state] += 1
+        status.record(result.diag.state)
+        n += 1
+        if status.tick():
+            warn.poll()
+
     t_start = time.perf_counter()
     warn.poll()
     try:
@@ -470,13 +482,7 @@ def run_loop(
                 res.frames_rejected += 1
                 throttle.warn("bad frame", f"frame {n} refused: {bad}")
                 t_now = last_t if virtual_clock and last_t is not None else time.monotonic()
-                result = session.no_frame(t_now, reason=f"frame refused: {bad}")
-                push(result, {"t_capture_s": t_capture, "seq": n})
-                res.states[result.diag.state] += 1
-                status.record(result.diag.state)
-                n += 1
-                if status.tick():
-                    warn.poll()
+                instead_of_frame(t_now, f"frame refused: {bad}", t_capture)
                 continue
             last_t = float(ts)
             t0 = time.perf_counter()
@@ -485,13 +491,7 @@ def run_loop(
             except Exception as e:  # one bad frame must not stop the projection: skip it
                 res.frames_skipped += 1
                 throttle.warn(f"step {type(e).__name__}", f"frame {n} skipped: {type(e).__name__}: {e}")
-                result = session.no_frame(last_t, reason=f"frame skipped: {e}")
-                push(result, {"t_capture_s": t_capture, "seq": n})
-                res.states[result.diag.state] += 1
-                status.record(result.diag.state)
-                n += 1
-                if status.tick():
-                    warn.poll()
+                instead_of_frame(last_t, f"frame skipped: {e}", t_capture)
                 continue
             t1 = time.perf_counter()
             push(result, {"t_capture_s": t_capture, "seq": n})
