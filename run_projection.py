@@ -231,12 +231,9 @@ def check_scene(scene) -> None:
 def make_overlay(scene):
     """The scene's overlay, plus its BIM content when it names an IFC model."""
     if scene.ifc:
-        try:
-            from mpar_addon.bim_overlay import provider_from_scene
-        except ImportError:
-            provider_from_scene = None
-        if provider_from_scene is not None:
-            return provider_from_scene(scene)
+        from mpar_addon.bim_overlay import provider_from_scene
+
+        return provider_from_scene(scene)
     return scene.overlay
 
 

@@ -189,6 +189,18 @@ def footprint_mm(rig: RigModel, wall3d_from_projector3d: np.ndarray) -> np.ndarr
     return apply_homography(np.linalg.inv(projector_from_wall), corners)
 
 
+def centre_picture(rig: RigModel, wall3d_from_projector3d: np.ndarray, target_mm) -> bool:
+    """Slide the projector along the wall (in place) so its picture's centre lands on ``target_mm``.
+
+    Returns ``False`` (pose unchanged) when the picture does not land on the wall.
+    """
+    fp = footprint_mm(rig, wall3d_from_projector3d)
+    if not np.all(np.isfinite(fp)):
+        return False
+    wall3d_from_projector3d[:2, 3] += np.asarray(target_mm, dtype=np.float64) - fp.mean(axis=0)
+    return True
+
+
 def random_pose(
     rng: np.random.Generator,
     layout: TagLayout,
@@ -209,11 +221,8 @@ def random_pose(
         roll = rng.uniform(-3.0, 3.0)
         x, y = rng.uniform(lo, hi)
         pose = pose_facing_wall([x, y, d], yaw, pitch, roll)
-        # shift so the picture's centre lands at (x, y): aim it where we drew the point
-        fp = footprint_mm(rig, pose)
-        if not np.all(np.isfinite(fp)):
+        if not centre_picture(rig, pose, (x, y)):  # aim it where we drew the point
             continue
-        pose[:2, 3] += np.array([x, y]) - fp.mean(axis=0)
         if len(covered_tags(rig, layout, pose)) >= min_covered_tags:
             return pose
     raise RuntimeError("random_pose: no pose covers enough tags; is the layout too sparse?")
@@ -238,7 +247,9 @@ def covered_tags(
     return out
 
 
-def trajectory(n: int, layout: TagLayout, seed: int = 0, period_frames: int = 600) -> list[np.ndarray]:
+def trajectory(
+    n: int, layout: TagLayout, seed: int = 0, period_frames: int = 600, rig: RigModel | None = None
+) -> list[np.ndarray]:
     """A smooth hand-held sweep of ``n`` poses: the picture drifts across the tagged area while the
     projector turns by up to ~15 degrees and moves between ~1.6 and ~2.4 m, with a little jitter.
 
@@ -249,7 +260,7 @@ def trajectory(n: int, layout: TagLayout, seed: int = 0, period_frames: int = 60
     centre, half = (lo + hi) / 2.0, (hi - lo) / 2.0
     phase = rng.uniform(0, 2 * math.pi, 5)
     poses = []
-    rig = RigModel.default()
+    rig = rig or RigModel.default()
     for i in range(n):
         a = 2 * math.pi * i / period_frames
         target = centre + half * np.array(
@@ -260,8 +271,7 @@ def trajectory(n: int, layout: TagLayout, seed: int = 0, period_frames: int = 60
         pitch = 10.0 * math.sin(1.1 * a + phase[4])
         jitter = rng.normal(0, 0.05, 3)
         pose = pose_facing_wall([target[0], target[1], d], yaw + jitter[0], pitch + jitter[1], jitter[2])
-        fp = footprint_mm(rig, pose)
-        pose[:2, 3] += target - fp.mean(axis=0)
+        centre_picture(rig, pose, target)
         poses.append(pose)
     return poses
 
@@ -304,7 +314,9 @@ class SimSource:
         self._Frame = Frame
         self.layout = layout or default_layout()
         self.sim = SimRig(self.layout, rig, seed=seed, **(sim_options or {}))
-        self.poses = poses if poses is not None else trajectory(int(frames), self.layout, seed=seed)
+        self.poses = (
+            poses if poses is not None else trajectory(int(frames), self.layout, seed=seed, rig=self.sim.rig)
+        )
         self.fps = float(fps)
         self._k = 0
         self._output: np.ndarray | None = None

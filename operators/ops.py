@@ -328,8 +328,7 @@ class MPAR_OT_add_rig(MparOperatorMixin, bpy.types.Operator):
         else:
             target = np.array([scene.mpar.wall_width_m, scene.mpar.wall_height_m]) * 500.0
         pose = sim.pose_facing_wall([target[0], target[1], self.distance_m * 1000.0])
-        fp = sim.footprint_mm(model, pose)
-        pose[:2, 3] += target - fp.mean(axis=0)  # centre the picture on the tags
+        sim.centre_picture(model, pose, target)  # centre the picture on the tags
         tools.make_rig(scene, model, optics.local_from_device(pose, wall))
         return f"added the projector rig {self.distance_m:.2f} m from the wall"
 
