@@ -217,6 +217,12 @@ class ProjectionSession:
             c = t.corners_mm()
             quads.append(c.mean(axis=0) + (c - c.mean(axis=0)) * 1.4)
         self._tag_mask_quads_mm = np.array(quads)
+        self._dark_mm: list[np.ndarray] = []
+        #: the last frame's grey image, its linear-light version and its detections (full or
+        #: tracked), for other stages working on the same camera frame (e.g. the RF scan path)
+        self.last_gray: np.ndarray | None = None
+        self.last_linear: np.ndarray | None = None
+        self.last_detections: Detections | None = None
         self._eye_mm: np.ndarray | None = None
         self._provider: OverlayProvider | None = None
         self._overlay = Overlay()
@@ -260,6 +266,17 @@ class ProjectionSession:
         if self._provider is not None and not same:
             self._overlay = self._provider.overlay_for(eye)
 
+    def set_dark_regions(self, polygons_mm) -> None:
+        """Wall regions (polygons in wall mm, e.g. a handheld scanner's body and its tag) kept dark
+        in the projector frame like the printed tags, so content never lights them; ``[]`` clears."""
+        polys = []
+        for p in polygons_mm or []:
+            a = np.asarray(p, dtype=np.float64)
+            if a.ndim != 2 or a.shape[1] != 2 or len(a) < 3 or not np.all(np.isfinite(a)):
+                raise GeometryError(f"a dark region must be a finite (K>=3, 2) polygon in wall mm, got {a.shape}")
+            polys.append(a)
+        self._dark_mm = polys
+
     @property
     def overlay(self) -> Overlay:
         return self._overlay
@@ -275,6 +292,7 @@ class ProjectionSession:
         t0 = time.perf_counter()
         gray = to_gray(frame)
         linear = self.detector.linearize(gray)
+        self.last_gray, self.last_linear, self.last_detections = gray, linear, None
         stage["prepare"] = _ms(t0)
 
         t0 = time.perf_counter()
@@ -303,6 +321,7 @@ class ProjectionSession:
             stage["estimate"] = stage.get("estimate", 0.0) + _ms(t0)
         else:
             self._frames_since_detect += 1
+        self.last_detections = dets
 
         t0 = time.perf_counter()
         if fit is not None and not self._confirmed(fit[2], t_now):
@@ -461,8 +480,12 @@ class ProjectionSession:
             & (quads[..., 1].max(axis=1) > 0)
             & (quads[..., 1].min(axis=1) < h)
         )
-        if np.any(ok):
-            pts = [np.round(q * 16).astype(np.int32).reshape(-1, 1, 2) for q in quads[ok]]
+        pts = [np.round(q * 16).astype(np.int32).reshape(-1, 1, 2) for q in quads[ok]] if np.any(ok) else []
+        for poly in self._dark_mm:
+            px = apply_homography(projector_from_wall, poly)
+            if np.all(np.isfinite(px)) and np.all(np.abs(px) < 1e6):
+                pts.append(np.round(px * 16).astype(np.int32).reshape(-1, 1, 2))
+        if pts:
             cv2.fillPoly(canvas, pts, (0, 0, 0), cv2.LINE_8, 4)
 
     def _plausible(self, projector_from_wall: np.ndarray) -> bool:

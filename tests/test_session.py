@@ -176,3 +176,28 @@ def test_no_frame_holds_then_blanks(rig):
     late = s.no_frame(1 / 60 + 0.5)
     assert late.diag.state == "blank" and np.array_equal(late.projector_frame, s.blank_frame())
     assert good.diag.state == "fresh"
+
+
+def test_dark_regions_stay_dark_and_last_frame_is_shared(rig):
+    layout, sim = rig
+    pose = random_pose(np.random.default_rng(2), layout, sim.rig)
+    truth = sim.truth(pose)
+    wall = apply_homography(np.linalg.inv(truth.projector_from_wall), np.array([[960.0, 540.0]]))[0]
+    from mpar_addon.overlay import Polygon
+
+    big = np.array([[-2000.0, -2000.0], [6000.0, -2000.0], [6000.0, 5000.0], [-2000.0, 5000.0]])
+    s = ProjectionSession(layout, SIZE, sim.rig.camera, Overlay([Polygon(big, (0, 0, 255))]))
+    dark = wall + np.array([[-60.0, -60.0], [60.0, -60.0], [60.0, 60.0], [-60.0, 60.0]])
+    s.set_dark_regions([dark])
+    r = run_pose(s, sim, pose)
+    assert r.diag.state == "fresh"
+    assert s.last_gray is not None and s.last_linear is not None and s.last_detections is not None
+    c = apply_homography(truth.projector_from_wall, wall[None])[0]
+    assert r.projector_frame[int(c[1]), int(c[0])].max() == 0  # inside the dark region
+    out = apply_homography(truth.projector_from_wall, (wall + [150.0, 0.0])[None])[0]
+    assert r.projector_frame[int(out[1]), int(out[0]), 2] == 255  # content just beside it
+    s.set_dark_regions([])
+    r = run_pose(s, sim, pose, t0=1.0)
+    assert r.projector_frame[int(c[1]), int(c[0]), 2] == 255
+    with pytest.raises(GeometryError):
+        s.set_dark_regions([np.array([[0.0, 0.0], [1.0, np.nan], [2.0, 0.0]])])
