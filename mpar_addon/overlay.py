@@ -297,94 +297,205 @@ def _dash(points: np.ndarray, dash_px: float) -> list[np.ndarray]:
     return list(np.stack([a[seg] + t0 * d, a[seg] + t1 * d], axis=1))
 
 
-def draw_overlay(overlay: Overlay, projector_from_wall: np.ndarray, canvas: np.ndarray) -> np.ndarray:
-    """Draw ``overlay`` onto ``canvas`` (BGR uint8, projector pixels) in place and return it."""
+@dataclass
+class DrawOp:
+    """One primitive compiled into projector pixels: what :func:`rasterize` draws, and what a
+    client that rasterises itself (the http sink's vector page) receives.
+
+    ``kind``:
+
+    * ``"polyline"``: ``paths_px`` pieces (float ``(K, 2)`` projector px), ``closed`` or open,
+      ``thickness_px`` wide;
+    * ``"polygon"``: ``paths_px[0]`` the filled ring, outlined in ``outline`` (``outline_px``)
+      when set;
+    * ``"text"``: ``text`` with its baseline's left end at ``org_px``, OpenCV's Hershey simplex
+      font at ``font_scale`` / ``thickness_px`` (``height_px`` is the letters' height);
+    * ``"raster"``: ``patch`` (BGR) and its coverage ``alpha`` (0..255), already warped, with the
+      top-left at ``bbox[:2]``.
+
+    ``bbox`` is ``(x0, y0, x1, y1)``, integer pixels on the canvas, exclusive end (what the op may
+    touch).
+    """
+
+    kind: str
+    color: tuple[int, int, int]
+    bbox: tuple[int, int, int, int]
+    paths_px: list = field(default_factory=list)
+    closed: bool = False
+    thickness_px: int = 1
+    outline: tuple[int, int, int] | None = None
+    outline_px: int = 1
+    text: str = ""
+    org_px: tuple[int, int] = (0, 0)
+    font_scale: float = 0.0
+    height_px: float = 0.0
+    patch: np.ndarray | None = None
+    alpha: np.ndarray | None = None
+
+
+def compile_overlay(
+    overlay: Overlay, projector_from_wall: np.ndarray, size: tuple[int, int]
+) -> list[DrawOp]:
+    """Map ``overlay`` (wall mm) through ``projector_from_wall`` into draw operations in the
+    pixels of a ``size = (width, height)`` projector frame (clipped; off-frame content dropped)."""
     m = np.asarray(projector_from_wall, dtype=np.float64)
     if m.shape != (3, 3) or not np.all(np.isfinite(m)):
         raise GeometryError(f"projector_from_wall must be a finite (3, 3) matrix, got {m.shape}")
-    if canvas.ndim != 3 or canvas.shape[2] != 3 or canvas.dtype != np.uint8:
-        raise GeometryError(f"canvas must be (H, W, 3) uint8, got {canvas.shape} {canvas.dtype}")
+    w, h = int(size[0]), int(size[1])
+    ops: list[DrawOp] = []
     for prim in overlay.primitives:
         if isinstance(prim, Raster):
-            _draw_raster(prim, m, canvas)
+            op = _compile_raster(prim, m, w, h)
         elif isinstance(prim, Polygon):
-            _draw_polygon(prim, m, canvas)
+            op = _compile_polygon(prim, m, w, h)
         elif isinstance(prim, Polyline):
-            _draw_polyline(prim, m, canvas)
+            op = _compile_polyline(prim, m, w, h)
         elif isinstance(prim, Text):
-            _draw_text(prim, m, canvas)
+            op = _compile_text(prim, m, w, h)
+        else:
+            op = None
+        if op is not None:
+            ops.append(op)
+    return ops
+
+
+def rasterize(ops: list[DrawOp], canvas: np.ndarray) -> np.ndarray:
+    """Draw compiled operations onto ``canvas`` (BGR uint8, projector pixels) in place."""
+    if canvas.ndim != 3 or canvas.shape[2] != 3 or canvas.dtype != np.uint8:
+        raise GeometryError(f"canvas must be (H, W, 3) uint8, got {canvas.shape} {canvas.dtype}")
+    for op in ops:
+        if op.kind == "polyline":
+            fixed = [f for f in (_to_fixed(p) for p in op.paths_px) if f is not None]
+            if fixed:
+                cv2.polylines(canvas, fixed, op.closed, op.color, op.thickness_px, cv2.LINE_AA, _SHIFT)
+        elif op.kind == "polygon":
+            fixed = _to_fixed(op.paths_px[0])
+            cv2.fillPoly(canvas, [fixed], op.color, cv2.LINE_AA, _SHIFT)
+            if op.outline is not None:
+                cv2.polylines(canvas, [fixed], True, op.outline, op.outline_px, cv2.LINE_AA, _SHIFT)
+        elif op.kind == "text":
+            cv2.putText(
+                canvas, op.text, op.org_px, _FONT, op.font_scale, op.color, op.thickness_px, cv2.LINE_AA
+            )
+        elif op.kind == "raster":
+            x0, y0, x1, y1 = op.bbox
+            roi = canvas[y0:y1, x0:x1]
+            alpha = op.alpha.astype(np.uint16)[..., None]
+            roi[:] = (
+                (op.patch.astype(np.uint16) * alpha + roi.astype(np.uint16) * (255 - alpha)) // 255
+            ).astype(np.uint8)
     return canvas
 
 
-def _draw_polyline(prim: Polyline, m: np.ndarray, canvas: np.ndarray) -> None:
+def draw_overlay(overlay: Overlay, projector_from_wall: np.ndarray, canvas: np.ndarray) -> np.ndarray:
+    """Draw ``overlay`` onto ``canvas`` (BGR uint8, projector pixels) in place and return it."""
+    if canvas.ndim != 3 or canvas.shape[2] != 3 or canvas.dtype != np.uint8:
+        raise GeometryError(f"canvas must be (H, W, 3) uint8, got {canvas.shape} {canvas.dtype}")
+    return rasterize(compile_overlay(overlay, projector_from_wall, (canvas.shape[1], canvas.shape[0])), canvas)
+
+
+def _bbox(points: np.ndarray, pad: float, w: int, h: int) -> tuple[int, int, int, int] | None:
+    lo = np.floor(points.min(axis=0) - pad).astype(int)
+    hi = np.ceil(points.max(axis=0) + pad).astype(int) + 1
+    x0, y0, x1, y1 = max(lo[0], 0), max(lo[1], 0), min(hi[0], w), min(hi[1], h)
+    return None if x1 <= x0 or y1 <= y0 else (int(x0), int(y0), int(x1), int(y1))
+
+
+def _compile_polyline(prim: Polyline, m: np.ndarray, w: int, h: int) -> DrawOp | None:
     centre = prim.points_mm.mean(axis=0)
     thickness = max(1, int(round(prim.width_mm * _local_scale_px_per_mm(m, centre))))
+    rect = (-float(w), -float(h), 2.0 * w, 2.0 * h)
+    pieces: list[np.ndarray] = []
+    closed_all = False
     for run in _clip_to_front(prim.points_mm, m, prim.closed):
         px = apply_homography(m, run)
         closed = prim.closed and len(run) == len(prim.points_mm)
-        pieces = _dash(np.vstack([px, px[:1]]) if closed else px, 4.0 * thickness) if prim.dashed else [px]
-        fixed = [f for f in (_to_fixed(p) for p in pieces) if f is not None]
-        if fixed:
-            cv2.polylines(
-                canvas, fixed, closed and not prim.dashed, prim.color, thickness, cv2.LINE_AA, _SHIFT
-            )
+        if closed:
+            px = np.vstack([px, px[:1]])
+        for clipped in _clip_polyline_px(px, rect):
+            whole = closed and len(clipped) == len(px)
+            if prim.dashed:
+                pieces += _dash(clipped, 4.0 * thickness)
+            else:
+                pieces.append(clipped[:-1] if whole else clipped)
+                closed_all = closed_all or whole
+    pieces = [p for p in pieces if len(p) >= 2 and np.all(np.isfinite(p))]
+    if not pieces:
+        return None
+    box = _bbox(np.vstack(pieces), thickness / 2 + 2, w, h)
+    if box is None:
+        return None
+    return DrawOp(
+        "polyline", prim.color, box, pieces, closed=closed_all and not prim.dashed, thickness_px=thickness
+    )
 
 
-def _draw_polygon(prim: Polygon, m: np.ndarray, canvas: np.ndarray) -> None:
+def _compile_polygon(prim: Polygon, m: np.ndarray, w: int, h: int) -> DrawOp | None:
     runs = _clip_to_front(prim.points_mm, m, True)
     if not runs:
-        return
-    px = _clip_polygon_px(apply_homography(m, np.vstack(runs)), _clip_rect(canvas))
-    fixed = _to_fixed(px)
-    if fixed is None or len(px) < 3:
-        return
-    cv2.fillPoly(canvas, [fixed], prim.color, cv2.LINE_AA, _SHIFT)
+        return None
+    px = _clip_polygon_px(apply_homography(m, np.vstack(runs)), (-float(w), -float(h), 2.0 * w, 2.0 * h))
+    if len(px) < 3 or not np.all(np.isfinite(px)):
+        return None
+    outline_px = 1
     if prim.outline is not None:
-        thickness = max(
+        outline_px = max(
             1, int(round(prim.outline_width_mm * _local_scale_px_per_mm(m, prim.points_mm.mean(axis=0))))
         )
-        cv2.polylines(canvas, [fixed], True, prim.outline, thickness, cv2.LINE_AA, _SHIFT)
+    box = _bbox(px, outline_px / 2 + 2, w, h)
+    if box is None:
+        return None
+    return DrawOp("polygon", prim.color, box, [px], outline=prim.outline, outline_px=outline_px)
 
 
-def _draw_text(prim: Text, m: np.ndarray, canvas: np.ndarray) -> None:
+_FONT = cv2.FONT_HERSHEY_SIMPLEX
+
+
+def _text_metrics(font_scale: float, thickness: int, text: str) -> tuple[int, int, int]:
+    (tw, th), base = cv2.getTextSize(text, _FONT, font_scale, thickness)
+    return tw, th, base
+
+
+def _compile_text(prim: Text, m: np.ndarray, w: int, h: int) -> DrawOp | None:
     scale_px = _local_scale_px_per_mm(m, prim.anchor_mm)
     if scale_px <= 0:
-        return
+        return None
     px = apply_homography(m, prim.anchor_mm[None])[0]
-    if not np.all(np.isfinite(px)):
-        return
+    if not np.all(np.isfinite(px)) or not (-w < px[0] < 2 * w and -h < px[1] < 2 * h):
+        return None
     height_px = prim.height_mm * scale_px
-    font = cv2.FONT_HERSHEY_SIMPLEX
     font_scale = height_px / 22.0  # HERSHEY_SIMPLEX capitals are ~22 px tall at scale 1
     thickness = max(1, int(round(height_px / 12)))
-    h, w = canvas.shape[:2]
-    if -w < px[0] < 2 * w and -h < px[1] < 2 * h:
-        cv2.putText(
-            canvas,
-            prim.text,
-            (int(round(px[0])), int(round(px[1]))),
-            font,
-            font_scale,
-            prim.color,
-            thickness,
-            cv2.LINE_AA,
-        )
+    ox, oy = int(round(px[0])), int(round(px[1]))
+    tw, th, base = _text_metrics(font_scale, thickness, prim.text)
+    pad = thickness + 2
+    box = (max(ox - pad, 0), max(oy - th - pad, 0), min(ox + tw + pad, w), min(oy + base + pad, h))
+    if box[2] <= box[0] or box[3] <= box[1]:
+        return None
+    return DrawOp(
+        "text",
+        prim.color,
+        box,
+        text=prim.text,
+        org_px=(ox, oy),
+        font_scale=font_scale,
+        height_px=float(height_px),
+        thickness_px=thickness,
+    )
 
 
-def _draw_raster(prim: Raster, m: np.ndarray, canvas: np.ndarray) -> None:
+def _compile_raster(prim: Raster, m: np.ndarray, w: int, h: int) -> DrawOp | None:
     projector_from_image = m @ prim.wall_from_image()
     ih, iw = prim.image.shape[:2]
     corners = np.array([[-0.5, -0.5], [iw - 0.5, -0.5], [iw - 0.5, ih - 0.5], [-0.5, ih - 0.5]])
     w_row = projector_from_image[2]
     if np.any(corners @ w_row[:2] + w_row[2] <= _W_EPS):
-        return  # partly behind the projector: not drawable as one warp
+        return None  # partly behind the projector: not drawable as one warp
     px = apply_homography(projector_from_image, corners)
-    h, w = canvas.shape[:2]
-    x0, y0 = np.floor(px.min(axis=0)).astype(int)
-    x1, y1 = np.ceil(px.max(axis=0)).astype(int) + 1
-    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
-    if x1 <= x0 or y1 <= y0:
-        return
+    box = _bbox(px, 0.0, w, h)
+    if box is None:
+        return None
+    x0, y0, x1, y1 = box
     shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]])
     roi_from_image = shift @ projector_from_image
     patch = cv2.warpPerspective(
@@ -395,14 +506,10 @@ def _draw_raster(prim: Raster, m: np.ndarray, canvas: np.ndarray) -> None:
         borderMode=cv2.BORDER_CONSTANT,
         borderValue=0,
     )
-    mask = cv2.warpPerspective(
+    alpha = cv2.warpPerspective(
         np.full((ih, iw), 255, np.uint8), roi_from_image, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR
     )
-    roi = canvas[y0:y1, x0:x1]
-    alpha = mask.astype(np.uint16)[..., None]
-    roi[:] = ((patch.astype(np.uint16) * alpha + roi.astype(np.uint16) * (255 - alpha)) // 255).astype(
-        np.uint8
-    )
+    return DrawOp("raster", (255, 255, 255), box, patch=patch, alpha=alpha)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -162,28 +162,32 @@ class MarkerTiles:
         corner), then free positions farthest from those chosen, up to ``max_active``."""
         s, q = CELLS_BLACK * self.cell_px, self.quiet_px
         chosen = [np.array(p, float) for p in keep]
+        boxes = self._cand_boxes
 
-        def clear(i: int) -> bool:
-            b = self._cand_boxes[i]
-            return all(
-                b[2] <= c[0] - q or c[0] + s + q <= b[0] or b[3] <= c[1] - q or c[1] + s + q <= b[1]
-                for c in chosen
+        def clear_of(idx: np.ndarray) -> np.ndarray:
+            if not chosen or len(idx) == 0:
+                return idx
+            c = np.array(chosen)
+            b = boxes[idx]
+            sep = (
+                (b[:, None, 2] <= c[None, :, 0] - q)
+                | (c[None, :, 0] + s + q <= b[:, None, 0])
+                | (b[:, None, 3] <= c[None, :, 1] - q)
+                | (c[None, :, 1] + s + q <= b[:, None, 1])
             )
+            return idx[sep.all(axis=1)]
 
-        def zone_of(p) -> int:
-            return int(self._cand_zone[int(np.argmin(np.abs(self._cand - p).sum(axis=1)))])
-
-        have = {zone_of(p) for p in chosen}
+        have = {self._zone_of(p) for p in chosen}
         for k in range(4):
             if k in have:
                 continue
-            idx = [i for i in np.flatnonzero(free & (self._cand_zone == k)) if clear(i)]
-            if idx:
+            idx = clear_of(np.flatnonzero(free & (self._cand_zone == k)))
+            if len(idx):
                 d = np.linalg.norm(self._cand[idx] + s / 2 - self._corner_of_zone[k], axis=1)
                 chosen.append(self._cand[idx[int(np.argmin(d))]].astype(float))
         while len(chosen) < self.max_active:
-            idx = [i for i in np.flatnonzero(free) if clear(i)]
-            if not idx:
+            idx = clear_of(np.flatnonzero(free))
+            if not len(idx):
                 break
             if chosen:
                 d = np.min(np.linalg.norm(self._cand[idx][:, None] - np.array(chosen)[None], axis=2), axis=1)
@@ -278,13 +282,24 @@ class MarkerTiles:
                 & (lo[None, :, 1] < boxes[:, None, 3])
             ).any(axis=1)
 
-        free = ~overlaps(self._cand_boxes)
         q, s = self.quiet_px, CELLS_BLACK * self.cell_px
         act = np.array([[t.x0 - q, t.y0 - q, t.x0 + s + q, t.y0 + s + q] for t in self.tiles], float).reshape(
             -1, 4
         )
-        keep = [(t.x0, t.y0) for t, bad in zip(self.tiles, overlaps(act), strict=True) if not bad]
+        bad = overlaps(act)
+        if not bad.any() and len(self.tiles) >= self.max_active and self._zones_filled():
+            self._set([(t.x0, t.y0) for t in self.tiles])  # all clear: nothing to move
+            return False
+        free = ~overlaps(self._cand_boxes)
+        keep = [(t.x0, t.y0) for t, b in zip(self.tiles, bad, strict=True) if not b]
         return self._set(self._choose(free, keep))
+
+    def _zones_filled(self) -> bool:
+        zones = {self._zone_of((t.x0, t.y0)) for t in self.tiles}
+        return all(k in zones for k in range(4))
+
+    def _zone_of(self, p) -> int:
+        return int(self._cand_zone[int(np.argmin(np.abs(self._cand - np.asarray(p, float)).sum(axis=1)))])
 
     def shuffle(self) -> bool:
         """Show tiles at other positions (one random spot per zone), when none is seen at all and
@@ -324,9 +339,11 @@ class MarkerTiles:
         rec = self._history.get(int(marker_id))
         return None if rec is None else rec[0]
 
-    def recent_tiles(self) -> list[Tile]:
-        """Every tile the camera may still be seeing (shown within ``cooldown_frames``)."""
-        return [t for t, f in self._history.values() if self._frame - f <= self.cooldown_frames]
+    def recent_tiles(self, within_frames: int | None = None) -> list[Tile]:
+        """Every tile the camera may still be seeing: shown within ``within_frames`` frames
+        (default ``cooldown_frames``)."""
+        n = self.cooldown_frames if within_frames is None else int(within_frames)
+        return [t for t, f in self._history.values() if self._frame - f <= n]
 
     def estimate_camera_from_projector(self, detections: Detections, reject_px: float = 1.5) -> PlaneFit:
         """``camera_from_projector`` from the projected markers among ``detections``."""

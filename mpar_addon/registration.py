@@ -125,6 +125,8 @@ def refine_corners(
     iterations: int = 3,
     max_shift_px: float = 3.0,
     return_ok: bool = False,
+    coarse_first: bool = True,
+    settle_px: float = 0.0,
 ):
     """Re-measure dark squares' corners by fitting lines to their four outer edges.
 
@@ -133,6 +135,10 @@ def refine_corners(
         corners: ``(N, 4, 2)`` float64 initial corners in OpenCV order, within ~1 px.
         iterations: passes (each re-samples around the previous estimate).
         max_shift_px: a corner that would move further than this keeps its initial value.
+        coarse_first: the first pass uses the wide window (for a detector's corners, ~2 px off);
+            ``False`` when the initial corners are already close (tracking predictions).
+        settle_px: after the first pass, only quads whose corners still moved more than this are
+            measured again (0: every quad every pass).
 
     Returns:
         ``(N, 4, 2)`` float64 refined corners (and with ``return_ok`` an ``(N, 4)`` bool mask of
@@ -145,16 +151,28 @@ def refine_corners(
         return (c0.copy(), np.zeros((0, 4), bool)) if return_ok else c0.copy()
     cur = c0.copy()
     ok_all = np.zeros(c0.shape[:2], bool)
+    active = np.arange(c0.shape[0])
     for k in range(iterations):
-        nxt, ok = _refine_once(linear, cur, coarse=(k == 0))
+        nxt, ok = _refine_once(linear, cur[active], coarse=(k == 0 and coarse_first))
         ok &= np.all(np.isfinite(nxt), axis=2)
-        cur = np.where(ok[..., None], nxt, cur)
-        ok_all = ok
+        moved = np.max(np.linalg.norm(nxt - cur[active], axis=2), axis=1)
+        cur[active] = np.where(ok[..., None], nxt, cur[active])
+        ok_all[active] = ok
+        if settle_px > 0 and k + 1 < iterations:
+            active = active[~(moved <= settle_px)]
+            if len(active) == 0:
+                break
     # A corner that wandered off, or whose edges could not be measured in the last pass, keeps
     # the detector's value.
     keep = ok_all & (np.linalg.norm(cur - c0, axis=2) <= max_shift_px)
     cur = np.where(keep[..., None], cur, c0)
     return (cur, keep) if return_ok else cur
+
+
+_T = np.linspace(0.12, 0.88, _M)
+_S = np.linspace(0.0, 1.0, _P)
+_NEXT = np.array([1, 2, 3, 0])
+_PREV = np.array([3, 0, 1, 2])
 
 
 def _refine_once(
@@ -165,18 +183,19 @@ def _refine_once(
     ``coarse`` (the first pass, from a detector's corners that may be ~2 px off) uses a wide
     window and the centroid of the rising gradient, which a neighbouring data cell cannot pull;
     later passes use a narrow window and the unbiased area method.
+
+    All per-sample work is done on ``(N, 4, M, P)`` float32 arrays in as few numpy calls as
+    possible (the session tracks ~40 quads per frame with two passes).
     """
-    n = corners.shape[0]
     start = corners  # (N, 4, 2): edge k runs from corner k to corner k+1
-    end = np.roll(corners, -1, axis=1)
-    edge = end - start
-    length = np.linalg.norm(edge, axis=2, keepdims=True)  # (N, 4, 1)
-    d = edge / np.maximum(length, 1e-9)
-    normal = np.stack([d[..., 1], -d[..., 0]], axis=-1)
-    centre = corners.mean(axis=1, keepdims=True)
-    mid = (start + end) / 2.0
-    flip = np.sum(normal * (mid - centre), axis=2, keepdims=True) < 0
-    normal = np.where(flip, -normal, normal)  # outward
+    edge = corners[:, _NEXT] - start
+    length = np.sqrt(edge[..., 0] ** 2 + edge[..., 1] ** 2)  # (N, 4)
+    d = edge / np.maximum(length, 1e-9)[..., None]
+    nx, ny = d[..., 1], -d[..., 0]
+    # outward: away from the quad's centre
+    out = (start + 0.5 * edge - corners.mean(axis=1, keepdims=True))
+    sign = np.where(nx * out[..., 0] + ny * out[..., 1] < 0, -1.0, 1.0)
+    nx, ny = nx * sign, ny * sign
 
     cell = length / 8.0  # the black square is 8 cells across
     # Inside, stay within the 1-cell black border; outside, the quiet zone (>= 1 cell) and the
@@ -187,54 +206,75 @@ def _refine_once(
     else:
         reach_in = np.clip(REACH_IN * cell, 1.2, 3.0)
         reach_out = np.clip(REACH_OUT * cell, 2.0, 3.5)
-    t = np.linspace(0.12, 0.88, _M)
-    s = np.linspace(0.0, 1.0, _P)
-    base = start[:, :, None, :] + t[None, None, :, None] * edge[:, :, None, :]  # (N,4,M,2)
-    offs = -reach_in + s[None, None, :] * (reach_in + reach_out)  # (N,4,P)
-    pts = base[:, :, :, None, :] + offs[:, :, None, :, None] * normal[:, :, None, None, :]  # (N,4,M,P,2)
-    flat = pts.reshape(-1, _P, 2).astype(np.float32)
-    vals = cv2.remap(linear, flat[..., 0], flat[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    vals = vals.reshape(n, 4, _M, _P).astype(np.float64)
-    lo = vals[..., :2].mean(axis=-1, keepdims=True)
-    hi = vals[..., -2:].mean(axis=-1, keepdims=True)
+    span = reach_in + reach_out
+    bx = start[..., 0, None] + _T * edge[..., 0, None]  # (N, 4, M)
+    by = start[..., 1, None] + _T * edge[..., 1, None]
+    offs = (_S * span[..., None] - reach_in[..., None]).astype(np.float32)  # (N, 4, P)
+    mx = bx.astype(np.float32)[..., None] + offs[:, :, None, :] * nx.astype(np.float32)[..., None, None]
+    my = by.astype(np.float32)[..., None] + offs[:, :, None, :] * ny.astype(np.float32)[..., None, None]
+    n = corners.shape[0]
+    vals = cv2.remap(
+        linear, mx.reshape(-1, _P), my.reshape(-1, _P), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    ).reshape(n, 4, _M, _P)
+    lo = 0.5 * (vals[..., 0] + vals[..., 1])  # (N, 4, M)
+    hi = 0.5 * (vals[..., -1] + vals[..., -2])
     contrast = hi - lo
-    valid = contrast[..., 0] > 0.15 * np.maximum(hi[..., 0], 1e-6)
-    f = np.clip((vals - lo) / np.where(np.abs(contrast) < 1e-9, 1e-9, contrast), -0.5, 1.5)
-    step = (reach_in + reach_out) / (_P - 1)  # (N,4,1)
+    valid = contrast > 0.15 * np.maximum(hi, 1e-6)
     if coarse:
         grad = np.diff(vals, axis=-1)
-        grad = np.where(grad > 0.1 * grad.max(axis=-1, keepdims=True), grad, 0.0)
-        mids = 0.5 * (offs[..., 1:] + offs[..., :-1])  # (N,4,P-1)
-        pos = (grad * mids[:, :, None, :]).sum(-1) / np.maximum(grad.sum(-1), 1e-12)
+        grad[grad <= 0.1 * grad.max(axis=-1, keepdims=True)] = 0.0
+        mids = 0.5 * (offs[..., 1:] + offs[..., :-1])  # (N, 4, P-1)
+        pos = np.einsum("nkmp,nkp->nkm", grad, mids) / np.maximum(grad.sum(-1), 1e-12)
     else:
-        integral = (f[..., 1:-1].sum(axis=-1) + 0.5 * (f[..., 0] + f[..., -1])) * step  # trapezoid, (N,4,M)
-        pos = reach_out - integral  # edge offset from the base point along the outward normal
-    valid &= (pos > -0.8 * reach_in) & (pos < 0.8 * reach_out)
-    edge_pts = base + pos[..., None] * normal[:, :, None, :]  # (N,4,M,2)
+        c = np.where(np.abs(contrast) < 1e-9, 1e-9, contrast)
+        f = np.clip((vals - lo[..., None]) / c[..., None], -0.5, 1.5)
+        step = span / (_P - 1)  # (N, 4)
+        integral = (f.sum(axis=-1) - 0.5 * (f[..., 0] + f[..., -1])) * step[..., None]  # trapezoid
+        pos = reach_out[..., None] - integral  # edge offset from the base point along the outward normal
+    pos = pos.astype(np.float64)
+    valid &= (pos > -0.8 * reach_in[..., None]) & (pos < 0.8 * reach_out[..., None])
+    ex = bx + pos * nx[..., None]  # (N, 4, M) edge points
+    ey = by + pos * ny[..., None]
 
     # total least squares line per edge, with one pass of outlier rejection
-    p0, u = _fit_lines(edge_pts, valid)
-    resid = np.abs(
-        np.sum((edge_pts - p0[:, :, None, :]) * np.stack([u[..., 1], -u[..., 0]], -1)[:, :, None, :], axis=-1)
-    )
-    med = np.median(np.where(valid, resid, np.nan), axis=-1, keepdims=True)
-    valid &= ~(resid > np.maximum(4.0 * np.nan_to_num(med, nan=0.0), 0.15))
-    p0, u = _fit_lines(edge_pts, valid)
+    p0x, p0y, ux, uy = _fit_lines_xy(ex, ey, valid)
+    resid = np.abs((ex - p0x[..., None]) * uy[..., None] - (ey - p0y[..., None]) * ux[..., None])
+    k = valid.sum(axis=-1)
+    srt = np.sort(np.where(valid, resid, np.inf), axis=-1)
+    med = np.take_along_axis(srt, np.maximum((k - 1) // 2, 0)[..., None], axis=-1)
+    med = np.where(np.isfinite(med), med, 0.0)
+    valid &= ~(resid > np.maximum(4.0 * med, 0.15))
+    p0x, p0y, ux, uy = _fit_lines_xy(ex, ey, valid)
     ok_edge = valid.sum(axis=-1) >= 4
 
     # corner k = intersection of edge k-1 and edge k
-    pa, ua = np.roll(p0, 1, axis=1), np.roll(u, 1, axis=1)
-    pb, ub = p0, u
-    cross = ua[..., 0] * ub[..., 1] - ua[..., 1] * ub[..., 0]
-    diff = pb - pa
+    pax, pay, uax, uay = p0x[:, _PREV], p0y[:, _PREV], ux[:, _PREV], uy[:, _PREV]
+    cross = uax * uy - uay * ux
+    dx, dy = p0x - pax, p0y - pay
     with np.errstate(divide="ignore", invalid="ignore"):
-        lam = (diff[..., 0] * ub[..., 1] - diff[..., 1] * ub[..., 0]) / cross
-        out = pa + lam[..., None] * ua
-    ok = ok_edge & np.roll(ok_edge, 1, axis=1) & (np.abs(cross) > 0.2)
+        lam = (dx * uy - dy * ux) / cross
+        out = np.stack([pax + lam * uax, pay + lam * uay], axis=-1)
+    ok = ok_edge & ok_edge[:, _PREV] & (np.abs(cross) > 0.2)
     return out, ok
 
 
+def _fit_lines_xy(x: np.ndarray, y: np.ndarray, valid: np.ndarray):
+    """Weighted TLS lines through points ``(..., M)``: mean point and unit direction, per line."""
+    w = valid.astype(np.float64)
+    sw = np.maximum(w.sum(axis=-1), 1e-9)
+    mx = (x * w).sum(axis=-1) / sw
+    my = (y * w).sum(axis=-1) / sw
+    qx = (x - mx[..., None]) * w
+    qy = y - my[..., None]
+    sxx = (qx * (x - mx[..., None])).sum(-1)
+    syy = (qy * qy * w).sum(-1)
+    sxy = (qx * qy).sum(-1)
+    angle = 0.5 * np.arctan2(2 * sxy, sxx - syy)
+    return mx, my, np.cos(angle), np.sin(angle)
+
+
 _CODES: dict[int, np.ndarray] = {}
+_CODE_SETS: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]] = {}  # ids -> centred codes, norms
 
 
 def _expected_code(tag_id: int) -> np.ndarray:
@@ -270,24 +310,18 @@ def verify_codes(
         linear, pts[..., 0], pts[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
     )
     vals = vals.astype(np.float64)
-    expected = np.stack([_expected_code(int(i)) for i in ids])
+    key = tuple(int(i) for i in ids)
+    b, nb = _CODE_SETS.get(key, (None, None))
+    if b is None:
+        expected = np.stack([_expected_code(i) for i in key])
+        b = expected - expected.mean(axis=1, keepdims=True)
+        nb = np.linalg.norm(b, axis=1)
+        if len(_CODE_SETS) > 256:
+            _CODE_SETS.clear()
+        _CODE_SETS[key] = (b, nb)
     a = vals - vals.mean(axis=1, keepdims=True)
-    b = expected - expected.mean(axis=1, keepdims=True)
-    corr = (a * b).sum(axis=1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12)
+    corr = np.einsum("nk,nk->n", a, b) / np.maximum(np.sqrt(np.einsum("nk,nk->n", a, a)) * nb, 1e-12)
     return corr >= min_corr
-
-
-def _fit_lines(pts: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted TLS lines through ``pts`` ``(..., M, 2)``: point ``(..., 2)``, unit direction ``(..., 2)``."""
-    w = valid.astype(np.float64)
-    sw = np.maximum(w.sum(axis=-1, keepdims=True), 1e-9)
-    mean = (pts * w[..., None]).sum(axis=-2) / sw
-    q = (pts - mean[..., None, :]) * np.sqrt(w)[..., None]
-    sxx = (q[..., 0] ** 2).sum(-1)
-    syy = (q[..., 1] ** 2).sum(-1)
-    sxy = (q[..., 0] * q[..., 1]).sum(-1)
-    angle = 0.5 * np.arctan2(2 * sxy, sxx - syy)
-    return mean, np.stack([np.cos(angle), np.sin(angle)], axis=-1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -354,29 +388,57 @@ def fit_homography_robust(
     return PlaneFit(m, rms, [ids[i] for i in keep], rejected, src, dst)
 
 
-def pose_constrained_model(intrinsics: Intrinsics):
+class PoseConstrainedModel:
     """A fit callable for :func:`fit_homography_robust`: the homography of a rigid plane pose.
 
-    Minimises the reprojection error over the pose (Levenberg-Marquardt from the DLT's
-    decomposition), so the result is ``K [r1 r2 t]`` exactly.
+    Minimises the reprojection error over the pose (Levenberg-Marquardt), so the result is
+    ``K [r1 r2 t]`` exactly.  The start is the DLT's decomposition or, with ``warm_start``, the
+    pose of the previous call (a tracked rig moves little between frames); a warm start that
+    fits worse than ``warm_max_rms_px`` is redone from the DLT, so a jump never sticks.
     """
-    k = intrinsics.K
 
-    def model(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-        init = estimate_homography(src, dst)
-        pose = pose_from_homography(intrinsics, init)
-        rvec, _ = cv2.Rodrigues(pose[:3, :3])
-        tvec = pose[:3, 3].reshape(3, 1)
+    def __init__(self, intrinsics: Intrinsics, warm_start: bool = False, warm_max_rms_px: float = 1.0):
+        self.intrinsics = intrinsics
+        self.k = intrinsics.K
+        self.warm_start = warm_start
+        self.warm_max_rms_px = float(warm_max_rms_px)
+        self._last: tuple[np.ndarray, np.ndarray] | None = None  # rvec, tvec (camera_from_wall3d)
+
+    def forget(self) -> None:
+        self._last = None
+
+    def _solve(self, obj, img, rvec, tvec):
+        ok, rvec, tvec = cv2.solvePnP(obj, img, self.k, None, rvec, tvec, True, cv2.SOLVEPNP_ITERATIVE)
+        return (rvec, tvec) if ok else None
+
+    def __call__(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
         obj = np.hstack([src, np.zeros((len(src), 1))]).astype(np.float64).reshape(-1, 1, 3)
-        ok, rvec, tvec = cv2.solvePnP(
-            obj, to_cv_points(dst).astype(np.float64), k, None, rvec, tvec, True, cv2.SOLVEPNP_ITERATIVE
-        )
-        if not ok:
+        img = to_cv_points(dst).astype(np.float64)
+        if self.warm_start and self._last is not None:
+            sol = self._solve(obj, img, self._last[0].copy(), self._last[1].copy())
+            if sol is not None:
+                proj, _ = cv2.projectPoints(obj, sol[0], sol[1], self.k, None)
+                rms = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - dst) ** 2, axis=1))))
+                if rms <= self.warm_max_rms_px and sol[1][2, 0] > 0:
+                    return self._result(sol)
+        init = estimate_homography(src, dst)
+        pose = pose_from_homography(self.intrinsics, init)
+        rvec, _ = cv2.Rodrigues(pose[:3, :3])
+        sol = self._solve(obj, img, rvec, pose[:3, 3].reshape(3, 1).copy())
+        if sol is None:
+            self._last = None
             return init
-        r, _ = cv2.Rodrigues(rvec)
-        return plane_homography(intrinsics, rigid(r, tvec.reshape(3)))
+        return self._result(sol)
 
-    return model
+    def _result(self, sol) -> np.ndarray:
+        self._last = (sol[0], sol[1])
+        r, _ = cv2.Rodrigues(sol[0])
+        return plane_homography(self.intrinsics, rigid(r, sol[1].reshape(3)))
+
+
+def pose_constrained_model(intrinsics: Intrinsics, warm_start: bool = False) -> PoseConstrainedModel:
+    """A fit callable for :func:`fit_homography_robust` (see :class:`PoseConstrainedModel`)."""
+    return PoseConstrainedModel(intrinsics, warm_start)
 
 
 def estimate_camera_from_wall(
@@ -384,19 +446,25 @@ def estimate_camera_from_wall(
     detections: Detections,
     intrinsics: Intrinsics | None = None,
     reject_px: float = 1.5,
+    model=None,
 ) -> PlaneFit:
-    """``camera_from_wall`` from every visible layout tag (ids not in the layout are ignored)."""
-    tags = layout.by_id
+    """``camera_from_wall`` from every visible layout tag (ids not in the layout are ignored).
+
+    ``model``: a fit callable (e.g. a warm-started :class:`PoseConstrainedModel` kept by a
+    session); by default the pose-constrained fit when ``intrinsics`` are given, else the DLT.
+    """
+    tags = layout.corners_by_id()
     ids, src, dst = [], [], []
     for i, c in zip(detections.ids, detections.corners, strict=True):
         t = tags.get(int(i))
         if t is not None:
             ids.append(int(i))
-            src.append(t.corners_mm())
+            src.append(t)
             dst.append(c)
     if not ids:
         raise GeometryError("no layout tag visible")
-    model = pose_constrained_model(intrinsics) if intrinsics is not None else None
+    if model is None and intrinsics is not None:
+        model = pose_constrained_model(intrinsics)
     return fit_homography_robust(ids, src, dst, reject_px, model)
 
 

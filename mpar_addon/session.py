@@ -37,13 +37,14 @@ import numpy as np
 
 from .errors import ConfigError, GeometryError
 from .geometry import apply_homography, check_homography, normalize_homography
-from .overlay import Overlay, draw_overlay
-from .projector_markers import MarkerTiles
+from .overlay import DrawOp, Overlay, compile_overlay, rasterize
+from .projector_markers import MarkerTiles, Tile
 from .registration import (
     Detections,
     PlaneFit,
     TagDetector,
     check_gray,
+    PoseConstrainedModel,
     estimate_camera_from_wall,
     refine_corners,
     verify_codes,
@@ -74,6 +75,8 @@ class SessionConfig:
     jump_mm: a new pose whose picture corners land further than this on the wall from the last
         pose's is a jump: it is shown only once the next frame confirms it (within ``jump_mm``).
     confirm_first: also require confirmation of the very first pose (and after blanking).
+    max_track_tags: between full detections, re-measure at most this many wall tags (spread
+        over the view; every tag when 0): the pose rests on 64 corners either way.
     """
 
     hold_s: float = 0.5
@@ -91,6 +94,7 @@ class SessionConfig:
     use_intrinsics: bool = True
     jump_mm: float = 60.0
     confirm_first: bool = False
+    max_track_tags: int = 16
 
     def __post_init__(self):
         if not (math.isfinite(self.hold_s) and self.hold_s >= 0):
@@ -154,9 +158,28 @@ class Diagnostics:
 
 
 @dataclass
+class DisplayList:
+    """The projector frame as drawing operations, for outputs that rasterise themselves.
+
+    In order: clear to black; draw ``ops`` (content, projector pixels); fill ``dark_px``
+    (polygons over the printed tags and dark regions that content touches) black; put each of
+    ``tiles`` (a projected marker: its 8 x 8-cell black square at ``x0, y0``, ``cell_px`` per cell,
+    on a white quiet zone of ``quiet_px``).  :meth:`ProjectionSession.step` rasterises exactly
+    this into ``projector_frame``.
+    """
+
+    size: tuple[int, int]
+    ops: list[DrawOp]
+    dark_px: list[np.ndarray]
+    tiles: list[Tile]
+    quiet_px: int
+
+
+@dataclass
 class StepResult:
     projector_frame: np.ndarray
     diag: Diagnostics
+    display: DisplayList | None = None
 
 
 def to_gray(frame: np.ndarray) -> np.ndarray:
@@ -210,6 +233,9 @@ class ProjectionSession:
             mode="tiles" if self.config.marker_mode == "tiles" else "single",
         )
         self.detector = TagDetector(gamma=self.config.camera_gamma, refine="edges")
+        self._wall_model = (
+            PoseConstrainedModel(self.intrinsics, warm_start=True) if self.intrinsics is not None else None
+        )
         self._canvas = np.zeros((h, w, 3), np.uint8)
         # each tag's black square grown by its 1-cell quiet zone and a little more (10/8 + 10 %)
         quads = []
@@ -238,6 +264,8 @@ class ProjectionSession:
         self._layout_corners_mm = layout.all_corners_mm()
         self._frames_since_detect = 0
         self.frame_index = 0
+        # tracking predictions are within ~1 px: two fine passes, the second only where needed
+        self._track_iters, self._track_coarse, self._track_settle = 2, False, 0.2
 
     # -- content ------------------------------------------------------------------------------
 
@@ -343,16 +371,11 @@ class ProjectionSession:
             state = "held" if self._last_good is not None and age <= self.config.hold_s else "blank"
         pose = self._last_good if state != "blank" else None
 
-        canvas = self._canvas
-        canvas[:] = 0
-        if pose is not None:
-            draw_overlay(self._overlay, pose, canvas)
-            self._mask_tags(pose, canvas)
         if state == "fresh":
             self.markers.select(pose, self.layout)
         elif self._rough is not None:
             self.markers.select(self._rough, self.layout)
-        self.markers.stamp(canvas)
+        canvas, display = self._render(pose)
         stage["draw"] = _ms(t0)
         self.frame_index += 1
         diag = Diagnostics(
@@ -371,14 +394,14 @@ class ProjectionSession:
             reason=reason,
             stage_ms=stage,
         )
-        return StepResult(canvas, diag)
+        return StepResult(canvas, diag, display)
 
     # -- internals ----------------------------------------------------------------------------
 
     def _estimate(self, dets: Detections) -> tuple[tuple[PlaneFit, PlaneFit, np.ndarray] | None, str]:
         cfg = self.config
         try:
-            fcw = estimate_camera_from_wall(self.layout, dets, self.intrinsics, cfg.reject_px)
+            fcw = estimate_camera_from_wall(self.layout, dets, self.intrinsics, cfg.reject_px, self._wall_model)
         except GeometryError as e:
             return None, f"wall: {e}"
         try:
@@ -439,12 +462,7 @@ class ProjectionSession:
         t_now = float(timestamp_s)
         self._fit_hist = []
         held = self._last_good is not None and t_now - self._last_good_t <= self.config.hold_s
-        canvas = self._canvas
-        canvas[:] = 0
-        if held:
-            draw_overlay(self._overlay, self._last_good, canvas)
-            self._mask_tags(self._last_good, canvas)
-        self.markers.stamp(canvas)
+        canvas, display = self._render(self._last_good if held else None)
         diag = Diagnostics(
             state="held" if held else "blank",
             projector_from_wall=self._last_good.copy() if held else None,
@@ -458,35 +476,54 @@ class ProjectionSession:
             pose_age_s=t_now - self._last_good_t if self._last_good is not None else float("inf"),
             reason=reason,
         )
-        return StepResult(canvas, diag)
+        return StepResult(canvas, diag, display)
 
     def blank_frame(self) -> np.ndarray:
         """A projector frame with no content, only the markers (what to show when in doubt)."""
         frame = np.zeros((self.projector_size[1], self.projector_size[0], 3), np.uint8)
         return self.markers.stamp(frame)
 
-    def _mask_tags(self, projector_from_wall: np.ndarray, canvas: np.ndarray) -> None:
+    def _render(self, pose: np.ndarray | None) -> tuple[np.ndarray, DisplayList]:
+        """The projector frame for ``pose`` (``None``: markers only), and it as a display list."""
+        canvas = self._canvas
+        canvas[:] = 0
+        ops: list[DrawOp] = []
+        dark: list[np.ndarray] = []
+        if pose is not None:
+            ops = compile_overlay(self._overlay, pose, self.projector_size)
+            rasterize(ops, canvas)
+            dark = self._dark_polygons_px(pose, ops)
+            if dark:
+                cv2.fillPoly(
+                    canvas, [np.round(q * 16).astype(np.int32).reshape(-1, 1, 2) for q in dark], (0, 0, 0), cv2.LINE_8, 4
+                )
+        self.markers.stamp(canvas)
+        display = DisplayList(self.projector_size, ops, dark, list(self.markers.tiles), self.markers.quiet_px)
+        return canvas, display
+
+    def _dark_polygons_px(self, projector_from_wall: np.ndarray, ops: list[DrawOp]) -> list[np.ndarray]:
         # Content edges crossing a printed tag would draw false edges into it and spoil its
         # corners (and the tag is there to be seen, not lit over): keep each tag and its quiet
-        # zone dark in the projector frame.
-        quads = apply_homography(projector_from_wall, self._tag_mask_quads_mm.reshape(-1, 2)).reshape(
-            -1, 4, 2
-        )
-        w, h = self.projector_size
-        ok = np.all(np.isfinite(quads), axis=(1, 2))
-        ok &= (
-            (quads[..., 0].max(axis=1) > 0)
-            & (quads[..., 0].min(axis=1) < w)
-            & (quads[..., 1].max(axis=1) > 0)
-            & (quads[..., 1].min(axis=1) < h)
-        )
-        pts = [np.round(q * 16).astype(np.int32).reshape(-1, 1, 2) for q in quads[ok]] if np.any(ok) else []
+        # zone dark in the projector frame, and the dark regions too.  Only polygons that some
+        # content touches are needed (the rest of the frame is black already).
+        if not ops:
+            return []
+        boxes = np.array([op.bbox for op in ops], float)
+        quads = apply_homography(projector_from_wall, self._tag_mask_quads_mm.reshape(-1, 2)).reshape(-1, 4, 2)
+        lo, hi = quads.min(axis=1), quads.max(axis=1)
+        ok = np.all(np.isfinite(quads), axis=(1, 2)) & np.all(np.abs(quads) < 1e6, axis=(1, 2))
+        touch = (
+            (lo[:, None, 0] < boxes[None, :, 2])
+            & (boxes[None, :, 0] < hi[:, None, 0])
+            & (lo[:, None, 1] < boxes[None, :, 3])
+            & (boxes[None, :, 1] < hi[:, None, 1])
+        ).any(axis=1)
+        out = list(quads[ok & touch])
         for poly in self._dark_mm:
-            px = apply_homography(projector_from_wall, poly)
-            if np.all(np.isfinite(px)) and np.all(np.abs(px) < 1e6):
-                pts.append(np.round(px * 16).astype(np.int32).reshape(-1, 1, 2))
-        if pts:
-            cv2.fillPoly(canvas, pts, (0, 0, 0), cv2.LINE_8, 4)
+            q = apply_homography(projector_from_wall, poly)
+            if np.all(np.isfinite(q)) and np.all(np.abs(q) < 1e6):
+                out.append(q)
+        return out
 
     def _plausible(self, projector_from_wall: np.ndarray) -> bool:
         # Every wall tag the picture shows must be in front of the projector (w > 0 for all of
@@ -518,19 +555,16 @@ class ProjectionSession:
             cw = cw @ np.linalg.solve(hist[0][0], cw)
             cp = cp @ np.linalg.solve(hist[0][1], cp)
         h, w = shape
-        ids, corners, is_tag = [], [], []
-        for tid, quad in zip(
-            self._layout_ids, apply_homography(cw, self._layout_corners_mm).reshape(-1, 4, 2), strict=True
-        ):
-            ids.append(tid)
-            corners.append(quad)
-            is_tag.append(True)
-        for t in self.markers.recent_tiles():
-            ids.append(t.id)
-            corners.append(apply_homography(cp, t.corners_px()))
-            is_tag.append(False)
-        pred = np.array(corners)
-        ids_a, is_tag_a = np.array(ids), np.array(is_tag)
+        tag_quads = apply_homography(cw, self._layout_corners_mm).reshape(-1, 4, 2)
+        tiles = self.markers.recent_tiles(self.markers.min_cooldown_frames)
+        marker_quads = (
+            apply_homography(cp, np.vstack([t.corners_px() for t in tiles])).reshape(-1, 4, 2)
+            if tiles
+            else np.zeros((0, 4, 2))
+        )
+        pred = np.concatenate([tag_quads, marker_quads])
+        ids_a = np.array(self._layout_ids + [t.id for t in tiles])
+        is_tag_a = np.arange(len(pred)) < len(tag_quads)
         size = np.linalg.norm(pred[:, 1] - pred[:, 0], axis=1)
         inside = np.all(np.isfinite(pred), axis=(1, 2)) & (size > 12)
         inside &= np.all(
@@ -539,8 +573,21 @@ class ProjectionSession:
         n_tags, n_markers = int((inside & is_tag_a).sum()), int((inside & ~is_tag_a).sum())
         if n_tags < 4 or n_markers < 3:
             return None
+        k = self.config.max_track_tags
+        if k and n_tags > k:
+            keep = _spread(pred[inside & is_tag_a].mean(axis=1), k)
+            tag_idx = np.flatnonzero(inside & is_tag_a)
+            inside[tag_idx] = False
+            inside[tag_idx[keep]] = True
+            n_tags = k
         refined, ok_corner = refine_corners(
-            linear, pred[inside], iterations=2, max_shift_px=4.0, return_ok=True
+            linear,
+            pred[inside],
+            iterations=self._track_iters,
+            max_shift_px=4.0,
+            return_ok=True,
+            coarse_first=self._track_coarse,
+            settle_px=self._track_settle,
         )
         ok = ok_corner.all(axis=1)  # a corner that was not re-measured is stale: drop its tag
         ok &= verify_codes(linear, ids_a[inside], refined)  # and a quad showing another tag
@@ -549,6 +596,19 @@ class ProjectionSession:
         if tags_ok < max(4, 0.5 * n_tags) or markers_ok < 3:
             return None
         return Detections(ids_a[inside][ok], refined[ok])
+
+
+def _spread(points: np.ndarray, k: int) -> np.ndarray:
+    """Indices of ``k`` of ``points`` ``(N, 2)`` spread over their extent (farthest-point
+    sampling from the point farthest from the centroid; deterministic)."""
+    d_c = np.sum((points - points.mean(axis=0)) ** 2, axis=1)
+    chosen = [int(np.argmax(d_c))]
+    d = np.sum((points - points[chosen[0]]) ** 2, axis=1)
+    for _ in range(k - 1):
+        i = int(np.argmax(d))
+        chosen.append(i)
+        d = np.minimum(d, np.sum((points - points[i]) ** 2, axis=1))
+    return np.array(chosen)
 
 
 def _hull_fraction(points_px: np.ndarray | None, size: tuple[int, int]) -> float:

@@ -91,6 +91,20 @@ class TagLayout:
     def ids(self) -> list[int]:
         return [t.id for t in self.tags]
 
+    def corners_by_id(self) -> dict[int, np.ndarray]:
+        """``{id: (4, 2) corners in wall mm}``, computed once per set of tags (read-only arrays)."""
+        key = tuple(self.tags)
+        cache = self.__dict__.get("_corners_cache")
+        if cache is None or cache[0] != key:
+            corners = {}
+            for t in self.tags:
+                c = t.corners_mm()
+                c.flags.writeable = False
+                corners[t.id] = c
+            cache = (key, corners)
+            self.__dict__["_corners_cache"] = cache
+        return cache[1]
+
     def all_corners_mm(self) -> np.ndarray:
         """``(4 * N, 2)`` corners of every tag, in layout order."""
         if not self.tags:
