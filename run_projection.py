@@ -22,7 +22,12 @@ the projector window (Esc), stop it cleanly: the last frame is output, files are
 
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy: see mpar_addon/__init__.py
+
 import argparse
+import dataclasses
 import logging
 import math
 import signal
@@ -80,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--sink",
         default=None,
-        help=f"folder path | folder:PATH | http[:PORT] | http://HOST:PORT | window[:N] | null | a+b (default: {DEFAULT_SINK})",
+        help=f"folder path | folder:PATH | http[:PORT][:vector|:mjpeg] | http://HOST:PORT | window[:N] | null | a+b (default: {DEFAULT_SINK})",
     )
     p.add_argument(
         "--frames", type=int, default=None, help="stop after N frames (sim default: 300; 0 = until stopped)"
@@ -88,6 +93,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="simulated rig's trajectory and noise seed")
     p.add_argument("--eye", default=None, help="observer eye 'x,y,z' in wall mm (observer-dependent content)")
     p.add_argument("--observer", default=None, help="use the scene's observer of this name")
+    p.add_argument(
+        "--http-mode",
+        choices=("vector", "mjpeg"),
+        default=None,
+        help="what the http sink's page shows: vector (it draws the display list; default) or mjpeg (JPEG frames)",
+    )
     p.add_argument(
         "--allow-remote",
         action="store_true",
@@ -106,8 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--scan",
         default=None,
-        help="RF scanner job instead of the projection loop: 'sim' (a simulated 300-frame sweep on the "
-        "simulated rig) or a recording folder; prints the detections and writes out/scan/",
+        help="RF scanner job instead of the projection loop: 'sim' (the live scan on the simulated rig: "
+        "300 frames through the session, projector frames to --sink, default out/scan/projector_frames) "
+        "or a recording folder; prints the detections and writes out/scan/",
     )
     p.add_argument("--summary-json", default=None, help="also write the run summary to this JSON file")
     p.add_argument("--no-progress", action="store_true", help="no status line (same as --status-interval 0)")
@@ -168,6 +180,9 @@ def resolve_settings(args: argparse.Namespace) -> Settings:
     s.sink_options = cfg.sink_options()
     allow = pick(args.allow_remote, cfg.http.get("allow_remote"), False)
     s.sink_options["allow_remote"] = bool(allow)
+    mode = pick(getattr(args, "http_mode", None), cfg.http.get("mode"), None)
+    if mode is not None:
+        s.sink_options["mode"] = mode
     return s
 
 
@@ -419,13 +434,17 @@ def run_loop(
     def push(result: Any, meta: dict[str, Any]) -> None:
         d = result.diag
         frame = result.projector_frame
+        display = getattr(result, "display", None)
         pose = d.projector_from_wall
         if d.state != "blank" and (pose is None or not np.all(np.isfinite(pose))):
             # never project content through a pose that is not a finite homography
             log.error("session returned state %r without a finite pose; blanking", d.state)
             frame = session.blank_frame()
+            display = None if display is None else dataclasses.replace(display, ops=[], dark_px=[])
             d.state = "blank"
         meta["state"] = d.state
+        if display is not None:
+            meta["display"] = display  # the same frame as drawing operations (the vector page)
         sink.push(frame, meta)
         if observer is not None:
             observer(d, meta)
@@ -699,19 +718,85 @@ def print_summary(s: dict) -> None:
         print("; ".join(extra))
 
 
-def run_scan(spec: str, frames: int | None, seed: int | None, out_dir: str = "out/scan") -> int:
-    """The RF scanner job (paper section 4.2): a simulated sweep or a recorded one, fused and
-    searched for pipes; prints the detections and saves the map, the logs and its picture."""
-    from mpar_addon import rf_pipeline, rf_sources
+def run_scan(
+    spec: str,
+    frames: int | None,
+    seed: int | None,
+    out_dir: str = "out/scan",
+    settings: Settings | None = None,
+) -> int:
+    """The RF scanner job (paper section 4.2), fused and searched for pipes; prints the
+    detections and saves the map, the logs and its picture in ``out_dir``.
+
+    ``spec == "sim"``: the live path on the simulated rig -- the projection session registers
+    every camera frame (the scanner pressed on the wall in it, the wall lit by the previous
+    projector frame), the scan pipeline takes the session's registration and frame, and the
+    projector frames (the as-designed model, the fused map, the detections, the scanner kept
+    dark) go to the sink of ``settings`` (``--sink``; default ``<out_dir>/projector_frames``).
+    Otherwise ``spec`` is a recording folder, replayed with its recorded registration.
+    """
+    import numpy as np
+
+    from mpar_addon import rf_live, rf_pipeline, rf_sources
     from mpar_addon.errors import ConfigError
 
     if frames is not None and frames <= 0:
         raise ConfigError(f"--frames must be positive, got {frames}")
+    out = Path(out_dir)
     if spec == "sim":
-        pipeline, _sim = rf_pipeline.run_simulated_scan(frames or 300, seed or 0)
+        from types import SimpleNamespace
+
+        from mpar_addon.sinks import open_sink
+
+        st = settings or Settings()
+        sink_spec = st.sink if st.sink != DEFAULT_SINK else str(out / "projector_frames")
+        live, source = rf_live.make_simulated(frames or 300, seed or 0)
+        loop = rf_live.LoopScan(live, source.sensor_frame)
+        sink = open_sink(sink_spec, **st.sink_options)
+        try:
+            url = getattr(sink, "url", None) or next(
+                (s.url for s in _leaves(sink) if getattr(s, "url", None)), None
+            )
+            if url:
+                print(f"projector page: {url}", flush=True)
+            res = run_loop(
+                source,
+                sink,
+                loop,
+                frames=len(source),
+                virtual_clock=True,
+                scene=SimpleNamespace(layout=source.layout, projector_size=source.rig.projector.size),
+                status_interval_s=st.status_interval_s,
+            )
+        finally:
+            try:
+                sink.close()
+            finally:
+                source.close()
+        pipeline = live.pipeline
+        print(
+            f"frames: {res.frames}  (fresh {res.states['fresh']}, held {res.states['held']}, blank {res.states['blank']}); "
+            f"projector frames to {sink_spec}"
+        )
+        if res.errors_mm:
+            from mpar_addon.evaluate import summarize
+
+            e = summarize(np.concatenate(res.errors_mm))
+            print(f"registration error on the wall vs ground truth: RMS {e['rms_mm']:.3f} mm, max {e['max_mm']:.3f} mm")
+        how = live.tracker.counts
+        print(
+            f"scanner tag: in the session's detection {how['detected']}, tracked {how['tracked']}, "
+            f"searched {how['searched']}, not found {how['lost']}"
+        )
+        fused = loop.fused_stage_ms
+        if fused.get("total"):
+            print(
+                "scan path per fused frame (ms, median): "
+                + ", ".join(f"{k} {float(np.median(v)):.2f}" for k, v in fused.items())
+                + f"; session step {float(np.median(loop.session_ms)):.2f}"
+            )
     else:
         pipeline = rf_pipeline.replay(rf_sources.load_recording(spec))
-    out = Path(out_dir)
     pipeline.save(out / "scan.rfmap.npz")
     image = pipeline.save_map_image(out / "fused_map.png")
     pipeline.write_log(out / "detections.json", map_image=str(image))
@@ -732,7 +817,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.scan:
         try:
-            return run_scan(args.scan, args.frames, args.seed)
+            settings = resolve_settings(args)
+            logging.basicConfig(
+                level=settings.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+            )
+            return run_scan(args.scan, args.frames, args.seed, settings=settings)
         except MparError as e:
             print(f"run_projection: error: {e}", file=sys.stderr)
             return 2

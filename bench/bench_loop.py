@@ -21,6 +21,10 @@ client; ratio to one cv2.warpPerspective of a 1920x1080x3 frame measured in the 
 
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy: see mpar_addon/__init__.py
+
 import argparse
 import sys
 import threading
@@ -195,6 +199,7 @@ def bench_speed(n_frames: int, seed: int) -> dict:
         return float(np.median(ts)) * 1e3
 
     results = {}
+    sweep_est: list[tuple[int, np.ndarray]] = []
     for sink_name in ("null", "http"):
         session = ProjectionSession(layout, SIZE, sim.rig.camera, overlay)
         sink, reader = None, None
@@ -207,6 +212,7 @@ def bench_speed(n_frames: int, seed: int) -> dict:
             time.sleep(0.3)
         ref_before = warp_ref()
         steps, loops, stages, tracked = [], [], {}, 0
+        states: dict[str, int] = {}
         t_all = time.perf_counter()
         for k, img in enumerate(frames):
             t = time.perf_counter()
@@ -218,8 +224,11 @@ def bench_speed(n_frames: int, seed: int) -> dict:
             steps.append((t1 - t) * 1e3)
             loops.append((t2 - t) * 1e3)
             tracked += r.diag.tracked
+            states[r.diag.state] = states.get(r.diag.state, 0) + 1
             for key, v in r.diag.stage_ms.items():
                 stages.setdefault(key, []).append(v)
+            if sink_name == "null" and r.diag.state == "fresh":
+                sweep_est.append((k, r.diag.projector_from_wall))
         wall = time.perf_counter() - t_all
         ref_after = warp_ref()
         sent = None
@@ -244,7 +253,18 @@ def bench_speed(n_frames: int, seed: int) -> dict:
             "step_over_warp_ratio": med / ref,
             "stream_frames_sent": sent,
             "stream_bytes_read": reader.bytes if reader else None,
+            "states": states,
         }
+    # registration error of every fresh frame of the replayed sweep (tracking between full
+    # detections included), against the truth of the pose the camera frame was rendered at
+    errs = []
+    for k, est in sweep_est:
+        truth = sim.truth(poses[k]).projector_from_wall
+        pts = grid_in_polygon(covered_tag_region(layout, truth, SIZE), 20.0)
+        if len(pts):
+            errs.append(wall_errors_mm(est, truth, pts))
+    results["sweep_accuracy"] = summarize(np.concatenate(errs)) if errs else summarize(np.zeros(0))
+    results["sweep_accuracy"]["fresh_frames"] = len(sweep_est)
     return results
 
 
@@ -277,6 +297,7 @@ def main() -> None:
     if not args.skip_speed:
         sp = bench_speed(args.frames, args.seed)
         print(f"\nspeed over a {args.frames}-frame hand-held sweep (medians, this machine, 2 threads):")
+        acc_sweep = sp.pop("sweep_accuracy")
         for name, s in sp.items():
             stages = ", ".join(f"{k} {v:.2f}" for k, v in sorted(s["stage_ms_median"].items()))
             print(
@@ -288,10 +309,16 @@ def main() -> None:
             print(
                 f"             reference warpPerspective 1920x1080x3: {s['warp_ref_ms']:.2f} ms; step / warp = {s['step_over_warp_ratio']:.2f}"
             )
+            print(f"             states: {s['states']}")
             if s["stream_frames_sent"] is not None:
                 print(
                     f"             stream: {s['stream_frames_sent']} frames sent, {s['stream_bytes_read'] / 1e6:.1f} MB read by the client"
                 )
+        a = acc_sweep
+        print(
+            f"  registration error over the sweep's {a['fresh_frames']} fresh frames (tracked and detected, "
+            f"mm): RMS {a['rms_mm']:.3f}, p95 {a['p95_mm']:.3f}, max {a['max_mm']:.3f}"
+        )
 
 
 if __name__ == "__main__":

@@ -285,8 +285,8 @@ def _clip_polygon_px(points: np.ndarray, rect) -> np.ndarray:
     return np.array(poly).reshape(-1, 2)
 
 
-def _dash(points: np.ndarray, dash_px: float) -> list[np.ndarray]:
-    """Dashes of about ``dash_px`` along the polyline, as 2-point pieces (vectorised)."""
+def _dash(points: np.ndarray, dash_px: float) -> np.ndarray:
+    """Dashes of about ``dash_px`` along the polyline, as ``(K, 2, 2)`` 2-point pieces (vectorised)."""
     a, b = points[:-1], points[1:]
     n = np.maximum(1, (np.linalg.norm(b - a, axis=1) / dash_px).astype(int))
     seg = np.repeat(np.arange(len(a)), (n + 1) // 2)
@@ -294,7 +294,7 @@ def _dash(points: np.ndarray, dash_px: float) -> list[np.ndarray]:
     t0 = (k / n[seg])[:, None]
     t1 = (np.minimum(k + 1, n[seg]) / n[seg])[:, None]
     d = b[seg] - a[seg]
-    return list(np.stack([a[seg] + t0 * d, a[seg] + t1 * d], axis=1))
+    return np.stack([a[seg] + t0 * d, a[seg] + t1 * d], axis=1)
 
 
 @dataclass
@@ -305,7 +305,8 @@ class DrawOp:
     ``kind``:
 
     * ``"polyline"``: ``paths_px`` pieces (float ``(K, 2)`` projector px), ``closed`` or open,
-      ``thickness_px`` wide;
+      ``thickness_px`` wide, round joins and caps; ``dashed``: every piece is one 2-point dash,
+      drawn as a filled rectangle (butt caps);
     * ``"polygon"``: ``paths_px[0]`` the filled ring, outlined in ``outline`` (``outline_px``)
       when set;
     * ``"text"``: ``text`` with its baseline's left end at ``org_px``, OpenCV's Hershey simplex
@@ -323,6 +324,7 @@ class DrawOp:
     paths_px: list = field(default_factory=list)
     closed: bool = False
     thickness_px: int = 1
+    dashed: bool = False
     outline: tuple[int, int, int] | None = None
     outline_px: int = 1
     text: str = ""
@@ -333,17 +335,20 @@ class DrawOp:
     alpha: np.ndarray | None = None
 
 
-def compile_overlay(
-    overlay: Overlay, projector_from_wall: np.ndarray, size: tuple[int, int]
-) -> list[DrawOp]:
+def compile_overlay(overlay: Overlay, projector_from_wall: np.ndarray, size: tuple[int, int]) -> list[DrawOp]:
     """Map ``overlay`` (wall mm) through ``projector_from_wall`` into draw operations in the
     pixels of a ``size = (width, height)`` projector frame (clipped; off-frame content dropped)."""
     m = np.asarray(projector_from_wall, dtype=np.float64)
     if m.shape != (3, 3) or not np.all(np.isfinite(m)):
         raise GeometryError(f"projector_from_wall must be a finite (3, 3) matrix, got {m.shape}")
     w, h = int(size[0]), int(size[1])
+    view = _view_box_mm(m, w, h)
     ops: list[DrawOp] = []
     for prim in overlay.primitives:
+        if view is not None:
+            b = _prim_box_mm(prim)
+            if b is not None and (b[0] > view[2] or b[2] < view[0] or b[1] > view[3] or b[3] < view[1]):
+                continue  # wholly outside the picture
         if isinstance(prim, Raster):
             op = _compile_raster(prim, m, w, h)
         elif isinstance(prim, Polygon):
@@ -359,12 +364,67 @@ def compile_overlay(
     return ops
 
 
+def _view_box_mm(m: np.ndarray, w: int, h: int) -> tuple[float, float, float, float] | None:
+    """The wall-mm box holding everything the picture shows, or ``None`` when the picture sees
+    the wall's horizon (then nothing is culled)."""
+    corners = np.array([[-1, -1], [w + 1, -1], [w + 1, h + 1], [-1, h + 1]], float)
+    try:
+        wall_from_projector = np.linalg.inv(m)
+    except np.linalg.LinAlgError:
+        return None
+    hom = corners @ wall_from_projector[:, :2].T + wall_from_projector[:, 2]
+    wz = hom[:, 2]
+    if not np.all(np.isfinite(hom)) or not (np.all(wz > 1e-12) or np.all(wz < -1e-12)):
+        return None
+    # w is affine over the picture, so one sign at its four corners means no point of it maps to
+    # infinity: the picture then maps onto a bounded convex quad of the wall
+    pts = hom[:, :2] / hom[:, 2:]
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+
+
+def _prim_box_mm(prim) -> tuple[float, float, float, float] | None:
+    """A primitive's wall-mm bounding box (cached on it; generous for text), or ``None``."""
+    cached = prim.__dict__.get("_box_mm")
+    key = id(getattr(prim, "points_mm", None) if not isinstance(prim, Text) else prim.anchor_mm)
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    if isinstance(prim, Polyline):
+        pad = prim.width_mm
+        lo, hi = prim.points_mm.min(axis=0) - pad, prim.points_mm.max(axis=0) + pad
+    elif isinstance(prim, Polygon):
+        pad = prim.outline_width_mm if prim.outline is not None else 0.0
+        lo, hi = prim.points_mm.min(axis=0) - pad, prim.points_mm.max(axis=0) + pad
+    elif isinstance(prim, Text):
+        hgt = prim.height_mm
+        lo = prim.anchor_mm - np.array([hgt, 2 * hgt])
+        hi = prim.anchor_mm + np.array([(len(prim.text) + 1) * hgt * 1.5, 2 * hgt])
+    elif isinstance(prim, Raster):
+        x0, y0, x1, y1 = prim.rect_mm
+        lo, hi = np.array([x0, y0]), np.array([x1, y1])
+    else:
+        return None
+    box = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+    prim.__dict__["_box_mm"] = (key, box)
+    return box
+
+
 def rasterize(ops: list[DrawOp], canvas: np.ndarray) -> np.ndarray:
     """Draw compiled operations onto ``canvas`` (BGR uint8, projector pixels) in place."""
     if canvas.ndim != 3 or canvas.shape[2] != 3 or canvas.dtype != np.uint8:
         raise GeometryError(f"canvas must be (H, W, 3) uint8, got {canvas.shape} {canvas.dtype}")
     for op in ops:
-        if op.kind == "polyline":
+        if op.kind == "polyline" and op.dashed:
+            # dashes as filled rectangles: several times cheaper than thick anti-aliased line
+            # pieces with round caps, and crisper
+            seg = np.asarray(op.paths_px, dtype=np.float64).reshape(-1, 2, 2)
+            d = seg[:, 1] - seg[:, 0]
+            n = np.stack([-d[:, 1], d[:, 0]], axis=1)
+            n *= (0.5 * op.thickness_px) / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-9)
+            quads = np.stack([seg[:, 0] + n, seg[:, 1] + n, seg[:, 1] - n, seg[:, 0] - n], axis=1)
+            fixed = np.round(quads * (1 << _SHIFT)).astype(np.int32)
+            cv2.fillPoly(canvas, list(fixed), op.color, cv2.LINE_AA, _SHIFT)
+        elif op.kind == "polyline":
             fixed = [f for f in (_to_fixed(p) for p in op.paths_px) if f is not None]
             if fixed:
                 cv2.polylines(canvas, fixed, op.closed, op.color, op.thickness_px, cv2.LINE_AA, _SHIFT)
@@ -391,7 +451,9 @@ def draw_overlay(overlay: Overlay, projector_from_wall: np.ndarray, canvas: np.n
     """Draw ``overlay`` onto ``canvas`` (BGR uint8, projector pixels) in place and return it."""
     if canvas.ndim != 3 or canvas.shape[2] != 3 or canvas.dtype != np.uint8:
         raise GeometryError(f"canvas must be (H, W, 3) uint8, got {canvas.shape} {canvas.dtype}")
-    return rasterize(compile_overlay(overlay, projector_from_wall, (canvas.shape[1], canvas.shape[0])), canvas)
+    return rasterize(
+        compile_overlay(overlay, projector_from_wall, (canvas.shape[1], canvas.shape[0])), canvas
+    )
 
 
 def _bbox(points: np.ndarray, pad: float, w: int, h: int) -> tuple[int, int, int, int] | None:
@@ -407,6 +469,7 @@ def _compile_polyline(prim: Polyline, m: np.ndarray, w: int, h: int) -> DrawOp |
     rect = (-float(w), -float(h), 2.0 * w, 2.0 * h)
     pieces: list[np.ndarray] = []
     closed_all = False
+    pad = thickness / 2 + 2
     for run in _clip_to_front(prim.points_mm, m, prim.closed):
         px = apply_homography(m, run)
         closed = prim.closed and len(run) == len(prim.points_mm)
@@ -415,18 +478,27 @@ def _compile_polyline(prim: Polyline, m: np.ndarray, w: int, h: int) -> DrawOp |
         for clipped in _clip_polyline_px(px, rect):
             whole = closed and len(clipped) == len(px)
             if prim.dashed:
-                pieces += _dash(clipped, 4.0 * thickness)
-            else:
+                dashes = _dash(clipped, 4.0 * thickness)
+                lo, hi = dashes.min(axis=1), dashes.max(axis=1)  # keep finite dashes on the picture
+                on = np.isfinite(dashes).all(axis=(1, 2))
+                on &= (hi[:, 0] >= -pad) & (lo[:, 0] <= w + pad) & (hi[:, 1] >= -pad) & (lo[:, 1] <= h + pad)
+                pieces += list(dashes[on])
+            elif len(clipped) >= 2 and np.all(np.isfinite(clipped)):
                 pieces.append(clipped[:-1] if whole else clipped)
                 closed_all = closed_all or whole
-    pieces = [p for p in pieces if len(p) >= 2 and np.all(np.isfinite(p))]
     if not pieces:
         return None
     box = _bbox(np.vstack(pieces), thickness / 2 + 2, w, h)
     if box is None:
         return None
     return DrawOp(
-        "polyline", prim.color, box, pieces, closed=closed_all and not prim.dashed, thickness_px=thickness
+        "polyline",
+        prim.color,
+        box,
+        pieces,
+        closed=closed_all and not prim.dashed,
+        thickness_px=thickness,
+        dashed=prim.dashed,
     )
 
 

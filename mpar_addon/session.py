@@ -42,9 +42,9 @@ from .projector_markers import MarkerTiles, Tile
 from .registration import (
     Detections,
     PlaneFit,
+    PoseConstrainedModel,
     TagDetector,
     check_gray,
-    PoseConstrainedModel,
     estimate_camera_from_wall,
     refine_corners,
     verify_codes,
@@ -301,7 +301,9 @@ class ProjectionSession:
         for p in polygons_mm or []:
             a = np.asarray(p, dtype=np.float64)
             if a.ndim != 2 or a.shape[1] != 2 or len(a) < 3 or not np.all(np.isfinite(a)):
-                raise GeometryError(f"a dark region must be a finite (K>=3, 2) polygon in wall mm, got {a.shape}")
+                raise GeometryError(
+                    f"a dark region must be a finite (K>=3, 2) polygon in wall mm, got {a.shape}"
+                )
             polys.append(a)
         self._dark_mm = polys
 
@@ -401,7 +403,9 @@ class ProjectionSession:
     def _estimate(self, dets: Detections) -> tuple[tuple[PlaneFit, PlaneFit, np.ndarray] | None, str]:
         cfg = self.config
         try:
-            fcw = estimate_camera_from_wall(self.layout, dets, self.intrinsics, cfg.reject_px, self._wall_model)
+            fcw = estimate_camera_from_wall(
+                self.layout, dets, self.intrinsics, cfg.reject_px, self._wall_model
+            )
         except GeometryError as e:
             return None, f"wall: {e}"
         try:
@@ -495,7 +499,11 @@ class ProjectionSession:
             dark = self._dark_polygons_px(pose, ops)
             if dark:
                 cv2.fillPoly(
-                    canvas, [np.round(q * 16).astype(np.int32).reshape(-1, 1, 2) for q in dark], (0, 0, 0), cv2.LINE_8, 4
+                    canvas,
+                    [np.round(q * 16).astype(np.int32).reshape(-1, 1, 2) for q in dark],
+                    (0, 0, 0),
+                    cv2.LINE_8,
+                    4,
                 )
         self.markers.stamp(canvas)
         display = DisplayList(self.projector_size, ops, dark, list(self.markers.tiles), self.markers.quiet_px)
@@ -509,7 +517,9 @@ class ProjectionSession:
         if not ops:
             return []
         boxes = np.array([op.bbox for op in ops], float)
-        quads = apply_homography(projector_from_wall, self._tag_mask_quads_mm.reshape(-1, 2)).reshape(-1, 4, 2)
+        quads = apply_homography(projector_from_wall, self._tag_mask_quads_mm.reshape(-1, 2)).reshape(
+            -1, 4, 2
+        )
         lo, hi = quads.min(axis=1), quads.max(axis=1)
         ok = np.all(np.isfinite(quads), axis=(1, 2)) & np.all(np.abs(quads) < 1e6, axis=(1, 2))
         touch = (

@@ -90,3 +90,20 @@ def test_file_round_trip(tmp_path, root):
     assert overlay_to_dict(overlay_from_dict(d)) == d
     with pytest.raises(ConfigError, match="not found"):
         load_overlay(tmp_path / "none.json")
+
+
+def test_compile_culls_content_outside_the_picture_only():
+    from mpar_addon.overlay import compile_overlay
+
+    # wall mm -> projector px: 1 px per mm, y flipped, picture 400 x 300 px = wall x 0..400, y 0..300
+    m = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 300.0], [0.0, 0.0, 1.0]])
+    inside = Polyline(np.array([[50.0, 50.0], [350.0, 50.0]]), (0, 255, 0), 4.0)
+    straddling = Polyline(np.array([[-500.0, 150.0], [100.0, 150.0]]), (0, 255, 0), 4.0)
+    outside = Polyline(np.array([[900.0, 50.0], [1200.0, 80.0]]), (0, 255, 0), 4.0)
+    far_text = Text("far", np.array([5000.0, 100.0]), 20.0)
+    ops = compile_overlay(Overlay([inside, straddling, outside, far_text]), m, (400, 300))
+    assert len(ops) == 2
+    xs = np.vstack(ops[1].paths_px)[:, 0]
+    assert xs.min() >= -400 and xs.max() == pytest.approx(100.0)
+    c = draw_overlay(Overlay([straddling]), m, np.zeros((300, 400, 3), np.uint8))
+    assert c[150, 50, 1] == 255 and c[150, 150, 1] == 0
