@@ -255,9 +255,14 @@ class MarkerTiles:
         return p[oy : oy + (y1 - y0), ox : ox + (x1 - x0)]
 
     def select(
-        self, projector_from_wall: np.ndarray | None, layout: TagLayout, margin_px: float = 8.0
+        self,
+        projector_from_wall: np.ndarray | None,
+        layout: TagLayout,
+        margin_px: float = 8.0,
+        avoid_mm: list[np.ndarray] | None = None,
     ) -> bool:
-        """Re-place the tiles clear of every printed tag; returns whether they changed."""
+        """Re-place the tiles clear of every printed tag (and of the ``avoid_mm`` wall polygons,
+        e.g. a handheld scanner kept dark); returns whether they changed."""
         if projector_from_wall is None or self.mode == "single" or not self.adaptive:
             return False
         key = id(layout)
@@ -273,6 +278,11 @@ class MarkerTiles:
         p = p[np.all(np.isfinite(p), axis=(1, 2))]
         lo = p.min(axis=1) - margin_px
         hi = p.max(axis=1) + margin_px
+        for poly in avoid_mm or []:
+            q = apply_homography(projector_from_wall, np.asarray(poly, dtype=np.float64))
+            if np.all(np.isfinite(q)):
+                lo = np.vstack([lo, q.min(axis=0) - margin_px])
+                hi = np.vstack([hi, q.max(axis=0) + margin_px])
 
         def overlaps(boxes: np.ndarray) -> np.ndarray:
             return (

@@ -296,7 +296,8 @@ class ProjectionSession:
 
     def set_dark_regions(self, polygons_mm) -> None:
         """Wall regions (polygons in wall mm, e.g. a handheld scanner's body and its tag) kept dark
-        in the projector frame like the printed tags, so content never lights them; ``[]`` clears."""
+        in the projector frame like the printed tags, so content never lights them (projected
+        markers are placed off them too); ``[]`` clears."""
         polys = []
         for p in polygons_mm or []:
             a = np.asarray(p, dtype=np.float64)
@@ -374,9 +375,9 @@ class ProjectionSession:
         pose = self._last_good if state != "blank" else None
 
         if state == "fresh":
-            self.markers.select(pose, self.layout)
+            self.markers.select(pose, self.layout, avoid_mm=self._dark_mm)
         elif self._rough is not None:
-            self.markers.select(self._rough, self.layout)
+            self.markers.select(self._rough, self.layout, avoid_mm=self._dark_mm)
         canvas, display = self._render(pose)
         stage["draw"] = _ms(t0)
         self.frame_index += 1

@@ -91,3 +91,28 @@ def test_camera_from_projector_against_ground_truth():
         apply_homography(fit.dst_from_src, grid) - apply_homography(truth.camera_from_projector, grid), axis=1
     )
     assert err.max() < 0.3, err.max()
+
+
+def test_select_keeps_tiles_off_regions_to_avoid():
+    layout = default_layout()
+    sim = SimRig(layout)
+    pose = random_pose(np.random.default_rng(5), layout, sim.rig)
+    pfw = sim.truth(pose).projector_from_wall
+    m = MarkerTiles((1920, 1080))
+    m.select(pfw, layout)
+    # a region (wall mm) over where the first tile is now shown
+    t = m.tiles[0]
+    box_px = np.array(
+        [
+            [t.x0, t.y0],
+            [t.x0 + t.size_px, t.y0],
+            [t.x0 + t.size_px, t.y0 + t.size_px],
+            [t.x0, t.y0 + t.size_px],
+        ],
+        float,
+    )
+    region = apply_homography(np.linalg.inv(pfw), box_px)
+    assert m.select(pfw, layout, avoid_mm=[region])  # moved
+    q = apply_homography(pfw, region)
+    for x0, y0, x1, y1 in m.tile_boxes():
+        assert not (q[:, 0].max() > x0 and q[:, 0].min() < x1 and q[:, 1].max() > y0 and q[:, 1].min() < y1)
