@@ -74,6 +74,8 @@ class SessionConfig:
     camera_gamma: the camera's encoding gamma (corners are measured in linear light).
     jump_mm: a new pose whose picture corners land further than this on the wall from the last
         pose's is a jump: it is shown only once the next frame confirms it (within ``jump_mm``).
+    jump_ref_fps: ``jump_mm`` is the allowance between frames this far apart (1/30 s); frames
+        further apart allow proportionally more, up to 4 times ``jump_mm``.
     confirm_first: also require confirmation of the very first pose (and after blanking).
     max_track_tags: between full detections, re-measure at most this many wall tags (spread
         over the view; every tag when 0): the pose rests on 64 corners either way.
@@ -93,6 +95,7 @@ class SessionConfig:
     reject_px: float = 1.5
     use_intrinsics: bool = True
     jump_mm: float = 60.0
+    jump_ref_fps: float = 30.0
     confirm_first: bool = False
     max_track_tags: int = 16
 
@@ -103,6 +106,14 @@ class SessionConfig:
             raise ConfigError(f"marker_mode must be 'tiles' or 'single', got {self.marker_mode!r}")
         if int(self.detect_every) < 1:
             raise ConfigError(f"detect_every must be >= 1, got {self.detect_every}")
+        for name in ("jump_mm", "jump_ref_fps", "max_rms_px", "reject_px", "camera_gamma"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and 0 < v < 1e6):
+                raise ConfigError(f"{name} must be a positive number below 1e6, got {v!r}")
+        if not (isinstance(self.max_track_tags, int) and self.max_track_tags >= 0):
+            raise ConfigError(f"max_track_tags must be an integer >= 0, got {self.max_track_tags!r}")
+        if not (0.0 <= float(self.min_marker_coverage) < 1.0):
+            raise ConfigError(f"min_marker_coverage must be in [0, 1), got {self.min_marker_coverage}")
 
     @classmethod
     def from_dict(cls, d: dict | None) -> SessionConfig:
@@ -441,13 +452,13 @@ class ProjectionSession:
 
     def _confirmed(self, projector_from_wall: np.ndarray, t_now: float) -> bool:
         """Whether a new estimate may be shown: close to the previous one (fresh or candidate)."""
-        ref = (
-            self._last_good
+        ref, ref_t = (
+            (self._last_good, self._last_good_t)
             if self._last_good is not None and t_now - self._last_good_t <= self.config.hold_s
-            else None
+            else (None, t_now)
         )
         if ref is None and self._candidate is not None and t_now - self._candidate[1] <= self.config.hold_s:
-            ref = self._candidate[0]
+            ref, ref_t = self._candidate
         self._candidate = (projector_from_wall, t_now)
         if ref is None:
             return not self.config.confirm_first
@@ -459,7 +470,10 @@ class ProjectionSession:
         except np.linalg.LinAlgError:
             return False
         moved = float(np.nanmax(np.linalg.norm(a - b, axis=1)))
-        return bool(np.isfinite(moved) and moved <= self.config.jump_mm)
+        # jump_mm is what the rig may move in one frame at jump_ref_fps; over a longer gap (a slow
+        # camera, frames held) it may have moved further, up to 4 frames' worth
+        frames = min(4.0, max(1.0, (t_now - ref_t) * self.config.jump_ref_fps))
+        return bool(np.isfinite(moved) and moved <= self.config.jump_mm * frames)
 
     def no_frame(self, timestamp_s: float, reason: str = "no camera frame") -> StepResult:
         """What to project while the camera gives nothing (dropped out, or a stage failed):

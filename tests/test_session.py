@@ -201,3 +201,35 @@ def test_dark_regions_stay_dark_and_last_frame_is_shared(rig):
     assert r.projector_frame[int(c[1]), int(c[0]), 2] == 255
     with pytest.raises(GeometryError):
         s.set_dark_regions([np.array([[0.0, 0.0], [1.0, np.nan], [2.0, 0.0]])])
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"jump_mm": 0.0},
+        {"jump_mm": 1e308},
+        {"jump_ref_fps": float("nan")},
+        {"max_rms_px": -1.0},
+        {"max_track_tags": -3},
+        {"min_marker_coverage": 1.5},
+    ],
+)
+def test_bad_numeric_settings_are_refused(bad):
+    with pytest.raises(ConfigError):
+        SessionConfig.from_dict(bad)
+
+
+def test_jump_allowance_grows_with_the_gap_between_frames(rig):
+    layout, sim = rig
+    pose = random_pose(np.random.default_rng(8), layout, sim.rig)
+    s = ProjectionSession(layout, SIZE, sim.rig.camera, line_overlay(), SessionConfig(jump_mm=60.0))
+    r = run_pose(s, sim, pose)
+    assert r.diag.state == "fresh"
+    ref = r.diag.projector_from_wall
+    shift = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    shift[0, 2] = 100.0  # the wall seen 100 mm to the side: more than one frame's 60 mm
+    moved = ref @ shift
+    s._last_good, s._last_good_t = ref, 10.0
+    assert not s._confirmed(moved, 10.0 + 1 / 30)  # next frame: a jump
+    s._last_good, s._last_good_t = ref, 10.0
+    assert s._confirmed(moved, 10.0 + 3 / 30)  # three frames' time: 180 mm allowed
