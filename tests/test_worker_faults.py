@@ -280,7 +280,9 @@ def test_output_client_gone_and_back(scene, frames):
 
     try:
         assert read_parts(3) >= 3
-        time.sleep(0.3)
+        deadline = time.monotonic() + 5  # the server notices the closed socket at its next send
+        while sink.stats()["clients"] and time.monotonic() < deadline:
+            time.sleep(0.05)
         assert sink.stats()["clients"] == 0
         pushed = sink.stats()["pushed"]
         assert read_parts(3) >= 3  # and comes back
