@@ -154,6 +154,9 @@ class TagLayout:
         return cls(tags)
 
 
+MAX_WALL_MM = 1e6  # 1 km: any wall coordinate beyond is a typo (and would overflow pixel maths)
+
+
 def validate_layout(layout: TagLayout) -> None:
     """Raise ``ConfigError`` naming the first problem of ``layout``."""
     if layout.family != FAMILY:
@@ -169,10 +172,14 @@ def validate_layout(layout: TagLayout) -> None:
         if t.id in seen:
             raise ConfigError(f"tag id {t.id} is used twice in the layout")
         seen.add(t.id)
-        if not (math.isfinite(t.size_mm) and t.size_mm > 0):
-            raise ConfigError(f"tag {t.id}: size_mm must be positive, got {t.size_mm}")
-        if not all(math.isfinite(v) for v in (*t.center_mm, t.rotation_deg)):
-            raise ConfigError(f"tag {t.id}: center_mm and rotation_deg must be finite")
+        if not (math.isfinite(t.size_mm) and 0 < t.size_mm <= MAX_WALL_MM):
+            raise ConfigError(
+                f"tag {t.id}: size_mm must be positive and at most {MAX_WALL_MM:g}, got {t.size_mm}"
+            )
+        if not all(math.isfinite(v) and abs(v) <= MAX_WALL_MM for v in (*t.center_mm, t.rotation_deg)):
+            raise ConfigError(
+                f"tag {t.id}: center_mm and rotation_deg must be finite and within +-{MAX_WALL_MM:g}"
+            )
 
 
 def load_layout(path: str | Path) -> TagLayout:

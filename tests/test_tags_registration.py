@@ -141,3 +141,19 @@ def test_verify_codes_tells_a_tag_from_its_neighbour(rendered):
     wrong = (dets.ids + 1) % 60  # each quad labelled as another tag of the grid
     assert verify_codes(lin, wrong, dets.corners).mean() < 0.1
     assert verify_codes(lin, np.zeros(0, int), np.zeros((0, 4, 2))).shape == (0,)
+
+
+@pytest.mark.parametrize(
+    "tag",
+    [
+        {"id": 1, "size_mm": 1e308, "center_mm": [0, 0]},
+        {"id": 1, "size_mm": 100, "center_mm": [1e308, 0]},
+        {"id": 1, "size_mm": 100, "center_mm": [0, 0], "rotation_deg": 1e300},
+    ],
+)
+def test_huge_layout_values_are_refused(tag):
+    from mpar_addon.errors import ConfigError
+    from mpar_addon.tags import TagLayout
+
+    with pytest.raises(ConfigError):
+        TagLayout.from_dict({"family": "tag36h11", "tags": [tag]})
