@@ -423,7 +423,8 @@ def rasterize(ops: list[DrawOp], canvas: np.ndarray) -> np.ndarray:
             n *= (0.5 * op.thickness_px) / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-9)
             quads = np.stack([seg[:, 0] + n, seg[:, 1] + n, seg[:, 1] - n, seg[:, 0] - n], axis=1)
             fixed = np.round(quads * (1 << _SHIFT)).astype(np.int32)
-            cv2.fillPoly(canvas, list(fixed), op.color, cv2.LINE_AA, _SHIFT)
+            for q in fixed:  # one call each: fillPoly on many polygons leaves their overlaps unfilled
+                cv2.fillConvexPoly(canvas, q, op.color, cv2.LINE_AA, _SHIFT)
         elif op.kind == "polyline":
             fixed = [f for f in (_to_fixed(p) for p in op.paths_px) if f is not None]
             if fixed:

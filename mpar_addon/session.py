@@ -512,13 +512,9 @@ class ProjectionSession:
             ops = compile_overlay(self._overlay, pose, self.projector_size)
             rasterize(ops, canvas)
             dark = self._dark_polygons_px(pose, ops)
-            if dark:
+            for q in dark:  # one call each: fillPoly on several polygons leaves overlaps unfilled
                 cv2.fillPoly(
-                    canvas,
-                    [np.round(q * 16).astype(np.int32).reshape(-1, 1, 2) for q in dark],
-                    (0, 0, 0),
-                    cv2.LINE_8,
-                    4,
+                    canvas, [np.round(q * 16).astype(np.int32).reshape(-1, 1, 2)], (0, 0, 0), cv2.LINE_8, 4
                 )
         self.markers.stamp(canvas)
         display = DisplayList(self.projector_size, ops, dark, list(self.markers.tiles), self.markers.quiet_px)

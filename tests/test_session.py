@@ -233,3 +233,30 @@ def test_jump_allowance_grows_with_the_gap_between_frames(rig):
     assert not s._confirmed(moved, 10.0 + 1 / 30)  # next frame: a jump
     s._last_good, s._last_good_t = ref, 10.0
     assert s._confirmed(moved, 10.0 + 3 / 30)  # three frames' time: 180 mm allowed
+
+
+def test_overlapping_dark_regions_are_all_dark(rig):
+    # OpenCV's fillPoly on several polygons fills their overlap by even-odd: it must not be lit
+    layout, sim = rig
+    pose = random_pose(np.random.default_rng(2), layout, sim.rig)
+    truth = sim.truth(pose)
+    wall = apply_homography(np.linalg.inv(truth.projector_from_wall), np.array([[960.0, 540.0]]))[0]
+    from mpar_addon.overlay import Polygon
+
+    big = np.array([[-2000.0, -2000.0], [6000.0, -2000.0], [6000.0, 5000.0], [-2000.0, 5000.0]])
+    s = ProjectionSession(layout, SIZE, sim.rig.camera, Overlay([Polygon(big, (0, 0, 255))]))
+    sq = np.array([[-60.0, -60.0], [60.0, -60.0], [60.0, 60.0], [-60.0, 60.0]])
+    s.set_dark_regions([wall + sq, wall + sq + [30.0, 0.0]])  # overlapping
+    r = run_pose(s, sim, pose)
+    assert r.diag.state == "fresh"
+    c = apply_homography(truth.projector_from_wall, (wall + [15.0, 0.0])[None])[0]  # in both
+    assert r.projector_frame[int(c[1]), int(c[0])].max() == 0
+
+
+def test_dashes_meeting_at_a_corner_leave_no_hole():
+    from mpar_addon.overlay import draw_overlay
+
+    m = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 300.0], [0.0, 0.0, 1.0]])
+    line = Polyline(np.array([[50.0, 150.0], [98.0, 150.0], [98.0, 250.0]]), (0, 255, 0), 12.0, dashed=True)
+    c = draw_overlay(Overlay([line]), m, np.zeros((300, 400, 3), np.uint8))
+    assert c[147, 96, 1] == 255  # where the last dash of one segment meets the first of the next
