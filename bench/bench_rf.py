@@ -44,35 +44,19 @@ from mpar_addon.geometry import apply_homography, normalize_homography  # noqa: 
 from mpar_addon.overlay import draw_overlay  # noqa: E402
 from mpar_addon.rf_detect import DesignedElement, compare_with_design, polyline_distance, sample_segment  # noqa: E402
 from mpar_addon.rf_fusion import MapGeometry, TwoFrameFusion, WallMap  # noqa: E402
+from mpar_addon.rf_live import make_simulated  # noqa: E402
 from mpar_addon.rf_pipeline import ScanPipeline  # noqa: E402
 from mpar_addon.rf_sensor import ScannerTagDetector, sensor_from_image  # noqa: E402
-from mpar_addon.rf_sources import DEFAULT_SWEEP_RECT, SimulatedScanner, SweepSimulator  # noqa: E402
+from mpar_addon.rf_sources import DEFAULT_SWEEP_RECT, SimulatedScanner, SweepSimulator, default_design  # noqa: E402
 
 SWEEP_RECT = DEFAULT_SWEEP_RECT
 MAP_RECT = (1250.0, 550.0, 2350.0, 1450.0)
 
 
 def designed_model() -> list[DesignedElement]:
-    """The as-designed model of the wall of :func:`rf_sources.default_scene`, with two deliberate
-    disagreements: the heating pipe was built 45 mm right of its design, the conduit not at all."""
-    return [
-        DesignedElement(
-            "water 16 mm", np.array([[1350.0, 1120.0, -22.0], [2250.0, 1100.0, -22.0]]), guid="design-water"
-        ),
-        DesignedElement(
-            "heating 24 mm",
-            np.array([[1615.0, 640.0, -48.0], [1627.0, 1360.0, -48.0]]),
-            guid="design-heating",
-        ),
-        DesignedElement(
-            "drain 40 mm", np.array([[1850.0, 640.0, -78.0], [2080.0, 1360.0, -78.0]]), guid="design-drain"
-        ),
-        DesignedElement(
-            "conduit 20 mm",
-            np.array([[1480.0, 1000.0, -30.0], [2120.0, 1000.0, -30.0]]),
-            guid="design-conduit",
-        ),
-    ]
+    """The as-designed model of the wall (:func:`rf_sources.default_design`): the heating pipe was
+    built 45 mm right of its design, the conduit not at all."""
+    return default_design()
 
 
 def match_pipes(dets, pipes, max_dist_mm=30.0, max_angle_deg=10.0):
@@ -155,7 +139,16 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="out/bench_rf")
+    ap.add_argument("--skip-live", action="store_true", help="leave out the live path on the session")
+    ap.add_argument("--live-only", action="store_true", help="only the live path on the session")
     args = ap.parse_args(argv)
+    if args.live_only:
+        out_dir = Path(args.out)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        live = bench_live(args.frames, args.seed, out_dir)
+        print(f"reproduce: .venv/bin/python bench/bench_rf.py --live-only --frames {args.frames} --seed {args.seed} --out {args.out}")
+        print("targets: " + "; ".join(f"{k}: {'met' if v else 'NOT MET'}" for k, v in live.items()))
+        return 0
     n = args.frames
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -446,6 +439,7 @@ def main(argv=None) -> int:
     atomic_write_image(out_dir / "rf_projector_frame.png", canvas)
     default.save(out_dir / "rf_scan.rfmap.npz")
     default.write_log(out_dir / "rf_scan.json", "rf_fused_map.png")
+    live_checks = {} if args.skip_live else bench_live(n, args.seed, out_dir)
     print()
     print(f"picture: {png} (and the projector's last frame: {out_dir / 'rf_projector_frame.png'})")
     print(f"reproduce: .venv/bin/python bench/bench_rf.py --frames {n} --seed {args.seed} --out {args.out}")
@@ -456,24 +450,129 @@ def main(argv=None) -> int:
         "no false pipe": not false,
         "drift <= 2 mm after 300 frames": n >= 300 and max(drift["map"]["first"], probe_drift["map"]) <= 2.0,
         "scan path <= 5 ms median": float(np.median(alone["total"])) <= 5.0,
+        **live_checks,
     }
     print("targets: " + "; ".join(f"{k}: {'met' if v else 'NOT MET'}" for k, v in checks.items()))
     return 0
 
 
+def bench_live(n: int, seed: int, out_dir: Path) -> dict[str, bool]:
+    """The live path: the real ProjectionSession on the simulated rig registers every camera frame
+    (the scanner rendered in it at its pose, the wall and the scanner lit by the previous
+    projector frame), the pipeline takes the session's registration and frame, the overlay and
+    the scanner's dark region go back into the session.  Prints accuracy and the scan path's
+    cost on top of the session step against a reference measured in the same loop."""
+    designed = designed_model()
+    live, src = make_simulated(n, seed, designed=designed, map_rect_mm=MAP_RECT)
+    p = live.pipeline
+    ref_img = np.random.default_rng(1).random(p.spec.shape).astype(np.float32)
+    rows = []
+    reference, session_ms, draw_ms = [], [], []
+    best = {"d": np.inf, "frame": None, "k": -1}
+    centre = np.array([(SWEEP_RECT[0] + SWEEP_RECT[2]) / 2, (SWEEP_RECT[1] + SWEEP_RECT[3]) / 2])
+    t_run = time.perf_counter()
+    load0 = os.getloadavg()
+    for image, t in src:
+        k = src.index
+        t0 = time.perf_counter()
+        cv2.warpPerspective(ref_img, p.map.geometry.map_from_wall, (1920, 1080))
+        reference.append((time.perf_counter() - t0) * 1e3)
+        t0 = time.perf_counter()
+        st = live.step(image, t, src.sensor_frame(t))
+        step_ms = (time.perf_counter() - t0) * 1e3
+        src.observe_output(st.projector_frame.copy())
+        session_ms.append(step_ms - st.stage_ms["total"])
+        draw_ms.append(st.diag.stage_ms.get("draw", float("nan")))
+        if st.scan.fused:
+            rows.append(st.stage_ms)
+            if k > n // 2:  # the picture: a frame whose picture is centred near the scanned area
+                truth = src.truth()
+                w, h = src.rig.projector.size
+                mid = apply_homography(np.linalg.inv(truth.projector_from_wall), np.array([[w / 2, h / 2]]))[0]
+                d = float(np.linalg.norm(mid - centre))
+                if d < best["d"]:
+                    best = {"d": d, "frame": st.projector_frame.copy(), "k": k}
+    wall_s = time.perf_counter() - t_run
+    load1 = os.getloadavg()
+    per, missed, false = match_pipes(p.detections(), src.pipes)
+    print()
+    print(
+        f"live path on the session ({n} frames, seed {seed}; real ProjectionSession on the simulated rig, "
+        f"closed loop; {wall_s:.0f} s with rendering):"
+    )
+    print(
+        f"  frames fused {p.n_fused}/{n}; skipped {dict(p.skipped)}; scanner tag: "
+        + ", ".join(f"{k} {v}" for k, v in sorted(live.tracker.counts.items()))
+    )
+    cells = []
+    for j, pipe in enumerate(src.pipes):
+        if j in per:
+            r = per[j]
+            cells.append(f"{pipe.name.split()[0]} {r['dist']:5.2f} | {r['cover']:.0%} | {r['depth_err']:+5.1f} | {r['conf']:.2f}")
+        else:
+            cells.append(f"{pipe.name.split()[0]}   MISSED")
+    print("  detection (mean centreline distance mm | coverage | depth error mm | confidence): " + "; ".join(cells)
+          + f"; missed {len(missed)}, false {len(false)}")  # fmt: skip
+    for c in p.comparisons():
+        det = c.detection.id if c.detection else "-"
+        el = c.element.name if c.element else "-"
+        off = f" offset {c.offset_mm:.1f} mm" if math.isfinite(c.offset_mm) else ""
+        print(f"    {c.status:11s} detection {det:4s} design {el}{off}")
+    ref = float(np.median(reference))
+    print(
+        f"  scan path per fused frame on top of the session step (median ms over {len(rows)} frames; reference "
+        f"warpPerspective 21x21 -> 1920x1080 = {ref:.2f} ms in the same loop; load average {load0[0]:.1f} at start, "
+        f"{load1[0]:.1f} at end):"
+    )
+    for key in ("tag", "chain", "fusion", "detect", "overlay"):
+        v = np.array([r[key] for r in rows])
+        print(f"    {key:28s} {np.median(v):7.3f}   ({np.median(v) / ref:.3f} x ref)   mean {v.mean():.3f}   p90 {np.percentile(v, 90):.3f}")
+    four = np.array([r["tag"] + r["chain"] + r["fusion"] + r["detect"] for r in rows])
+    total = np.array([r["total"] for r in rows])
+    for label, v in (("tag + chain + fusion + detect", four), ("total (with the overlay)", total)):
+        print(f"    {label:28s} {np.median(v):7.3f}   ({np.median(v) / ref:.3f} x ref)   mean {v.mean():.3f}   p90 {np.percentile(v, 90):.3f}")
+    print(
+        f"    (session step itself: {np.median(session_ms):.2f} ms median, of which drawing {np.nanmedian(draw_ms):.2f} ms "
+        f"= {np.median(session_ms) / ref:.2f} x ref; detection runs every {p.detect_every} fused frames)"
+    )
+    if best["frame"] is not None:
+        atomic_write_image(out_dir / "rf_live_projector_frame.png", best["frame"])
+        print(f"  projector frame {best['k']} of the live run: {out_dir / 'rf_live_projector_frame.png'}")
+    draw_picture(out_dir / "rf_live_fused_map.png", None, None, None, src.pipes, src.targets, designed,
+                 panels=[("live path on the session", p, p.fused_map())])  # fmt: skip
+    print(f"  live fused map: {out_dir / 'rf_live_fused_map.png'}")
+    return {
+        "live: each pipe within 10 mm": bool(per) and all(r["dist"] <= 10.0 for r in per.values()),
+        "live: no missed pipe": not missed,
+        "live: no false pipe": not false,
+        "live scan path (tag+chain+fusion+detect) <= 5 ms median": float(np.median(four)) <= 5.0,
+        "live scan path with overlay <= 5 ms median": float(np.median(total)) <= 5.0,
+    }
+
+
 def draw_picture(
-    path, default: ScanPipeline, two_frame: ScanPipeline, wall_from_projector_true, pipes, targets, designed
+    path,
+    default: ScanPipeline | None,
+    two_frame: ScanPipeline | None,
+    wall_from_projector_true,
+    pipes,
+    targets,
+    designed,
+    panels: list | None = None,
 ) -> None:
-    """Side by side: global map | two-frame fusion, each with detections and ground truth."""
-    panels = []
-    for title, p, m in (
-        ("global wall map (default)", default, default.fused_map()),
-        (
-            "two-frame fusion (paper)",
-            two_frame,
-            two_frame.two_frame.to_wall_map(default.map.geometry, wall_from_projector_true),
-        ),
-    ):
+    """Side by side: global map | two-frame fusion (or the given ``panels`` of ``(title,
+    pipeline, map)``), each with detections and ground truth."""
+    if panels is None:
+        panels = [
+            ("global wall map (default)", default, default.fused_map()),
+            (
+                "two-frame fusion (paper)",
+                two_frame,
+                two_frame.two_frame.to_wall_map(default.map.geometry, wall_from_projector_true),
+            ),
+        ]
+    images = []
+    for title, p, m in panels:
         scale = 2  # px per map px
         img = cv2.resize(m.to_bgr(), None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
         px_from_wall = np.diag([scale, scale, 1.0]) @ m.geometry.map_from_wall
@@ -516,8 +615,9 @@ def draw_picture(
                 img, tuple(P(tgt.center_mm[None, :2])[0, 0]), 10 * 16, (255, 255, 255), 1, cv2.LINE_AA, 4
             )
         cv2.putText(img, title, (14, 34), cv2.FONT_HERSHEY_SIMPLEX, 0.9, (255, 255, 255), 2, cv2.LINE_AA)
-        panels.append(img)
-    width = sum(pp.shape[1] for pp in panels) + 10
+        images.append(img)
+    panels = images
+    width = sum(pp.shape[1] for pp in panels) + 10 * (len(panels) - 1)
     items = [((255, 255, 255), "truth (dashed)"), ((255, 210, 40), "as designed (dashed)"), ((80, 255, 80), "detected, agrees"),
              ((0, 160, 255), "detected, offset from design"), ((60, 60, 255), "detected, not in design")]  # fmt: skip
     rows, x, y = [], 14, 0
@@ -533,7 +633,9 @@ def draw_picture(
         cv2.line(legend, (x, cy - 6), (x + 30, cy - 6), col, 3, cv2.LINE_AA)
         cv2.putText(legend, txt, (x + 38, cy), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (230, 230, 230), 1, cv2.LINE_AA)
     sep = np.full((panels[0].shape[0], 10, 3), 60, np.uint8)
-    top = np.hstack([panels[0], sep, panels[1]])
+    top = panels[0]
+    for pp in panels[1:]:
+        top = np.hstack([top, sep, pp])
     atomic_write_image(path, np.vstack([top, legend]))
 
 

@@ -193,7 +193,7 @@ def _refine_once(
     d = edge / np.maximum(length, 1e-9)[..., None]
     nx, ny = d[..., 1], -d[..., 0]
     # outward: away from the quad's centre
-    out = (start + 0.5 * edge - corners.mean(axis=1, keepdims=True))
+    out = start + 0.5 * edge - corners.mean(axis=1, keepdims=True)
     sign = np.where(nx * out[..., 0] + ny * out[..., 1] < 0, -1.0, 1.0)
     nx, ny = nx * sign, ny * sign
 

@@ -49,6 +49,7 @@ __all__ = [
     "sensor_window",
     "interframe_homography",
     "colorize",
+    "color_scale",
 ]
 
 FUSION_RULES = ("latest", "max", "mean")
@@ -156,12 +157,14 @@ class _Grid:
         )
         return True
 
-    def value(self) -> np.ndarray:
-        """``(H, W)`` float32 fused response, 0 where never observed."""
+    def value(self, bbox: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """``(H, W)`` float32 fused response, 0 where never observed (of the window ``bbox`` =
+        ``(x0, y0, x1, y1)`` px only, when given)."""
+        acc = self.acc if bbox is None else self.acc[bbox[1] : bbox[3], bbox[0] : bbox[2]]
         if self.rule == "mean":
-            w = self.acc[..., 1]
-            return np.where(w > _EPS, self.acc[..., 0] / np.maximum(w, _EPS), 0.0).astype(np.float32)
-        return np.where(self.acc[..., 1] > _EPS, self.acc[..., 0], 0.0).astype(np.float32)
+            w = acc[..., 1]
+            return np.where(w > _EPS, acc[..., 0] / np.maximum(w, _EPS), 0.0).astype(np.float32)
+        return np.where(acc[..., 1] > _EPS, acc[..., 0], 0.0).astype(np.float32)
 
     def weight(self) -> np.ndarray:
         """``(H, W)`` float32 accumulated observation weight."""
@@ -293,9 +296,27 @@ class WallMap(_Fused):
         """``(x0, y0, x1, y1)`` map px (exclusive ends) around everything written, or ``None``."""
         return self._grid.bbox
 
-    def to_bgr(self, vmax: float | None = None) -> np.ndarray:
-        """``(H, W, 3)`` uint8 false-colour image of the map (black where unobserved)."""
-        return colorize(self.value(), self.weight(), vmax)
+    def to_bgr(
+        self,
+        vmax: float | None = None,
+        bbox: tuple[int, int, int, int] | None = None,
+        vmin: float | None = None,
+    ) -> np.ndarray:
+        """``(H, W, 3)`` uint8 false-colour image of the map (black where unobserved); of the
+        window ``bbox`` = ``(x0, y0, x1, y1)`` px only, when given (with the default scale, the
+        same pixels as the whole map's image there when the window holds everything observed,
+        e.g. :meth:`observed_bbox`)."""
+        if bbox is None:
+            return colorize(self.value(), self.weight(), vmax, vmin=vmin)
+        x0, y0, x1, y1 = (int(v) for v in bbox)
+        return colorize(self._grid.value((x0, y0, x1, y1)), self._grid.acc[y0:y1, x0:x1, 1], vmax, vmin=vmin)
+
+    def color_scale(self) -> tuple[float, float]:
+        """``(vmin, vmax)`` of :meth:`to_bgr`'s default scale over everything observed."""
+        b = self.observed_bbox()
+        if b is None:
+            return 0.0, 1.0
+        return color_scale(self._grid.value(b), self._grid.acc[b[1] : b[3], b[0] : b[2], 1])
 
     # -- persistence ----------------------------------------------------------------------
 
@@ -495,12 +516,28 @@ def interframe_homography(
     return estimate_homography(prev, now)
 
 
+def color_scale(value: np.ndarray, weight: np.ndarray, min_weight: float = 1e-3) -> tuple[float, float]:
+    """``(vmin, vmax)`` of :func:`colorize`'s default scale: the 5th and 99.5th percentiles of
+    the observed pixels (``(0, 1)`` when none is)."""
+    v = np.asarray(value, np.float32)
+    seen = np.asarray(weight) > min_weight
+    if not seen.any():
+        return 0.0, 1.0
+    lo, hi = np.percentile(v[seen], [5.0, 99.5])
+    return float(lo), float(hi)
+
+
 def colorize(
-    value: np.ndarray, weight: np.ndarray, vmax: float | None = None, min_weight: float = 1e-3
+    value: np.ndarray,
+    weight: np.ndarray,
+    vmax: float | None = None,
+    min_weight: float = 1e-3,
+    vmin: float | None = None,
 ) -> np.ndarray:
     """False-colour ``(H, W, 3)`` uint8 of a fused response (inferno; black = no light, unobserved).
 
-    ``vmax`` defaults to the 99.5th percentile of the observed pixels.
+    ``vmax`` / ``vmin`` default to the 99.5th / 5th percentile of the observed pixels
+    (:func:`color_scale`).
     """
     v = np.asarray(value, np.float32)
     if v.ndim != 2 or np.shape(weight) != v.shape:
@@ -508,9 +545,10 @@ def colorize(
             f"value and weight must be equal (H, W) arrays, got {v.shape} and {np.shape(weight)}"
         )
     seen = np.asarray(weight) > min_weight
-    if vmax is None:
-        vmax = float(np.percentile(v[seen], 99.5)) if seen.any() else 1.0
-    vmin = float(np.percentile(v[seen], 5.0)) if seen.any() else 0.0
+    if vmax is None or vmin is None:
+        lo, hi = color_scale(v, weight, min_weight)
+        vmax = hi if vmax is None else vmax
+        vmin = lo if vmin is None else vmin
     span = max(vmax - vmin, 1e-6)
     u8 = np.clip((v - vmin) * (255.0 / span), 0, 255).astype(np.uint8)
     out = cv2.applyColorMap(u8, cv2.COLORMAP_INFERNO)

@@ -43,6 +43,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from .errors import ConfigError, GeometryError, ScanError
@@ -57,6 +58,7 @@ from .rf_sensor import (
     ScannerTagDetector,
     SensorFrame,
     scan_geometry,
+    scanner_polygon_mm,
     validate_sensor_image,
 )
 from .rig import Intrinsics
@@ -124,10 +126,7 @@ class ScanResult:
         does not cover the scanner's tag; ``None`` when the frame had no placement."""
         if self.geometry is None:
             return None
-        bw, bh = spec.body_mm[0] / 2 + margin_mm, spec.body_mm[1] / 2 + margin_mm
-        body = np.array([[-bw, bh], [bw, bh], [bw, -bh], [-bw, -bh]])
-        m = self.geometry.wall_from_sensor
-        return body @ m[:2, :2].T + m[:2, 2]
+        return scanner_polygon_mm(spec, self.geometry.wall_from_sensor, margin_mm)
 
 
 def _default_rect(layout: TagLayout | None, margin_mm: float = 150.0) -> tuple[float, float, float, float]:
@@ -236,6 +235,12 @@ class ScanPipeline:
             None  # two-frame's last aligned frame
         )
         self._last_projector_from_wall: np.ndarray | None = None
+        self._live_overlay: tuple[tuple, Overlay] | None = None
+        self._live_comps: tuple[list, list] | None = None
+        self._live_img: tuple | None = None  # (key, full-map BGR image, n_fused at rescale, (vmin, vmax))
+        self._live_changed: tuple[int, int, int, int] | None = None
+        #: the live overlay's map colour scale is refreshed every this many fused frames
+        self.live_rescale_every = 10
 
     @property
     def rule(self) -> str:
@@ -246,6 +251,11 @@ class ScanPipeline:
     def _skip(self, code: str, msg: str, t: float, stage: dict, corners=None, geom=None) -> ScanResult:
         self.skipped[code] += 1
         return ScanResult("skipped", code, msg, t, geom, corners, self._detections, stage)
+
+    def skip_frame(self, reason_code: str, reason: str, timestamp_s: float) -> ScanResult:
+        """Count a frame the caller could not give to :meth:`process` (e.g. no sensor frame came
+        with the camera frame) as skipped; nothing is fused."""
+        return self._skip(str(reason_code), str(reason), float(timestamp_s), {})
 
     def process(
         self,
@@ -353,10 +363,9 @@ class ScanPipeline:
         else:
             ok = self.map.add(image, geom.wall_from_image, weight, depth, t)
             if ok:
-                r, c = self.map.last_roi, self._changed
-                self._changed = (
-                    r if c is None else (min(c[0], r[0]), min(c[1], r[1]), max(c[2], r[2]), max(c[3], r[3]))
-                )
+                r = self.map.last_roi
+                self._changed = _union(self._changed, r)
+                self._live_changed = _union(self._live_changed, r)
         stage["fusion"] = stage.get("fusion", 0.0) + _ms(t0)
         if not ok:
             return self._skip("outside_map", "scan lies outside the map area", t, stage, corners, geom)
@@ -452,21 +461,35 @@ class ScanPipeline:
         return _iso_utc(self.started_utc, self.last_timestamp_s)
 
     def overlay(
-        self, show_map: bool = True, label_height_mm: float = 22.0, map_gain: float = 0.75
+        self,
+        show_map: bool = True,
+        label_height_mm: float = 22.0,
+        map_gain: float = 0.75,
+        live: bool = False,
     ) -> Overlay:
         """The scan as wall content: the fused map (a Raster over its observed part, dimmed by
         ``map_gain``), the detections coloured by their agreement with the design (green agrees,
         orange offset, red unexpected; with a dark edge, so that they stand out on the map) with
         depth and confidence labels, and the designed elements dashed (cyan, red where missing,
-        grey where not scanned)."""
+        grey where not scanned).
+
+        ``live``: for every frame of a live scan -- the live detections of the last
+        :meth:`process` (no full detection pass), and the same overlay again while nothing new
+        was fused."""
+        key = (self.n_fused, bool(show_map), float(label_height_mm), float(map_gain))
+        if live and self._live_overlay is not None and self._live_overlay[0] == key:
+            return self._live_overlay[1]
         prims: list = []
         m = self.fused_map()
         bbox = m.observed_bbox()
         if show_map and bbox is not None:
             x0, y0, x1, y1 = bbox
-            img = m.to_bgr()[y0:y1, x0:x1]
-            if map_gain != 1.0:
-                img = np.clip(img.astype(np.float32) * map_gain, 0, 255).astype(np.uint8)
+            if live and self.two_frame is None:
+                img = self._live_map_image(bbox, float(map_gain))
+            else:
+                img = m.to_bgr(bbox=bbox)
+                if map_gain != 1.0:
+                    img = cv2.convertScaleAbs(img, alpha=float(map_gain))
             g = m.geometry
             s = g.mm_per_px
             rect = (
@@ -476,7 +499,13 @@ class ScanPipeline:
                 g.rect_mm[3] - y0 * s,
             )
             prims.append(Raster(img, rect, "rf_map"))
-        comps = self.comparisons()
+        if live:  # the live detections change only when detection ran
+            if self._live_comps is None or self._live_comps[0] is not self._detections:
+                comps = compare_with_design(list(self._detections), self.designed, self._scanned)
+                self._live_comps = (self._detections, comps)
+            comps = self._live_comps[1]
+        else:
+            comps = self.comparisons()
         for c in comps:
             if c.element is not None and c.element.kind == "line":
                 color = {"missing": _RED, "not_scanned": _GREY}.get(c.status, _CYAN)
@@ -505,7 +534,35 @@ class ScanPipeline:
             if c.status in ("offset", "unexpected") and self.designed:
                 label += " !" if c.status == "offset" else " ?"
             prims.append(Text(label, anchor, label_height_mm, color, "rf_detections"))
-        return Overlay(prims, "rf_scan")
+        out = Overlay(prims, "rf_scan")
+        if live:
+            self._live_overlay = (key, out)
+        return out
+
+    def _live_map_image(self, bbox: tuple[int, int, int, int], gain: float) -> np.ndarray:
+        """The map's false-colour image over ``bbox`` for the live overlay, updated where the
+        scans since the last call wrote (their ROIs), with a colour scale refreshed every
+        ``live_rescale_every`` fused frames (then the whole image is recoloured)."""
+        g = self.map.geometry
+        key = (gain,)
+        stale = (
+            self._live_img is None
+            or self._live_img[0] != key
+            or self.n_fused - self._live_img[2] >= self.live_rescale_every
+        )
+        if stale:
+            vmin, vmax = self.map.color_scale()
+            img = np.zeros((*g.shape, 3), np.uint8)
+            x0, y0, x1, y1 = bbox
+            img[y0:y1, x0:x1] = cv2.convertScaleAbs(self.map.to_bgr(vmax, bbox, vmin), alpha=gain)
+            self._live_img = (key, img, self.n_fused, (vmin, vmax))
+        elif self._live_changed is not None:
+            img, (vmin, vmax) = self._live_img[1], self._live_img[3]
+            x0, y0, x1, y1 = self._live_changed
+            img[y0:y1, x0:x1] = cv2.convertScaleAbs(self.map.to_bgr(vmax, self._live_changed, vmin), alpha=gain)
+        self._live_changed = None
+        x0, y0, x1, y1 = bbox
+        return self._live_img[1][y0:y1, x0:x1].copy()
 
     # -- persistence ----------------------------------------------------------------------
 
@@ -778,6 +835,21 @@ def replay(recording, pipeline: ScanPipeline | None = None, **pipeline_kw) -> Sc
         if recording.camera is None:
             raise ScanError(f"recording {recording.path} has no camera intrinsics: pass a pipeline")
         pipeline_kw.setdefault("started_utc", recording.started_utc)
+        meta = recording.meta or {}
+        if "layout" not in pipeline_kw and "map_rect_mm" not in pipeline_kw:
+            # where the map lies: the wall's layout or the map rectangle, when the recorder wrote them
+            if isinstance(meta.get("layout"), dict):
+                try:
+                    pipeline_kw["layout"] = TagLayout.from_dict(meta["layout"])
+                except ConfigError as e:
+                    raise ScanError(f"recording {recording.path}: its layout is malformed ({e})") from None
+            elif meta.get("map_rect_mm") is not None:
+                pipeline_kw["map_rect_mm"] = tuple(float(v) for v in meta["map_rect_mm"])
+            else:
+                raise ScanError(
+                    f"recording {recording.path} names neither the wall's tag layout nor a map "
+                    "rectangle (meta 'layout' / 'map_rect_mm'): pass layout= or map_rect_mm="
+                )
         pipeline = ScanPipeline(recording.camera, recording.spec, **pipeline_kw)
     for sf, cam in recording.pairs():
         if cam is None:
@@ -863,6 +935,13 @@ def detections_to_records(
             }
         )
     return out
+
+
+def _union(a, b):
+    """Union of two ``(x0, y0, x1, y1)`` boxes, either may be ``None``."""
+    if a is None or b is None:
+        return b if a is None else a
+    return (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
 
 
 def _ms(t0: float) -> float:

@@ -55,6 +55,9 @@ __all__ = [
     "tag_object_points",
     "camera3d_from_tag3d",
     "scan_geometry",
+    "camera_from_tag_plane",
+    "tag_corners_on_wall",
+    "scanner_polygon_mm",
     "rigid2d_fit",
     "validate_sensor_image",
 ]
@@ -428,11 +431,7 @@ def scan_geometry(
         camera_from_sensor = plane_homography(intrinsics, camera3d_from_sensor3d)
         wall_from_sensor = _unit22(_inv3(camera_from_wall) @ camera_from_sensor)
     else:
-        # The tag plane is the wall plane lifted by the thickness: same rotation, shifted origin.
-        r, t = camera3d_from_wall3d[:3, :3], camera3d_from_wall3d[:3, 3]
-        camera_from_tagplane = intrinsics.K @ np.column_stack(
-            [r[:, 0], r[:, 1], t + r[:, 2] * spec.thickness_mm]
-        )
+        camera_from_tagplane = camera_from_tag_plane(intrinsics, camera3d_from_wall3d, spec.thickness_mm)
         corners_on_plane = apply_homography(_inv3(camera_from_tagplane), corners)
         if not np.all(np.isfinite(corners_on_plane)):
             raise ScanError("scanner tag corners do not back-project onto the wall")
@@ -466,6 +465,35 @@ def scan_geometry(
         scale,
         tag_pose,
     )
+
+
+def camera_from_tag_plane(
+    intrinsics: Intrinsics, camera3d_from_wall3d: np.ndarray, thickness_mm: float
+) -> np.ndarray:
+    """3x3: wall mm (x, y) on the plane ``thickness_mm`` in front of the wall -> camera px.
+
+    The tag of a scanner pressed flat on the wall lies in that plane: same rotation as the wall,
+    origin shifted along the wall's normal (not normalised; ``apply_homography`` does not care).
+    """
+    r, t = camera3d_from_wall3d[:3, :3], camera3d_from_wall3d[:3, 3]
+    return intrinsics.K @ np.column_stack([r[:, 0], r[:, 1], t + r[:, 2] * float(thickness_mm)])
+
+
+def tag_corners_on_wall(spec: ScannerSpec, wall_from_sensor: np.ndarray) -> np.ndarray:
+    """``(4, 2)`` wall mm of the back tag's corners (aruco order) for a scanner placed by
+    ``wall_from_sensor`` (3x3 rigid), as seen along the wall's normal."""
+    tag = tag_object_points(spec.tag_size_mm)[:, :2] @ _rot2(spec.tag_rotation_deg).T + spec.tag_center_mm
+    m = np.asarray(wall_from_sensor, dtype=np.float64)
+    return tag @ m[:2, :2].T + m[:2, 2]
+
+
+def scanner_polygon_mm(spec: ScannerSpec, wall_from_sensor: np.ndarray, margin_mm: float = 15.0) -> np.ndarray:
+    """``(4, 2)`` wall mm: the scanner's back face (``spec.body_mm`` centred on the sensor, grown
+    by ``margin_mm``) for a scanner placed by ``wall_from_sensor`` (3x3 rigid)."""
+    bw, bh = spec.body_mm[0] / 2 + margin_mm, spec.body_mm[1] / 2 + margin_mm
+    body = np.array([[-bw, bh], [bw, bh], [bw, -bh], [-bw, -bh]])
+    m = np.asarray(wall_from_sensor, dtype=np.float64)
+    return body @ m[:2, :2].T + m[:2, 2]
 
 
 def _inv3(m: np.ndarray) -> np.ndarray:
@@ -563,13 +591,20 @@ class ScannerTagDetector:
                 return c + [x0, y0]
         return None
 
-    def detect(self, frame: np.ndarray) -> np.ndarray | None:
+    def detect(self, frame: np.ndarray, near_px: np.ndarray | None = None) -> np.ndarray | None:
         """``(4, 2)`` float64 camera px of the tag's corners (aruco order), or ``None`` if not seen.
 
         ``frame``: ``(H, W)`` grey or ``(H, W, 3)`` BGR uint8.  A tag last seen smaller than
         ``upscale_below_px`` is searched for in its window enlarged 2x (aruco misses tags of under
-        ~30 px; enlarging a small window is cheap).
+        ~30 px; enlarging a small window is cheap).  ``near_px``: ``(4, 2)`` camera px where the
+        caller expects the tag (e.g. predicted from its motion); the window is centred there.
         """
+        if near_px is not None:
+            near = np.asarray(near_px, dtype=np.float64)
+            if near.shape != (4, 2):
+                raise ScanError(f"near_px must have shape (4, 2), got {near.shape}")
+            if np.all(np.isfinite(near)):
+                self._last = near
         img = np.asarray(frame)
         if img.ndim == 3 and img.shape[2] == 3:
             img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)

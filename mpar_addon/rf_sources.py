@@ -53,6 +53,9 @@ __all__ = [
     "default_scene",
     "SimFrame",
     "SweepSimulator",
+    "default_design",
+    "render_scanner_on_rig",
+    "LiveSweepSource",
     "simulate_recording",
     "CameraRecord",
     "Recording",
@@ -545,6 +548,257 @@ class SweepSimulator:
     def frames(self, render: bool = True) -> Iterator[SimFrame]:
         for k in range(self.n_frames):
             yield self.frame(k, render)
+
+
+def default_design() -> list:
+    """The as-designed model of the wall of :func:`default_scene`
+    (:class:`~mpar_addon.rf_detect.DesignedElement`), with two deliberate disagreements: the
+    heating pipe was built 45 mm right of its design, the conduit not at all."""
+    from .rf_detect import DesignedElement
+
+    return [
+        DesignedElement("water 16 mm", np.array([[1350.0, 1120.0, -22.0], [2250.0, 1100.0, -22.0]]), guid="design-water"),
+        DesignedElement("heating 24 mm", np.array([[1615.0, 640.0, -48.0], [1627.0, 1360.0, -48.0]]), guid="design-heating"),
+        DesignedElement("drain 40 mm", np.array([[1850.0, 640.0, -78.0], [2080.0, 1360.0, -78.0]]), guid="design-drain"),
+        DesignedElement("conduit 20 mm", np.array([[1480.0, 1000.0, -30.0], [2120.0, 1000.0, -30.0]]), guid="design-conduit"),
+    ]  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------
+# The scanner on the simulated rig, lit by the projector (the live path's source)
+
+
+def render_scanner_on_rig(
+    frame_bgr: np.ndarray,
+    simrig,
+    truth,
+    wall_from_sensor: np.ndarray,
+    spec: ScannerSpec,
+    projector_frame: np.ndarray | None = None,
+    rng: np.random.Generator | None = None,
+    cover_tag: bool = False,
+) -> np.ndarray:
+    """Add the scanner, pressed on the wall, to a camera frame of :class:`mpar_addon.sim.SimRig`.
+
+    The scanner's back face (``spec.body_mm``, dark plastic, with the tag and its one-cell white
+    margin) lies ``thickness_mm`` in front of the wall, placed by ``wall_from_sensor`` (3x3
+    rigid, mm).  It is rendered like the rig renders the wall: in linear light, lit by the
+    rig's ambient light plus ``projector_frame`` (8-bit BGR, what the projector shows; it reaches
+    the back face at the projector's pixels for that plane, so content drawn over the scanner
+    lights its tag), cells sampled at the rig's supersampling, area-averaged, blurred, then
+    composed over the frame, gamma-encoded and given the rig's sensor noise.  The scanner hides
+    the wall behind it (tags included).  ``cover_tag``: a hand over the tag (dark, no code).
+
+    Args:
+        frame_bgr: ``(H, W, 3)`` uint8 camera frame of ``simrig.render`` at the same pose.
+        simrig: the :class:`~mpar_addon.sim.SimRig` (rig, lighting, blur, gamma, noise).
+        truth: :class:`~mpar_addon.sim.SimTruth` of the pose.
+
+    Returns:
+        a new ``(H, W, 3)`` uint8 frame.
+    """
+    from .rig import invert_rigid, rigid
+
+    cam, proj = simrig.rig.camera, simrig.rig.projector
+    h, w = frame_bgr.shape[:2]
+    if frame_bgr.shape != (cam.height, cam.width, 3) or frame_bgr.dtype != np.uint8:
+        raise ConfigError(f"camera frame must be ({cam.height}, {cam.width}, 3) uint8, got {frame_bgr.shape}")
+    out = frame_bgr.copy()
+    wall3d_from_back3d = wall3d_from_sensor3d_rigid(np.asarray(wall_from_sensor, np.float64)) @ rigid(
+        np.eye(3), [0.0, 0.0, spec.thickness_mm]
+    )
+    camera_from_back = plane_homography(cam, invert_rigid(truth.wall3d_from_camera3d) @ wall3d_from_back3d)
+    projector_from_back = plane_homography(proj, invert_rigid(truth.wall3d_from_projector3d) @ wall3d_from_back3d)
+    bw, bh = spec.body_mm
+    body = np.array([[-bw / 2, bh / 2], [bw / 2, bh / 2], [bw / 2, -bh / 2], [-bw / 2, -bh / 2]])
+    body_px = apply_homography(camera_from_back, body)
+    if not np.all(np.isfinite(body_px)):
+        return out
+    pad = int(math.ceil(3 * simrig.blur_px)) + 2
+    x0, y0 = (max(0, int(math.floor(v)) - pad) for v in body_px.min(axis=0))
+    x1 = min(w, int(math.ceil(body_px[:, 0].max())) + pad + 1)
+    y1 = min(h, int(math.ceil(body_px[:, 1].max())) + pad + 1)
+    if x1 <= x0 or y1 <= y0:
+        return out
+    s = simrig.supersample
+    roihi_from_camera = np.array([[s, 0, (s - 1) / 2.0 - s * x0], [0, s, (s - 1) / 2.0 - s * y0], [0, 0, 1.0]])
+    roihi_from_back = roihi_from_camera @ camera_from_back
+    size_hi = ((x1 - x0) * s, (y1 - y0) * s)
+    alpha = np.zeros(size_hi[::-1], np.uint8)
+    fixed = np.round(apply_homography(roihi_from_back, body) * 16).astype(np.int32).reshape(-1, 1, 2)
+    cv2.fillPoly(alpha, [fixed], 255, cv2.LINE_8, 4)
+    albedo = np.full(size_hi[::-1], 0.03, np.float32)  # dark plastic
+    if not cover_tag:
+        # tag cells with a one-cell white margin: pixel i of the 10 x 10 image spans
+        # x in [(i - 5), (i - 4)] cells of tag_size / 8 (tag frame: x right, y up)
+        c = spec.tag_size_mm / 8.0
+        a = math.radians(spec.tag_rotation_deg)
+        ca, sa = math.cos(a), math.sin(a)
+        back_from_tag = np.array([[ca, -sa, spec.tag_center_mm[0]], [sa, ca, spec.tag_center_mm[1]], [0, 0, 1.0]])
+        tag_from_cells = np.array([[c, 0.0, (0.5 - 5.0) * c], [0.0, -c, (5.0 - 0.5) * c], [0, 0, 1.0]])
+        cells = np.where(tag_image(spec.tag_id, 1, 1) > 127, 0.8, 0.04).astype(np.float32)
+        cv2.warpPerspective(
+            cells, roihi_from_back @ back_from_tag @ tag_from_cells, size_hi, dst=albedo,
+            flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_TRANSPARENT,
+        )  # fmt: skip
+    pf = projector_frame
+    if pf is None:
+        light = np.zeros((*size_hi[::-1], 3), np.float32)
+    else:
+        if pf.shape != (proj.height, proj.width, 3) or pf.dtype != np.uint8:
+            raise ConfigError(f"projector frame must be ({proj.height}, {proj.width}, 3) uint8, got {pf.shape}")
+        lit = cv2.warpPerspective(
+            pf, roihi_from_back @ np.linalg.inv(projector_from_back), size_hi,
+            flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0,
+        )  # fmt: skip
+        light = _PROJECTOR_LINEAR[lit]
+    a_hi = alpha.astype(np.float32) * np.float32(1 / 255)
+    radiance = (np.float32(simrig.ambient) + np.float32(simrig.projector_gain) * light) * (albedo * a_hi)[..., None]
+    roi_size = (x1 - x0, y1 - y0)
+    radiance = cv2.resize(radiance, roi_size, interpolation=cv2.INTER_AREA)
+    a_lo = cv2.resize(a_hi, roi_size, interpolation=cv2.INTER_AREA)
+    if simrig.blur_px > 0:
+        radiance = cv2.GaussianBlur(radiance, (0, 0), simrig.blur_px)
+        a_lo = cv2.GaussianBlur(a_lo, (0, 0), simrig.blur_px)
+    a_lo = a_lo[..., None]
+    g = float(simrig.gamma)
+    wall_lin = np.power(out[y0:y1, x0:x1].astype(np.float32) * np.float32(1 / 255), g)
+    composed = wall_lin * (1.0 - a_lo) + radiance
+    enc = np.power(np.clip(composed, 0.0, 1.0), 1.0 / g) * 255.0
+    if simrig.noise_sigma > 0:
+        rng = rng if rng is not None else np.random.default_rng()
+        # the wall part keeps the noise it has; the scanner's part gets its own
+        enc = enc + rng.standard_normal(enc.shape).astype(np.float32) * np.float32(simrig.noise_sigma) * a_lo
+    out[y0:y1, x0:x1] = np.clip(np.rint(enc), 0, 255).astype(np.uint8)
+    return out
+
+
+_PROJECTOR_LINEAR = ((np.arange(256) / 255.0) ** 2.2).astype(np.float32)  # as SimRig's projector
+
+
+class LiveSweepSource:
+    """The simulated rig with a scanner sweeping the wall, as a camera frame source for the session.
+
+    Each :meth:`read` renders the camera frame at the rig's next pose (the projector moving along
+    :func:`mpar_addon.sim.trajectory`) showing the wall lit by the last projector frame
+    (:meth:`observe_output`, the closed loop: each camera frame sees the previous projector
+    frame) and the scanner pressed on the wall at its next place of :func:`raster_sweep`
+    (:func:`render_scanner_on_rig`); the scanner's RF frame sensed there is
+    :meth:`sensor_frame`.  Timestamps are on a virtual clock (``frame / fps``), shared by the
+    camera and sensor frames.  ``truth()`` and ``wall_from_sensor_true()`` are the ground truth of
+    the frame last returned.  Same interface as :class:`mpar_addon.sim.SimSource`.
+
+    Args:
+        n_frames, seed, spec, pipes, targets, sweep_rect, pass_spacing_mm, layout, rig, fps,
+            scanner_kw: as :class:`SweepSimulator`.
+        sim_options: keyword arguments of :class:`mpar_addon.sim.SimRig` (noise, blur, supersample...).
+        covered_frames: frame indices in which a hand covers the scanner's tag.
+    """
+
+    virtual_clock = True
+
+    def __init__(
+        self,
+        n_frames: int = 300,
+        seed: int = 0,
+        spec: ScannerSpec | None = None,
+        pipes: Sequence[HiddenPipe] | None = None,
+        targets: Sequence[HiddenTarget] | None = None,
+        sweep_rect: tuple[float, float, float, float] = DEFAULT_SWEEP_RECT,
+        pass_spacing_mm: float = 85.0,
+        layout=None,
+        rig=None,
+        fps: float = 30.0,
+        sim_options: dict | None = None,
+        scanner_kw: dict | None = None,
+        covered_frames: Sequence[int] = (),
+    ):
+        from .frames import Frame
+        from .sim import SimRig
+
+        if int(n_frames) < 2:
+            raise ConfigError(f"a sweep needs at least 2 frames, got {n_frames}")
+        self._Frame = Frame
+        self.sweep = SweepSimulator(
+            n_frames, seed, spec, pipes, targets, sweep_rect, pass_spacing_mm, layout, rig,
+            fps=fps, scanner_kw=scanner_kw,
+        )  # fmt: skip
+        sw = self.sweep
+        self.layout, self.spec, self.pipes, self.targets = sw.layout, sw.spec, sw.pipes, sw.targets
+        self.sim = SimRig(sw.layout, sw.rig, seed=seed, **(sim_options or {}))
+        self.rig = self.sim.rig
+        self.poses = sw.poses
+        self.fps = float(fps)
+        self.covered_frames = {int(k) for k in covered_frames}
+        self._rng = np.random.default_rng(seed + 303)
+        self._k = 0
+        self._output: np.ndarray | None = None
+        self._truth = None
+        self._sensor: SensorFrame | None = None
+        self._ended = False
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    @property
+    def ended(self) -> bool:
+        return self._ended
+
+    @property
+    def index(self) -> int:
+        """Index of the frame last returned (-1 before the first)."""
+        return self._k - 1
+
+    def observe_output(self, projector_frame: np.ndarray) -> None:
+        self._output = projector_frame
+
+    def truth(self):
+        return self._truth
+
+    def wall_from_sensor_true(self) -> np.ndarray | None:
+        return None if self._k == 0 else self.sweep.wall_from_sensor[self._k - 1]
+
+    def sensor_frame(self, timestamp_s: float | None = None) -> SensorFrame | None:
+        """The RF frame sensed with the camera frame last returned (``timestamp_s`` is ignored:
+        the simulated scanner and camera are triggered together)."""
+        return self._sensor
+
+    def read(self, timeout_s: float | None = None):
+        if self._ended or self._k >= len(self.poses):
+            self._ended = True
+            return None
+        k = self._k
+        pose = self.poses[k]
+        truth = self.sim.truth(pose)
+        image = self.sim.render(pose, self._output)
+        image = render_scanner_on_rig(
+            image, self.sim, truth, self.sweep.wall_from_sensor[k], self.spec, self._output, self._rng,
+            cover_tag=k in self.covered_frames,
+        )  # fmt: skip
+        t = k / self.fps
+        self._sensor = self.sweep.scanner.sense(self.sweep.wall_from_sensor[k], t)
+        self._truth = truth
+        self._k += 1
+        return self._Frame(image, t)
+
+    def __iter__(self):
+        while True:
+            f = self.read()
+            if f is None:
+                return
+            yield f
+
+    def close(self) -> None:
+        self._ended = True
+
+    def stats(self) -> dict:
+        return {"ended": self._ended, "frames": self._k}
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def simulate_recording(
