@@ -2,7 +2,8 @@
 
 Paper §4.2 on the loop of §3.  Per camera frame (:meth:`LiveScan.step`)::
 
-    session.step(frame, t)          -> projector frame; camera_from_wall, camera_from_projector
+    session.step(frame, t, before_draw=scan stage)   the scan stage runs once the frame's pose is
+        decided, before the session draws, on the session's own frame:
     the scanner's back tag in the session's own frame (its grey / linear-light image and its
         detections):  in the session's full detection (every ``detect_every`` frames), else
         tracked -- predicted from its last placements on the wall through this frame's
@@ -11,16 +12,15 @@ Paper §4.2 on the loop of §3.  Per camera frame (:meth:`LiveScan.step`)::
         prediction; not confirmed -> the frame is skipped (never fused at a guessed pose)
     pipeline.process(corners, sensor frame, camera_from_wall, projector_from_camera)
                                     -> fused wall map, live detections (equation 5)
-    session.set_overlay(base + pipeline.overlay(live=True))     from the next projector frame on
+    session.set_overlay(base + pipeline.overlay(live=True))     drawn into this projector frame
     session.set_dark_regions([scanner footprint])               idem
 
-Timing of the dark region: the overlay and dark regions set after frame ``k`` are drawn into
-projector frame ``k + 1``, which the camera (and the scanner's tag) sees at frame ``k + 2``; so
+Timing of the dark region: projector frame ``k`` is drawn with the scanner's placement measured
+in camera frame ``k`` and is seen by the camera (and lights the scanner) at frame ``k + 1``; so
 the region kept dark is the scanner's footprint grown by ``dark_margin_mm`` plus how far it
-moves in ``lead_frames`` (3: two, and one of slack) frames at its recent speed (in any direction: it turns round at
-the end of a pass).  While the
-scanner is not seen the last region stays dark for ``dark_hold_s``, so content does not light
-the tag while it is being re-acquired.
+moves in ``lead_frames`` (3: one, and two of slack) frames at its recent speed (in any direction:
+it turns round at the end of a pass).  While the scanner is not seen the last region stays dark
+for ``dark_hold_s``, so content does not light the tag while it is being re-acquired.
 
 Frames (conventions of :mod:`mpar_addon.geometry`): ``wall_from_sensor`` 3x3 rigid mm; camera
 pixels OpenCV; the scanner's tag corners ``(4, 2)`` camera px in aruco order.
@@ -39,7 +39,7 @@ import numpy as np
 
 from .errors import ConfigError, GeometryError
 from .geometry import apply_homography
-from .overlay import Overlay, Polygon, Polyline, Text
+from .overlay import Overlay, Polyline, Text
 from .registration import Detections, refine_corners, verify_codes
 from .rf_detect import DesignedElement
 from .rf_pipeline import ScanPipeline, ScanResult
@@ -347,7 +347,7 @@ class LiveScan:
         base_overlay: the content shown besides the scan (the as-designed model).
         tracker: a :class:`ScannerTagTracker` (default: made from the pipeline's scanner).
         dark_margin_mm: margin around the scanner's back face kept dark.
-        lead_frames: how many frames of motion the dark region covers (3: the 2 of the module doc and one of slack for the hand turning).
+        lead_frames: how many frames of motion the dark region covers (3: the 1 of the module doc and two of slack for the hand turning).
         dark_hold_s: how long the last dark region stays while the scanner is not seen.
     """
 
@@ -394,8 +394,19 @@ class LiveScan:
     def step(self, frame: np.ndarray, timestamp_s: float, sensor_frame: SensorFrame | None) -> LiveStep:
         """One camera frame and the sensor frame taken with it (``None``: none came)."""
         t = float(timestamp_s)
-        res = self.session.step(frame, t)
-        d = res.diag
+        box: dict = {}
+
+        def scan_stage(d) -> None:  # runs inside the session step, before it draws
+            box["scan"], box["stage"] = self._scan(d, t, sensor_frame)
+
+        res = self.session.step(frame, t, before_draw=scan_stage)
+        scan, stage = box["scan"], box["stage"]
+        self.results.append(scan)
+        return LiveStep(res, scan, self.tracker.how, stage)
+
+    def _scan(self, d, t: float, sensor_frame: SensorFrame | None):
+        """The scan path on the session's frame: tag, chain, fusion, detection, overlay.  Runs
+        before the session draws, so the content and dark region it sets show in this frame."""
         if self._last_t is not None and t > self._last_t:
             self._dt = t - self._last_t
         self._last_t = t
@@ -440,16 +451,10 @@ class LiveScan:
             self._apply_overlay()
         stage["overlay"] = (time.perf_counter() - t0) * 1e3
         stage["total"] = stage["tag"] + stage["chain"] + stage["fusion"] + stage["detect"] + stage["overlay"]
-        self.results.append(scan)
-        return LiveStep(res, scan, self.tracker.how, stage)
+        return scan, stage
 
     def _apply_overlay(self) -> None:
-        # The dark region also goes in as the overlay's last primitive, a black polygon: the
-        # session's own masking fills its dark regions and the printed tags' masks in one
-        # cv2.fillPoly call, which leaves where two of them overlap unfilled (even-odd rule),
-        # and the scanner is often over a printed tag.
-        dark = [Polygon(q, (0, 0, 0), layer="rf_scanner_dark") for q in self._dark]
-        self.session.set_overlay(self.base.extend(self._scan_overlay).extend(Overlay(dark)))
+        self.session.set_overlay(self.base.extend(self._scan_overlay))
 
     def _set_dark(self, scan: ScanResult, t: float) -> None:
         # The footprint grown by how far the scanner may have moved by the time the frame is seen

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -325,8 +326,18 @@ class ProjectionSession:
 
     # -- the step -----------------------------------------------------------------------------
 
-    def step(self, frame: np.ndarray, timestamp_s: float | None = None) -> StepResult:
-        """Process one camera frame; return the projector frame to show and the diagnostics."""
+    def step(
+        self,
+        frame: np.ndarray,
+        timestamp_s: float | None = None,
+        before_draw: Callable[[Diagnostics], None] | None = None,
+    ) -> StepResult:
+        """Process one camera frame; return the projector frame to show and the diagnostics.
+
+        ``before_draw(diag)``, when given, runs once the frame's pose is decided and before the
+        projector frame is drawn: a stage working on the same camera frame (``last_gray``,
+        ``last_linear``, ``last_detections``) may set the overlay and dark regions shown in it.
+        """
         t_now = time.perf_counter() if timestamp_s is None else float(timestamp_s)
         if not math.isfinite(t_now):
             raise GeometryError(f"timestamp must be finite, got {timestamp_s}")
@@ -384,14 +395,6 @@ class ProjectionSession:
             age = t_now - self._last_good_t
             state = "held" if self._last_good is not None and age <= self.config.hold_s else "blank"
         pose = self._last_good if state != "blank" else None
-
-        if state == "fresh":
-            self.markers.select(pose, self.layout, avoid_mm=self._dark_mm)
-        elif self._rough is not None:
-            self.markers.select(self._rough, self.layout, avoid_mm=self._dark_mm)
-        canvas, display = self._render(pose)
-        stage["draw"] = _ms(t0)
-        self.frame_index += 1
         diag = Diagnostics(
             state=state,
             projector_from_wall=None if pose is None else pose.copy(),
@@ -408,6 +411,21 @@ class ProjectionSession:
             reason=reason,
             stage_ms=stage,
         )
+        stage["draw"] = _ms(t0)
+        if before_draw is not None:
+            # e.g. the RF scan path: it measures on this same camera frame and sets the content
+            # and dark regions this very projector frame shows (no frame of lag)
+            t1 = time.perf_counter()
+            before_draw(diag)
+            stage["before_draw"] = _ms(t1)
+        t0 = time.perf_counter()
+        if state == "fresh":
+            self.markers.select(pose, self.layout, avoid_mm=self._dark_mm)
+        elif self._rough is not None:
+            self.markers.select(self._rough, self.layout, avoid_mm=self._dark_mm)
+        canvas, display = self._render(pose)
+        stage["draw"] += _ms(t0)
+        self.frame_index += 1
         return StepResult(canvas, diag, display)
 
     # -- internals ----------------------------------------------------------------------------

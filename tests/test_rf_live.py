@@ -117,10 +117,10 @@ def test_live_sweep_detects_the_pipes(live_run):
 
 def test_projector_frame_is_dark_over_the_scanner(live_run):
     live, source, steps, records = live_run
-    # projector frame k is drawn with the dark region from frame k - 1's placement: check the
-    # frames where the scanner was placed at k - 1 (after a loss, the first frame cannot know)
+    # projector frame k is drawn with the dark region from frame k's own placement (the scan
+    # stage runs inside the session step, before it draws): check every frame placed at k
     fused = {r["k"] for r in records if r["scan"].fused}
-    checked = [r for r in records if "inside_max" in r and r["k"] - 1 in fused and r["k"] >= 5]
+    checked = [r for r in records if "inside_max" in r and r["k"] in fused and r["k"] >= 5]
     assert len(checked) > 40
     assert max(r["inside_max"] for r in checked) <= 8, [
         (r["k"], r["inside_max"]) for r in checked if r["inside_max"] > 8
