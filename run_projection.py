@@ -587,18 +587,28 @@ def run(args: argparse.Namespace | Settings) -> dict:
             raise ConfigError(
                 f"scene projector size {scene.projector_size} differs from the rig's {rig.projector.size}"
             )
+        sim_options = dict(scene.sim)
+        if scene.camera_distortion is not None:  # the simulated camera is the scene's camera
+            sim_options.setdefault("camera_distortion", scene.camera_distortion)
         src_opts = {
             "layout": scene.layout,
             "rig": rig,
             "frames": frames,
             "seed": st.seed,
-            "sim_options": scene.sim,
+            "sim_options": sim_options,
         }
         intrinsics = scene.camera_intrinsics or rig.camera
     else:
         intrinsics = scene.camera_intrinsics
     overlay = make_overlay(scene)
-    session = ProjectionSession(scene.layout, scene.projector_size, intrinsics, overlay, cfg)
+    session = ProjectionSession(
+        scene.layout,
+        scene.projector_size,
+        intrinsics,
+        overlay,
+        cfg,
+        camera_distortion=scene.camera_distortion,
+    )
     if st.observer:
         match = [o for o in scene.observers if o.name == st.observer]
         if not match:
@@ -782,7 +792,9 @@ def run_scan(
             from mpar_addon.evaluate import summarize
 
             e = summarize(np.concatenate(res.errors_mm))
-            print(f"registration error on the wall vs ground truth: RMS {e['rms_mm']:.3f} mm, max {e['max_mm']:.3f} mm")
+            print(
+                f"registration error on the wall vs ground truth: RMS {e['rms_mm']:.3f} mm, max {e['max_mm']:.3f} mm"
+            )
         how = live.tracker.counts
         print(
             f"scanner tag: in the session's detection {how['detected']}, tracked {how['tracked']}, "

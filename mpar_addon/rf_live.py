@@ -160,6 +160,8 @@ class ScannerTagTracker:
             )
         self.spec = spec
         self.intrinsics = intrinsics
+        #: ideal pinhole camera px -> px in the frame (the session's lens model; identity without)
+        self.distort: Callable[[np.ndarray], np.ndarray] = lambda p: p
         self.max_age_s = float(max_age_s)
         self.max_shift_px = float(max_shift_px)
         self.search_every = max(1, int(search_every))
@@ -207,7 +209,7 @@ class ScannerTagTracker:
             return None
         camera3d_from_wall3d = pose_from_homography(self.intrinsics, camera_from_wall)
         h = camera_from_tag_plane(self.intrinsics, camera3d_from_wall3d, self.spec.thickness_mm)
-        quad = apply_homography(h, tag_corners_on_wall(self.spec, pred))
+        quad = self.distort(apply_homography(h, tag_corners_on_wall(self.spec, pred)))
         return quad if np.all(np.isfinite(quad)) else None
 
     def find(
@@ -373,6 +375,7 @@ class LiveScan:
         self.pipeline = pipeline
         self.base = base_overlay if base_overlay is not None else Overlay()
         self.tracker = tracker or ScannerTagTracker(pipeline.spec, intr, session.config.camera_gamma)
+        self.tracker.distort = session.distort_px  # predictions (ideal pinhole px) -> frame px
         self.dark_margin_mm = float(dark_margin_mm)
         self.lead_frames = float(lead_frames)
         self.dark_hold_s = float(dark_hold_s)
@@ -418,6 +421,8 @@ class LiveScan:
             corners = self.tracker.find(
                 t, self.session.last_gray, self.session.last_linear, self.session.last_detections, cfw
             )
+            if corners is not None:  # measured in the frame as the lens shows it
+                corners = self.session.undistort_px(corners)
         stage["tag"] = (time.perf_counter() - t0) * 1e3
         pfc = None
         if d.camera_from_projector is not None:

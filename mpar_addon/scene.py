@@ -11,7 +11,8 @@ Written by the Blender extension's "export scene" operator or by hand; read by
                 or "layout_path": "demo_layout.json",
       "projector": {"width": 1920, "height": 1080},
       "camera": {"intrinsics": {"fx": .., "fy": .., "cx": .., "cy": .., "width": 1280, "height": 720},
-                 "gamma": 2.2},                                   (optional)
+                 "gamma": 2.2, "distortion": [k1, k2, p1, p2, k3]},   (optional; the distortion
+                                                                  also from the rig's camera_distortion)
       "rig": {RigModel.to_dict()},                                (optional: the simulator's rig)
       "wall": {"origin_m": [..], "x_axis": [..], "normal": [..]}, (optional: where the wall is in the world)
       "overlay": {"primitives": [...]} or "overlay_path": "pipes_overlay.json",
@@ -58,6 +59,7 @@ class Scene:
     projector_size: tuple[int, int] = (1920, 1080)
     camera_intrinsics: Intrinsics | None = None
     camera_gamma: float = 2.2
+    camera_distortion: np.ndarray | None = None
     rig: RigModel | None = None
     wall: WallFrame | None = None
     overlay: Overlay = field(default_factory=Overlay)
@@ -80,6 +82,8 @@ class Scene:
         cam: dict = {"gamma": self.camera_gamma}
         if self.camera_intrinsics is not None:
             cam["intrinsics"] = self.camera_intrinsics.to_dict()
+        if self.camera_distortion is not None:
+            cam["distortion"] = [float(v) for v in self.camera_distortion]
         d["camera"] = cam
         if self.rig is not None:
             d["rig"] = self.rig.to_dict()
@@ -139,6 +143,22 @@ def scene_from_dict(data, base_dir: Path | None = None, where: str = "scene") ->
         if not (math.isfinite(gamma) and 0.5 <= gamma <= 4.0):
             raise ConfigError(f"camera gamma {gamma} is out of range (0.5..4)")
         rig = RigModel.from_dict(data["rig"]) if data.get("rig") else None
+        # the calibration (python -m mpar_addon.calibrate) saves the rig's camera_distortion
+        dist_raw = cam.get("distortion", (data.get("rig") or {}).get("camera_distortion"))
+        distortion = None
+        if dist_raw is not None:
+            try:
+                distortion = np.asarray(dist_raw, dtype=np.float64).reshape(-1)
+            except (TypeError, ValueError):
+                raise ConfigError("camera distortion must be 5 numbers (k1, k2, p1, p2, k3)") from None
+            if (
+                distortion.shape != (5,)
+                or not np.all(np.isfinite(distortion))
+                or np.any(np.abs(distortion) > 100)
+            ):
+                raise ConfigError("camera distortion must be 5 finite numbers (k1, k2, p1, p2, k3)")
+            if not np.any(distortion):
+                distortion = None
         wall = WallFrame.from_dict(data["wall"]) if data.get("wall") else None
         overlay_path = data.get("overlay_path")
         if overlay_path:
@@ -168,20 +188,21 @@ def scene_from_dict(data, base_dir: Path | None = None, where: str = "scene") ->
     except (TypeError, ValueError, KeyError, AttributeError) as e:
         raise ConfigError(f"{where}: malformed value ({type(e).__name__}: {e})") from None
     return Scene(
-        layout,
-        size,
-        intr,
-        gamma,
-        rig,
-        wall,
-        overlay,
-        overlay_path,
-        ifc,
-        observers,
-        session,
-        sim,
-        str(data.get("name", "")),
-        base,
+        layout=layout,
+        projector_size=size,
+        camera_intrinsics=intr,
+        camera_gamma=gamma,
+        camera_distortion=distortion,
+        rig=rig,
+        wall=wall,
+        overlay=overlay,
+        overlay_path=overlay_path,
+        ifc=ifc,
+        observers=observers,
+        session=session,
+        sim=sim,
+        name=str(data.get("name", "")),
+        base_dir=base,
     )
 
 

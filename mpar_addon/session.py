@@ -218,6 +218,10 @@ class ProjectionSession:
             ``camera_from_wall`` to a rigid pose.
         overlay: an :class:`~mpar_addon.overlay.Overlay` (wall mm) or an :class:`OverlayProvider`.
         config: :class:`SessionConfig`.
+        camera_distortion: the camera's lens distortion ``(k1, k2, p1, p2, k3)`` from its
+            calibration (``python -m mpar_addon.calibrate``), with its intrinsics: corners are
+            measured in the frame as it is, then undistorted, so every homography of the session
+            (``camera_from_wall``, ``camera_from_projector``) is in ideal pinhole pixels.
     """
 
     def __init__(
@@ -227,12 +231,25 @@ class ProjectionSession:
         camera_intrinsics: Intrinsics | None = None,
         overlay: Overlay | OverlayProvider | None = None,
         config: SessionConfig | None = None,
+        camera_distortion=None,
     ):
         if not layout.tags:
             raise ConfigError("the tag layout has no tags: nothing defines the wall frame")
         self.layout = layout
         self.config = config or SessionConfig()
         self.intrinsics = camera_intrinsics if self.config.use_intrinsics else None
+        self.camera_distortion: np.ndarray | None = None
+        if camera_distortion is not None:
+            dist = np.asarray(camera_distortion, dtype=np.float64).reshape(-1)
+            if dist.shape != (5,) or not np.all(np.isfinite(dist)) or np.any(np.abs(dist) > 100):
+                raise ConfigError(
+                    f"camera distortion must be 5 finite coefficients (k1 k2 p1 p2 k3), got {camera_distortion!r}"
+                )
+            if np.any(dist != 0):
+                if camera_intrinsics is None:
+                    raise ConfigError("camera distortion needs the camera's intrinsics")
+                self.camera_distortion = dist
+        self._K = camera_intrinsics.K if camera_intrinsics is not None else None
         w, h = (int(v) for v in projector_size)
         if w <= 0 or h <= 0:
             raise ConfigError(f"projector size must be positive, got {projector_size}")
@@ -430,8 +447,37 @@ class ProjectionSession:
 
     # -- internals ----------------------------------------------------------------------------
 
+    def undistort_px(self, points_px: np.ndarray) -> np.ndarray:
+        """Camera pixels as the lens puts them -> the ideal pinhole pixels every homography of the
+        session is in (``(..., 2)``; unchanged without a calibrated distortion)."""
+        pts = np.asarray(points_px, dtype=np.float64)
+        if self.camera_distortion is None or pts.size == 0:
+            return pts
+        out = cv2.undistortPointsIter(
+            pts.reshape(-1, 1, 2), self._K, self.camera_distortion, np.eye(3), self._K, _UNDISTORT_CRITERIA
+        )
+        return out.reshape(pts.shape)
+
+    def distort_px(self, points_px: np.ndarray) -> np.ndarray:
+        """Ideal pinhole camera pixels -> where the lens puts them in the frame (the inverse)."""
+        pts = np.asarray(points_px, dtype=np.float64)
+        if self.camera_distortion is None or pts.size == 0:
+            return pts
+        flat = pts.reshape(-1, 2)
+        k = self._K
+        x = (flat[:, 0] - k[0, 2]) / k[0, 0]
+        y = (flat[:, 1] - k[1, 2]) / k[1, 1]
+        k1, k2, p1, p2, k3 = self.camera_distortion
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        return np.stack([xd * k[0, 0] + k[0, 2], yd * k[1, 1] + k[1, 2]], axis=-1).reshape(pts.shape)
+
     def _estimate(self, dets: Detections) -> tuple[tuple[PlaneFit, PlaneFit, np.ndarray] | None, str]:
         cfg = self.config
+        if self.camera_distortion is not None and len(dets):
+            dets = Detections(dets.ids, self.undistort_px(dets.corners))
         try:
             fcw = estimate_camera_from_wall(
                 self.layout, dets, self.intrinsics, cfg.reject_px, self._wall_model
@@ -601,7 +647,7 @@ class ProjectionSession:
             if tiles
             else np.zeros((0, 4, 2))
         )
-        pred = np.concatenate([tag_quads, marker_quads])
+        pred = self.distort_px(np.concatenate([tag_quads, marker_quads]))  # where they are in the frame
         ids_a = np.array(self._layout_ids + [t.id for t in tiles])
         is_tag_a = np.arange(len(pred)) < len(tag_quads)
         size = np.linalg.norm(pred[:, 1] - pred[:, 0], axis=1)
@@ -635,6 +681,9 @@ class ProjectionSession:
         if tags_ok < max(4, 0.5 * n_tags) or markers_ok < 3:
             return None
         return Detections(ids_a[inside][ok], refined[ok])
+
+
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-7)
 
 
 def _spread(points: np.ndarray, k: int) -> np.ndarray:

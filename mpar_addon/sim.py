@@ -62,6 +62,7 @@ class SimRig:
         ink_albedo: float = 0.05,
         supersample: int = 3,
         seed: int = 0,
+        camera_distortion=None,
     ):
         self.layout = layout
         self.rig = rig or RigModel.default()
@@ -84,6 +85,25 @@ class SimRig:
         )
         s = self.supersample
         self._camhi_from_camera = np.array([[s, 0, (s - 1) / 2.0], [0, s, (s - 1) / 2.0], [0, 0, 1.0]])
+        # lens distortion (OpenCV's k1, k2, p1, p2, k3): the ideal pinhole image is rendered, then
+        # each camera pixel takes the ideal image where its ray really lands (truth stays ideal)
+        self.camera_distortion = None
+        self._dist_maps = None
+        if camera_distortion is not None:
+            dist = np.asarray(camera_distortion, dtype=np.float64).reshape(-1)
+            if dist.shape != (5,) or not np.all(np.isfinite(dist)):
+                raise ValueError(f"camera_distortion must be 5 finite numbers, got {camera_distortion!r}")
+            if np.any(dist != 0):
+                cam = self.rig.camera
+                u, v = np.meshgrid(
+                    np.arange(cam.width, dtype=np.float64), np.arange(cam.height, dtype=np.float64)
+                )
+                pix = np.stack([u, v], axis=-1).reshape(-1, 1, 2)
+                ideal = cv2.undistortPointsIter(
+                    pix, cam.K, dist, np.eye(3), cam.K, (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-6)
+                ).reshape(cam.height, cam.width, 2)
+                self._dist_maps = (ideal[..., 0].astype(np.float32), ideal[..., 1].astype(np.float32))
+                self.camera_distortion = dist
 
     # -- geometry -----------------------------------------------------------------------------
 
@@ -154,6 +174,10 @@ class SimRig:
         light += np.float32(self.ambient)
         light *= albedo[..., None]
         radiance = cv2.resize(light, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+        if self._dist_maps is not None:
+            radiance = cv2.remap(
+                radiance, *self._dist_maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+            )
         if self.blur_px > 0:
             radiance = cv2.GaussianBlur(radiance, (0, 0), self.blur_px)
         encoded = np.power(np.clip(radiance, 0.0, 1.0), 1.0 / self.gamma) * 255.0

@@ -55,3 +55,28 @@ def test_missing_scene_file(tmp_path):
     with pytest.raises(ConfigError, match="folder"):
         load_scene(tmp_path)
     assert json  # keep the import honest
+
+
+def test_camera_distortion_from_the_camera_or_the_calibrated_rig(root, tmp_path):
+    from mpar_addon.rig import RigModel
+
+    base = json.loads((root / "samples" / "pipes_scene.json").read_text())
+    base.pop("layout_path", None)
+    base["layout"] = {"tags": [{"id": 1, "size_mm": 100, "center_mm": [0, 0]}]}
+    base.pop("overlay_path", None)
+    dist = [-0.2, 0.05, 0.001, 0.0, 0.0]
+    a = dict(base, camera={"gamma": 2.2, "distortion": dist})
+    rig = RigModel.default().to_dict()
+    rig["camera_distortion"] = dist  # as python -m mpar_addon.calibrate writes it
+    b = dict(base, camera={"gamma": 2.2}, rig=rig)
+    for k, d in enumerate((a, b)):
+        p = tmp_path / f"s{k}.json"
+        p.write_text(json.dumps(d))
+        s = load_scene(p)
+        assert s.camera_distortion is not None and list(s.camera_distortion) == dist
+        back = load_scene(save_scene(s, tmp_path / f"back{k}.json"))
+        assert list(back.camera_distortion) == dist
+    p = tmp_path / "bad.json"
+    p.write_text(json.dumps(dict(base, camera={"distortion": [1, 2]})))
+    with pytest.raises(ConfigError, match="distortion"):
+        load_scene(p)

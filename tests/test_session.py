@@ -260,3 +260,48 @@ def test_dashes_meeting_at_a_corner_leave_no_hole():
     line = Polyline(np.array([[50.0, 150.0], [98.0, 150.0], [98.0, 250.0]]), (0, 255, 0), 12.0, dashed=True)
     c = draw_overlay(Overlay([line]), m, np.zeros((300, 400, 3), np.uint8))
     assert c[147, 96, 1] == 255  # where the last dash of one segment meets the first of the next
+
+
+DIST = [-0.25, 0.08, 0.0005, -0.0003, 0.0]  # a wide webcam's barrel distortion
+
+
+@pytest.fixture(scope="module")
+def distorted_rig():
+    layout = default_layout()
+    return layout, SimRig(layout, seed=5, camera_distortion=DIST)
+
+
+def test_lens_distortion_is_undone_detected_and_tracked(distorted_rig):
+    layout, sim = distorted_rig
+    rng = np.random.default_rng(6)
+    for _ in range(2):
+        pose = random_pose(rng, layout, sim.rig)
+        truth = sim.truth(pose)
+        pts = grid_in_polygon(covered_tag_region(layout, truth.projector_from_wall, SIZE), 20.0)
+        s = ProjectionSession(layout, SIZE, sim.rig.camera, line_overlay(), camera_distortion=DIST)
+        r = run_pose(s, sim, pose, n=4)
+        assert r.diag.state == "fresh" and r.diag.tracked  # frames 2-4 tracked through the lens model
+        assert wall_errors_mm(r.diag.projector_from_wall, truth.projector_from_wall, pts).max() < 1.0
+        # the session's pixel maps are each other's inverse
+        p = np.array([[5.0, 7.0], [640.0, 360.0], [1270.0, 700.0]])
+        assert np.allclose(s.undistort_px(s.distort_px(p)), p, atol=1e-3)
+
+
+def test_without_the_lens_model_a_distorted_camera_is_refused_not_misprojected(distorted_rig):
+    layout, sim = distorted_rig
+    pose = random_pose(np.random.default_rng(6), layout, sim.rig)
+    s = ProjectionSession(layout, SIZE, sim.rig.camera, line_overlay(), SessionConfig(detect_every=1))
+    r = run_pose(s, sim, pose, n=3)
+    assert r.diag.state != "fresh" and "fit too poor" in r.diag.reason
+
+
+def test_bad_distortion_is_refused():
+    layout = default_layout()
+    with pytest.raises(ConfigError):
+        ProjectionSession(layout, SIZE, None, camera_distortion=DIST)  # needs intrinsics
+    from mpar_addon.rig import RigModel
+
+    cam = RigModel.default().camera
+    for bad in ([0.1, 0.2], [np.nan, 0, 0, 0, 0], [1e9, 0, 0, 0, 0]):
+        with pytest.raises(ConfigError):
+            ProjectionSession(layout, SIZE, cam, camera_distortion=bad)
