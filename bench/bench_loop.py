@@ -154,6 +154,51 @@ def bench_accuracy(n_poses: int, seed: int) -> dict:
     return out
 
 
+LENS = [-0.25, 0.08, 0.0005, -0.0003, 0.0]  # a wide webcam's barrel distortion (k1 k2 p1 p2 k3)
+
+
+def bench_distortion(n_poses: int, seed: int) -> dict:
+    """A camera with lens distortion: the session with the calibrated lens model, and without
+    it (default gates: how many poses it refuses; gates opened: the error it would make)."""
+    layout = default_layout()
+    sim = SimRig(layout, seed=seed, camera_distortion=LENS)
+    rng = np.random.default_rng(seed + 1)
+    variants = {
+        "with the lens model": ({}, LENS),
+        "without, default gates": ({}, None),
+        "without, gates opened": ({"max_rms_px": 50.0}, None),
+    }
+    errs = {k: [] for k in variants}
+    refused = {k: 0 for k in variants}
+    for _ in range(n_poses):
+        pose = random_pose(rng, layout, sim.rig)
+        truth = sim.truth(pose)
+        pts = grid_in_polygon(covered_tag_region(layout, truth.projector_from_wall, SIZE), 20.0)
+        for name, (cfg, dist) in variants.items():
+            session = ProjectionSession(
+                layout,
+                SIZE,
+                sim.rig.camera,
+                None,
+                SessionConfig(detect_every=1, **cfg),
+                camera_distortion=dist,
+            )
+            out = session.markers.template.copy()
+            for it in range(3):
+                r = session.step(sim.render(pose, out), it / 60)
+                out = r.projector_frame.copy()
+            if r.diag.state != "fresh":
+                refused[name] += 1
+            else:
+                errs[name].append(wall_errors_mm(r.diag.projector_from_wall, truth.projector_from_wall, pts))
+    out = {}
+    for name in variants:
+        s = summarize(np.concatenate(errs[name])) if errs[name] else summarize(np.zeros(0))
+        s["refused_poses"] = refused[name]
+        out[name] = s
+    return out
+
+
 class StreamReader(threading.Thread):
     """A local client reading the MJPEG stream (as the projector's browser would)."""
 
@@ -294,6 +339,14 @@ def main() -> None:
         print(
             f"  plain / mpar settled: RMS x{p['rms_mm'] / m['rms_mm']:.1f}, max x{p['max_mm'] / m['max_mm']:.1f}"
         )
+        n_lens = max(5, args.poses // 10)
+        lens = bench_distortion(n_lens, args.seed)
+        print(f"\nlens distortion {LENS} (k1 k2 p1 p2 k3), {n_lens} random poses, settled (mm):")
+        for k, s in lens.items():
+            print(
+                f"  {k:32s} RMS {s['rms_mm']:7.3f}  p95 {s['p95_mm']:7.3f}  max {s['max_mm']:7.3f}  "
+                f"poses refused {s['refused_poses']}"
+            )
     if not args.skip_speed:
         sp = bench_speed(args.frames, args.seed)
         print(f"\nspeed over a {args.frames}-frame hand-held sweep (medians, this machine, 2 threads):")
