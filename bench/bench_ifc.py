@@ -3,9 +3,12 @@
 1. Every model in ../shared/ifc (and the demo sample) loads: per file and selection, element
    counts by class against ifcopenshell's own ``by_type``, skipped elements with reasons,
    load and silhouette times (medians).
-2. Duplex_A: load + silhouettes (2 worker processes) against a plain single-process
-   ``ifcopenshell.geom.iterator`` pass over the same elements, measured side by side,
-   interleaved, in this run.  Target: ratio < 0.5.
+2. Duplex_A: load + silhouettes (2 processes: this one and a worker; and in 1 process) against
+   a plain single-process ``ifcopenshell.geom.iterator`` pass (default kernel and settings,
+   world coordinates) over the same elements, measured side by side, interleaved, in this run;
+   every run starts from the file on disk.  Target: ratio < 0.5.  Also: where the time goes,
+   and the meshes and outlines of the default (fast) passes against the ordinary iterator pass
+   over every element (``cull_openings=False``).
 3. The live path: the observer-dependent outline of ~100k-triangle models recomputed for a
    moving eye and drawn straight into 1920x1080 projector pixels.  Target: >= 60 updates/s.
 
@@ -41,6 +44,7 @@ from mpar_addon.rig import Intrinsics, invert_rigid, look_at  # noqa: E402
 from mpar_addon.silhouettes import (  # noqa: E402
     OutlineRenderer,
     WallScene,
+    outline_distance_mm,
     silhouettes,
     static_projector_from_wall,
 )
@@ -162,30 +166,55 @@ def plain_iterator_pass(path: Path, global_ids: set[str]) -> tuple[float, int, f
     return time.perf_counter() - t, n, time.process_time() - c
 
 
-def ours_pass(path: Path, processes: int = 2, kernel: str | None = None) -> tuple[float, dict]:
+def ours_pass(
+    path: Path, processes: int = 2, kernel: str | None = None, cull_openings: bool = True
+) -> tuple[float, dict]:
+    """The product's way: :func:`load_model` then both silhouette modes.  Returns ``(wall s, info)``."""
     c = time.process_time()
     t = time.perf_counter()
-    m = load_model(path, classes=["IfcElement"], processes=processes, kernel=kernel)
+    m = load_model(
+        path, classes=["IfcElement"], processes=processes, kernel=kernel, cull_openings=cull_openings
+    )
     t_load = time.perf_counter() - t
     sc = scene_for(m, prefer_wall=False)
     so = silhouettes(sc)
     se = silhouettes(sc, eye_for(sc))
     total = time.perf_counter() - t
-    parent_cpu = time.process_time() - c
     ts = m.timings_s
-    # what this pass would take with two idle cores: the parent's serial work plus the longer of
-    # (the busier worker, the metadata the parent reads meanwhile), all in CPU seconds
-    serial = parent_cpu - ts.get("metadata_cpu", 0.0)
-    idle = serial + max(ts.get("workers_cpu", 0.0), ts.get("metadata_cpu", 0.0))
     return total, {
-        "cpu_total": parent_cpu + ts.get("workers_cpu_total", 0.0),
-        "idle_estimate": idle,
+        "cpu_total": time.process_time() - c + ts.get("workers_cpu_total", 0.0),
         "load": t_load,
         "silhouettes": total - t_load,
-        "elements": len(m.elements),
-        "outlines": (len(so.outlines), len(se.outlines)),
+        "timings": ts,
+        "model": m,
+        "sets": (so, se),
         "ids": {e.info.global_id for e in m.elements},
     }
+
+
+def compare_geometry(fast: dict, ref: dict) -> dict:
+    """Meshes and outlines of the default (fast) load against the ordinary per-element pass."""
+    em = {e.info.global_id: e for e in ref["model"].elements}
+    bbox, area = 0.0, 0.0
+    for e in fast["model"].elements:
+        r = em[e.info.global_id]
+        bbox = max(
+            bbox,
+            float(np.abs(e.vertices_m.min(axis=0) - r.vertices_m.min(axis=0)).max()),
+            float(np.abs(e.vertices_m.max(axis=0) - r.vertices_m.max(axis=0)).max()),
+        )
+
+        def surface(m):
+            t = m.vertices_m[m.faces]
+            return 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1).sum()
+
+        area = max(area, abs(surface(e) - surface(r)) / max(surface(r), 1e-12))
+    dist = []
+    for sf, sr in zip(fast["sets"], ref["sets"], strict=True):
+        by = sr.by_global_id()
+        dist.append(max((outline_distance_mm(o, by[o.global_id]) for o in sf.outlines), default=0.0))
+    same = {e.info.global_id for e in fast["model"].elements} == set(em)
+    return {"bbox_mm": bbox * 1e3, "area_rel": area, "outline_mm": dist, "same_elements": same}
 
 
 def bench_duplex(repeat: int) -> bool | None:
@@ -199,7 +228,7 @@ def bench_duplex(repeat: int) -> bool | None:
     print(f"  first (cold) run of ours, forkserver start included: {t_cold:.2f} s")
     ids = info["ids"]
     plain, plain_cpu, ours, ours1, parts = [], [], [], [], []
-    for _ in range(repeat):
+    for _ in range(repeat):  # interleaved, so a change in the machine's load hits all alike
         t, n, c = plain_iterator_pass(path, ids)
         plain.append(t)
         plain_cpu.append(c)
@@ -214,16 +243,41 @@ def bench_duplex(repeat: int) -> bool | None:
         f"  plain ifcopenshell.geom.iterator, 1 process, default kernel : median {med(plain):.2f} s  {[round(x, 2) for x in plain]}"
     )
     print(
-        f"  ours: load (2 processes, hybrid kernel) + silhouettes ortho & observer: median {med(ours):.2f} s  "
+        f"  ours: load (2 processes) + silhouettes ortho & observer:       median {med(ours):.2f} s  "
         f"{[round(x, 2) for x in ours]}  (load {med([p['load'] for p in parts]):.2f} s, "
-        f"silhouettes {med([p['silhouettes'] for p in parts]):.2f} s, outlines {parts[-1]['outlines']})"
+        f"silhouettes {med([p['silhouettes'] for p in parts]):.2f} s, "
+        f"outlines {tuple(len(s.outlines) for s in parts[-1]['sets'])})"
     )
-    print(f"  ours with 1 process (the kernel's share of the gain)     : median {med(ours1):.2f} s")
-    print(f"  ratio ours / plain = {ratio:.2f}  (target < 0.5: {'PASS' if ratio < 0.5 else 'FAIL'})")
-    est = med([p["idle_estimate"] for p in parts])
     print(
-        f"  CPU: plain {med(plain_cpu):.2f} s, ours {med([p['cpu_total'] for p in parts]):.2f} s in all processes; "
-        f"ours on two idle cores (serial CPU + busier worker): {est:.2f} s, ratio {est / med(plain_cpu):.2f}"
+        f"  ours with 1 process:                                          median {med(ours1):.2f} s  "
+        f"{[round(x, 2) for x in ours1]}  (ratio {med(ours1) / med(plain):.2f})"
+    )
+    print(f"  ratio ours / plain = {ratio:.2f}  (target < 0.5: {'PASS' if ratio < 0.5 else 'FAIL'})")
+    ts = [p["timings"] for p in parts]
+
+    def tm(key):
+        return med([t.get(key, 0.0) for t in ts])
+
+    print(
+        f"  where ours goes (medians, wall s; passes summed over both processes): open {tm('open'):.2f}, "
+        f"metadata {tm('metadata_cpu'):.2f} CPU, worker file parse {tm('pass_open'):.2f}, "
+        f"first pass without openings (CGAL) {tm('pass_first'):.2f}, openings' boxes {tm('pass_openings'):.2f}, "
+        f"openings subtracted from straight extrusions (manifold) {tm('pass_booleans'):.2f}, "
+        f"ordinary pass for the rest (hybrid) {tm('pass_ordinary'):.2f}; "
+        f"scene + silhouettes {med([p['silhouettes'] for p in parts]):.2f}"
+    )
+    print(
+        f"  CPU: plain {med(plain_cpu):.2f} s, ours {med([p['cpu_total'] for p in parts]):.2f} s in both processes "
+        f"(ratio {med([p['cpu_total'] for p in parts]) / med(plain_cpu):.2f})"
+    )
+    # the geometry the fast passes give, against the ordinary pass of every element
+    _, ref = ours_pass(path, processes=1, cull_openings=False)
+    cmp = compare_geometry(parts[-1], ref)
+    print(
+        f"  against the ordinary pass over every element (cull_openings=False): same elements "
+        f"{cmp['same_elements']}, mesh bbox max diff {cmp['bbox_mm']:.4f} mm, surface area max diff "
+        f"{cmp['area_rel'] * 100:.4f} %, outline distance max ortho {cmp['outline_mm'][0]:.2f} mm / "
+        f"observer {cmp['outline_mm'][1]:.2f} mm (raster cell 2 mm)"
     )
     print(f"  {load_avg()} at end")
     return ratio < 0.5

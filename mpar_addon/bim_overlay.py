@@ -467,6 +467,7 @@ _SCENE_IFC_KEYS = {
     "systems",
     "processes",
     "kernel",
+    "cull_openings",
     "window_mm",
     "resolution_mm",
     "max_depth_mm",
@@ -483,7 +484,8 @@ def provider_from_scene(scene) -> BimOverlayProvider:
          "wall_global_id": "...",            the IfcWall to project on (GlobalId or name)
          "wall_side": "auto" | "-y" | "+y",  its room side (default auto)
          "classes": [...], "systems": [...], the selection (default: flow elements and proxies)
-         "processes": 2, "kernel": null,     geometry extraction
+         "processes": 2, "kernel": null,     geometry extraction (and "cull_openings": true,
+                                             see ifc_model.load_model)
          "window_mm": [x0, y0, x1, y1],      the wall area to keep (default: the wall's face)
          "resolution_mm": 2.0, "max_depth_mm": null,
          "style": {BimStyle fields}}
@@ -515,6 +517,7 @@ def provider_from_scene(scene) -> BimOverlayProvider:
         systems=cfg.get("systems"),
         processes=processes,
         kernel=cfg.get("kernel"),
+        cull_openings=bool(cfg.get("cull_openings", True)),
     )
     walls = model.file.by_type("IfcWall") if model.file is not None else []
     if cfg.get("wall_global_id"):

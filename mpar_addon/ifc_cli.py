@@ -67,6 +67,7 @@ def _load(args) -> IfcModel:
         processes=args.processes,
         progress=_progress_printer(not args.quiet),
         kernel=args.kernel,
+        cull_openings=not args.all_openings,
     )
 
 
@@ -233,9 +234,20 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument(
             "--systems", nargs="+", help="keep only elements of these systems (name, GlobalId or type)"
         )
-        p.add_argument("--processes", type=int, default=2, help="geometry worker processes (default 2)")
+        p.add_argument(
+            "--processes",
+            type=int,
+            default=2,
+            help="processes meshing geometry, this one included (default 2)",
+        )
         p.add_argument(
             "--kernel", default=None, help="ifcopenshell geometry library (default hybrid CGAL/OpenCASCADE)"
+        )
+        p.add_argument(
+            "--all-openings",
+            action="store_true",
+            help="mesh every element the ordinary way (default: skip openings that miss their element, "
+            "subtract those of straight extrusions with the manifold kernel)",
         )
         p.add_argument("--quiet", action="store_true", help="no progress or summary output")
         if wall:

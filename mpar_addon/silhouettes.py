@@ -82,6 +82,7 @@ __all__ = [
     "ElementOutline",
     "SilhouetteSet",
     "silhouettes",
+    "outline_distance_mm",
     "OutlineRenderer",
 ]
 
@@ -497,6 +498,43 @@ class SilhouetteSet:
             "elements": [o.to_dict() for o in self.outlines],
             "excluded": [{"global_id": g, "reason": r} for g, r in self.excluded],
         }
+
+
+def outline_distance_mm(a: ElementOutline, b: ElementOutline, step_mm: float = 1.0) -> float:
+    """Symmetric Hausdorff distance (mm) between the boundaries (outer rings and holes) of two
+    outlines, sampled every ``step_mm`` along each ring: how far apart two outlines of one
+    element are (e.g. from two ways of meshing it)."""
+
+    def rings(o: ElementOutline) -> list[np.ndarray]:
+        return [np.asarray(r, dtype=np.float64) for r in [*o.polygons_mm, *o.holes_mm]]
+
+    def samples(rs: list[np.ndarray]) -> np.ndarray:
+        out = []
+        for r in rs:
+            q = np.roll(r, -1, axis=0)
+            n = np.maximum(1, np.ceil(np.linalg.norm(q - r, axis=1) / step_mm)).astype(np.int64)
+            k = np.repeat(np.arange(len(r)), n)
+            t = (np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)) / np.repeat(n, n)
+            out.append(r[k] + t[:, None] * (q - r)[k])
+        return np.vstack(out)
+
+    def to_edges(p: np.ndarray, rs: list[np.ndarray]) -> float:
+        s0 = np.vstack(rs)
+        d = np.vstack([np.roll(r, -1, axis=0) for r in rs]) - s0
+        dd = np.maximum((d * d).sum(axis=1), 1e-24)
+        worst = 0.0
+        for i in range(0, len(p), 2048):
+            c = p[i : i + 2048, None, :]
+            t = np.clip(((c - s0) * d).sum(axis=2) / dd, 0.0, 1.0)
+            worst = max(worst, float(np.linalg.norm(c - (s0 + t[..., None] * d), axis=2).min(axis=1).max()))
+        return worst
+
+    if not (step_mm > 0 and math.isfinite(step_mm)):
+        raise GeometryError(f"step_mm must be positive, got {step_mm}")
+    ra, rb = rings(a), rings(b)
+    if not ra or not rb:
+        raise GeometryError("outline_distance_mm needs two outlines with at least one ring each")
+    return max(to_edges(samples(ra), rb), to_edges(samples(rb), ra))
 
 
 def _polygon_area(p: np.ndarray) -> float:

@@ -217,6 +217,9 @@ def test_provider_from_a_scene_file(tmp_path):
     assert "P-CW-1 DN25 213mm" in texts
     assert provider.style.color_by == "class"
     assert provider.scene.window_mm == (0.0, 0.0, 4000.0, 2700.0)
+    scene.ifc = {**scene.ifc, "cull_openings": False}  # the ordinary pass: the same outlines
+    ordinary = provider_from_scene(scene).overlay_for(None)
+    assert _texts(ordinary) == texts
     scene.ifc = {"path": str(DEMO), "colour": "red"}
     with pytest.raises(ConfigError, match="unknown keys colour"):
         provider_from_scene(scene)

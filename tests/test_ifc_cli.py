@@ -49,6 +49,16 @@ def test_info_json(capsys):
     assert data["schema"] == "IFC4" and data["elements"] == 10 and data["skipped"] == []
 
 
+def test_all_openings_gives_the_same_model(capsys):
+    args = ["info", str(DEMO), "--json", "--quiet", "--processes", "1", "--classes", "IfcElement"]
+    assert main(args) == 0
+    fast = json.loads(capsys.readouterr().out)
+    assert main([*args, "--all-openings"]) == 0
+    ordinary = json.loads(capsys.readouterr().out)
+    assert fast["counts"] == ordinary["counts"] and fast["triangles"] == ordinary["triangles"]
+    assert "pass_first" in fast["timings_s"] and "pass_first" not in ordinary["timings_s"]
+
+
 def test_silhouettes_json_and_overlay(tmp_path, capsys):
     out, ov = tmp_path / "s.json", tmp_path / "o.json"
     assert (

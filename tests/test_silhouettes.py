@@ -13,6 +13,7 @@ from mpar_addon.ifc_model import ElementInfo, ElementMesh, load_model, wall_face
 from mpar_addon.rig import Intrinsics, invert_rigid, look_at, plane_homography
 from mpar_addon.silhouettes import (
     PAPER_FROM_WALL3D,
+    ElementOutline,
     OutlineRenderer,
     WallScene,
     central_project,
@@ -20,6 +21,7 @@ from mpar_addon.silhouettes import (
     mobile_projector_from_wall,
     observer_matrix,
     orthographic_matrix,
+    outline_distance_mm,
     paper_equation4,
     projector_from_wall3d,
     silhouettes,
@@ -420,3 +422,50 @@ def test_degenerate_and_open_meshes():
     r = OutlineRenderer(sc)
     segs, _ = r.segments_px(_projector_view((0.0, 0.0, 600.0, 600.0)), None)
     assert len(segs) == 4  # an open sheet: its four boundary edges, not the diagonal
+
+
+# --- outlines from the fast geometry passes -------------------------------------------------
+
+SHARED_IFC = REPO.parent / "shared" / "ifc"
+
+
+@pytest.mark.skipif(not (SHARED_IFC / "Duplex_A_20110907.ifc").is_file(), reason="no shared models")
+def test_fast_geometry_outlines_agree_with_the_ordinary_pass_on_a_real_file():
+    from mpar_addon.ifc_model import auto_wall_frame
+
+    path = SHARED_IFC / "Duplex_A_20110907.ifc"
+    fast = load_model(path, classes=["IfcElement"], processes=1)
+    ordinary = load_model(path, classes=["IfcElement"], processes=1, cull_openings=False)
+    frame, window = auto_wall_frame(ordinary)
+    for eye in (None, [0.3 * window[2], 0.5 * window[3], 1500.0]):
+        a = silhouettes(WallScene.build(fast, frame, window), eye)
+        b = silhouettes(WallScene.build(ordinary, frame, window), eye).by_global_id()
+        assert {o.global_id for o in a.outlines} == set(b)
+        worst = 0.0
+        for o in a.outlines:
+            r = b[o.global_id]
+            assert o.exact == r.exact
+            same = len(o.polygons_mm) == len(r.polygons_mm) and len(o.holes_mm) == len(r.holes_mm)
+            rings = [*o.polygons_mm, *o.holes_mm], [*r.polygons_mm, *r.holes_mm]
+            if same and all(p.shape == q.shape and np.allclose(p, q) for p, q in zip(*rings, strict=True)):
+                continue  # the same polygons (most of them)
+            d = outline_distance_mm(o, r)
+            if o.exact:  # convex hulls of the same solids: the same polygon
+                assert d < 1e-6
+            worst = max(worst, d)
+        # rasterised outlines of the same solid, triangulated differently: within one 2 mm cell
+        assert worst <= 2.0 * np.sqrt(2.0) + 1e-6
+
+
+def test_outline_distance():
+    sq = ElementOutline(0, ElementInfo("a", "IfcWall"), [np.array([[0.0, 0], [10, 0], [10, 10], [0, 10]])])
+    moved = ElementOutline(0, ElementInfo("a", "IfcWall"), [np.array([[0.0, 0], [10, 0], [10, 13], [0, 13]])])
+    assert outline_distance_mm(sq, sq) == pytest.approx(0.0, abs=1e-12)
+    assert outline_distance_mm(sq, moved) == pytest.approx(3.0)
+    assert outline_distance_mm(moved, sq) == pytest.approx(3.0)
+    holed = ElementOutline(
+        0, ElementInfo("a", "IfcWall"), sq.polygons_mm, [np.array([[4.0, 4], [6, 4], [6, 6], [4, 6]])]
+    )
+    assert outline_distance_mm(sq, holed) == pytest.approx(4.0)  # the hole's rim is 4 mm inside
+    with pytest.raises(GeometryError):
+        outline_distance_mm(sq, ElementOutline(0, ElementInfo("a", "IfcWall"), []))
