@@ -18,6 +18,7 @@ latencies are those of the output path alone.  Medians and p95 in milliseconds.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import platform
 import shutil
@@ -26,6 +27,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -75,9 +77,9 @@ def timeit(fn, n: int) -> np.ndarray:
 class Drain:
     """A stream client on a raw socket that reads and discards everything."""
 
-    def __init__(self, port: int) -> None:
+    def __init__(self, port: int, path: str = "/stream") -> None:
         self.sock = socket.create_connection(("127.0.0.1", port), timeout=5)
-        self.sock.sendall(f"GET /stream HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n\r\n".encode())
+        self.sock.sendall(f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n\r\n".encode())
         self.bytes = 0
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
@@ -167,6 +169,28 @@ def start_xvfb() -> tuple[subprocess.Popen, str] | None:
         proc.kill()
         return None
     return proc, f":{number}"
+
+
+@contextlib.contextmanager
+def xvfb_display() -> Iterator[str | None]:
+    """Run an Xvfb server with ``DISPLAY`` pointing at it for the block; yields its display name,
+    or ``None`` when Xvfb is not installed (``DISPLAY`` and the server are restored/stopped after)."""
+    xv = start_xvfb()
+    if xv is None:
+        yield None
+        return
+    proc, display = xv
+    old = os.environ.get("DISPLAY")
+    os.environ["DISPLAY"] = display
+    try:
+        yield display
+    finally:
+        if old is None:
+            os.environ.pop("DISPLAY", None)
+        else:
+            os.environ["DISPLAY"] = old
+        proc.terminate()
+        proc.wait(5)
 
 
 def bench_window(
@@ -289,14 +313,10 @@ def main() -> None:
                 f"window capture -> flipped (SDL dummy {w['size'][0]}x{w['size'][1]})  {ms(w['latency'])}   "
                 f"{w['fps_out']:.1f} fps out, {w['dropped']}/{w['pushed']} dropped, vsync {w['vsync']}"
             )
-        xv = start_xvfb()
-        if xv is None:
-            print("window under Xvfb: skipped (Xvfb not installed)")
-        else:
-            proc, display = xv
-            old = os.environ.get("DISPLAY")
-            os.environ["DISPLAY"] = display
-            try:
+        with xvfb_display() as display:
+            if display is None:
+                print("window under Xvfb: skipped (Xvfb not installed)")
+            else:
                 for vsync in (True, False):
                     w = bench_window(frame, args.fps, args.seconds, "x11", vsync)
                     if w:
@@ -305,13 +325,6 @@ def main() -> None:
                             f"{ms(w['latency'])}   {w['fps_out']:.1f} fps out, "
                             f"{w['dropped']}/{w['pushed']} dropped, vsync {w['vsync']}"
                         )
-            finally:
-                if old is None:
-                    os.environ.pop("DISPLAY", None)
-                else:
-                    os.environ["DISPLAY"] = old
-                proc.terminate()
-                proc.wait(5)
 
     if not args.no_browser:
         b = bench_browser(frame, args.fps, args.seconds)

@@ -146,7 +146,9 @@ def main(argv=None) -> int:
         out_dir = Path(args.out)
         out_dir.mkdir(parents=True, exist_ok=True)
         live = bench_live(args.frames, args.seed, out_dir)
-        print(f"reproduce: .venv/bin/python bench/bench_rf.py --live-only --frames {args.frames} --seed {args.seed} --out {args.out}")
+        print(
+            f"reproduce: .venv/bin/python bench/bench_rf.py --live-only --frames {args.frames} --seed {args.seed} --out {args.out}"
+        )
         print("targets: " + "; ".join(f"{k}: {'met' if v else 'NOT MET'}" for k, v in live.items()))
         return 0
     n = args.frames
@@ -488,7 +490,9 @@ def bench_live(n: int, seed: int, out_dir: Path) -> dict[str, bool]:
             if k > n // 2:  # the picture: a frame whose picture is centred near the scanned area
                 truth = src.truth()
                 w, h = src.rig.projector.size
-                mid = apply_homography(np.linalg.inv(truth.projector_from_wall), np.array([[w / 2, h / 2]]))[0]
+                mid = apply_homography(np.linalg.inv(truth.projector_from_wall), np.array([[w / 2, h / 2]]))[
+                    0
+                ]
                 d = float(np.linalg.norm(mid - centre))
                 if d < best["d"]:
                     best = {"d": d, "frame": st.projector_frame.copy(), "k": k}
@@ -508,7 +512,9 @@ def bench_live(n: int, seed: int, out_dir: Path) -> dict[str, bool]:
     for j, pipe in enumerate(src.pipes):
         if j in per:
             r = per[j]
-            cells.append(f"{pipe.name.split()[0]} {r['dist']:5.2f} | {r['cover']:.0%} | {r['depth_err']:+5.1f} | {r['conf']:.2f}")
+            cells.append(
+                f"{pipe.name.split()[0]} {r['dist']:5.2f} | {r['cover']:.0%} | {r['depth_err']:+5.1f} | {r['conf']:.2f}"
+            )
         else:
             cells.append(f"{pipe.name.split()[0]}   MISSED")
     print("  detection (mean centreline distance mm | coverage | depth error mm | confidence): " + "; ".join(cells)
@@ -526,11 +532,15 @@ def bench_live(n: int, seed: int, out_dir: Path) -> dict[str, bool]:
     )
     for key in ("tag", "chain", "fusion", "detect", "overlay"):
         v = np.array([r[key] for r in rows])
-        print(f"    {key:28s} {np.median(v):7.3f}   ({np.median(v) / ref:.3f} x ref)   mean {v.mean():.3f}   p90 {np.percentile(v, 90):.3f}")
+        print(
+            f"    {key:28s} {np.median(v):7.3f}   ({np.median(v) / ref:.3f} x ref)   mean {v.mean():.3f}   p90 {np.percentile(v, 90):.3f}"
+        )
     four = np.array([r["tag"] + r["chain"] + r["fusion"] + r["detect"] for r in rows])
     total = np.array([r["total"] for r in rows])
     for label, v in (("tag + chain + fusion + detect", four), ("total (with the overlay)", total)):
-        print(f"    {label:28s} {np.median(v):7.3f}   ({np.median(v) / ref:.3f} x ref)   mean {v.mean():.3f}   p90 {np.percentile(v, 90):.3f}")
+        print(
+            f"    {label:28s} {np.median(v):7.3f}   ({np.median(v) / ref:.3f} x ref)   mean {v.mean():.3f}   p90 {np.percentile(v, 90):.3f}"
+        )
     print(
         f"    (session step itself: {np.median(session_ms):.2f} ms median, of which drawing {np.nanmedian(draw_ms):.2f} ms "
         f"= {np.median(session_ms) / ref:.2f} x ref; detection runs every {p.detect_every} fused frames)"

@@ -14,11 +14,18 @@ Measured (median / p95, milliseconds):
 
 * the session step alone (the reference every output latency contains);
 * window sink, SDL dummy driver and, when installed, a real X server (Xvfb): capture -> flipped;
-* http sink with a raw socket client: capture -> JPEG published, and -> written to the socket;
+* http sink with a raw socket client, both modes: capture -> published (vector: the display
+  list packed; mjpeg: JPEG encoded), and -> written to the socket;
 * http sink to headless Chromium (``tools/browser``): capture -> painted by the page (the page's
-  own report, on the worker's clock), for page variants: ``bitmaprenderer`` canvas (default) and
-  the 2D ``drawImage`` canvas, JPEG quality 85 (default) and 70.  The page's JPEG decode time and
-  the lag to the next animation frame (when the compositor has presented it) are shown too.
+  own report, on the worker's clock), for page variants: the vector page (it draws the display
+  list on a 2D canvas; also with a ``desynchronized`` canvas), and the MJPEG page with a
+  ``bitmaprenderer`` canvas, the 2D ``drawImage`` canvas, JPEG quality 85 (default) and 70.  The
+  page's JPEG decode or vector draw time and the lag to the next animation frame (when the
+  compositor has presented it) are shown too.
+
+The first block ("output path alone") pushes one real projector frame of the rig (with its
+display list) at ``--fps`` with the capture time set at push: the sink and the page without the
+session.  The second runs the whole worker.
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import re
 import sys
 import threading
 import time
@@ -40,7 +48,7 @@ for p in (REPO, REPO / "bench", REPO / "tools" / "browser"):
     if str(p) not in sys.path:
         sys.path.insert(0, str(p))
 
-from bench_io import Drain, start_xvfb  # noqa: E402
+from bench_io import Drain, xvfb_display  # noqa: E402
 from soak_site import SCENE, LiveRig, prerender_wall_views  # noqa: E402
 
 import run_projection  # noqa: E402
@@ -110,34 +118,72 @@ def bench_window(frames: Any, fps: float, seconds: float, driver: str) -> dict |
     return r
 
 
-def bench_http(frames: Any, fps: float, seconds: float) -> dict:
+def bench_http(frames: Any, fps: float, seconds: float, mode: str = "mjpeg") -> dict:
     from mpar_addon.http_sink import HttpSink
 
-    sink = HttpSink(port=0)
-    drain = Drain(sink.port)
+    sink = HttpSink(port=0, mode=mode)
+    drain = Drain(sink.port, "/stream" if mode == "mjpeg" else "/vector")
     try:
         time.sleep(0.2)
         r = run_for(sink, frames, fps, seconds)
         r["sent"] = sink.send_latency.values_s()
-        r["encode"] = sink.encode_time.values_s()
-        r["jpeg_kb"] = sink.stats()["jpeg_bytes"] / 1024
+        st = sink.stats()
+        r["encode"] = (sink.encode_time if mode == "mjpeg" else sink.vector_encode_time).values_s()
+        r["kb"] = (st["jpeg_bytes"] if mode == "mjpeg" else st["vector_bytes"]) / 1024
     finally:
         drain.close()
         sink.close()
     return r
 
 
-def bench_browser(frames: Any, fps: float, seconds: float, canvas: str, quality: int) -> dict | None:
-    from client import Browser, missing
+# (label, mode, page query) of the page variants
+VARIANTS = {
+    "vector": ("vector", "vector", {}),
+    "vector-desync": ("vector, desynchronized canvas", "vector", {"desync": 1}),
+    "bmr85": ("mjpeg bitmaprenderer, q85", "mjpeg", {}),
+    "2d85": ("mjpeg 2d canvas, q85", "mjpeg", {"canvas": "2d"}),
+    "bmr70": ("mjpeg bitmaprenderer, q70", "mjpeg", {}),
+}
+QUALITY = {"bmr70": 70}
+_PAGE_EXPR = (
+    "({d: window.mpar.decodeMs, w: window.mpar.drawMs, p: window.mpar.presentLagMs, "
+    "r: window.mpar.renderer, f: window.mpar.painted, e: window.mpar.errors})"
+)
 
+
+def _page_info(page: dict) -> dict:
+    return {
+        "decode_ms": page["d"],
+        "draw_ms": page["w"],
+        "present_lag_ms": page["p"],
+        "renderer": page["r"],
+        "page_errors": page["e"],
+    }
+
+
+def _sink_for(variant: str) -> Any:
     from mpar_addon.http_sink import HttpSink
+
+    _label, mode, _q = VARIANTS[variant]
+    return HttpSink(port=0, mode=mode, jpeg_quality=QUALITY.get(variant, 85))
+
+
+def _encode_stats(sink: Any) -> tuple[np.ndarray, float]:
+    st = sink.stats()
+    if sink.mode == "vector":
+        return sink.vector_encode_time.values_s(), st["vector_bytes"] / 1024
+    return sink.encode_time.values_s(), st["jpeg_bytes"] / 1024
+
+
+def bench_browser(frames: Any, fps: float, seconds: float, variant: str) -> dict | None:
+    from client import Browser, missing
 
     if missing():
         return None
-    sink = HttpSink(port=0, jpeg_quality=quality)
+    sink = _sink_for(variant)
     try:
         with Browser(W, H) as b:
-            b.call("goto", url=sink.url + ("?canvas=2d" if canvas == "2d" else ""))
+            b.call("goto", url=sink.page_url(**VARIANTS[variant][2]))
             out: dict[str, Any] = {}
 
             def go() -> None:
@@ -147,80 +193,194 @@ def bench_browser(frames: Any, fps: float, seconds: float, canvas: str, quality:
             th.start()
             b.call("wait", expr="window.mpar && window.mpar.frames >= 3", timeout_ms=30000, timeout_s=40)
             th.join(seconds + 60)
-            page = b.call(
-                "eval",
-                expr="({d: window.mpar.decodeMs, p: window.mpar.presentLagMs, r: window.mpar.renderer, f: window.mpar.painted})",
-            )
+            page = b.call("eval", expr=_PAGE_EXPR)
+            enc, kb = _encode_stats(sink)
             out.update(
                 paint=sink.paint_latency.values_s(),
                 sent=sink.send_latency.values_s(),
-                encode=sink.encode_time.values_s(),
-                jpeg_kb=sink.stats()["jpeg_bytes"] / 1024,
-                decode_ms=page["d"],
-                present_lag_ms=page["p"],
-                renderer=page["r"],
+                encode=enc,
+                kb=kb,
                 version=b.version,
+                **_page_info(page),
             )
             return out
     finally:
         sink.close()
 
 
-def projector_frame_of_the_rig(views: Any) -> np.ndarray:
-    """A real projector frame (overlay and markers) for the output-only runs."""
+def projector_frame_of_the_rig(views: Any) -> tuple[np.ndarray, Any]:
+    """A real projector frame (overlay and markers) and its display list, for the output-only runs."""
     session = make_session()
     camera = LiveRig(views, 1000.0)
     out = None
     for k in range(20):
         f = camera.read()
-        out = session.step(f.image, k / 60).projector_frame.copy()
+        res = session.step(f.image, k / 60)
+        out = res.projector_frame.copy()
         camera.observe_output(out)
-    return out
+    return out, res.display
 
 
-def bench_page_only(frame: np.ndarray, fps: float, seconds: float, canvas: str, quality: int) -> dict | None:
-    """The output path alone: ``frame`` pushed at ``fps`` with its capture time set at push."""
+def bench_page_only(frame: np.ndarray, display: Any, fps: float, seconds: float, variant: str) -> dict | None:
+    """The output path alone: ``frame`` (and its display list) pushed at ``fps``, capture time = push."""
     from client import Browser, missing
-
-    from mpar_addon.http_sink import HttpSink
 
     if missing():
         return None
-    sink = HttpSink(port=0, jpeg_quality=quality)
+    sink = _sink_for(variant)
     stop = threading.Event()
 
     def pusher() -> None:
         while not stop.is_set():
-            sink.push(frame, {"t_capture_s": time.monotonic()})
+            sink.push(frame, {"t_capture_s": time.monotonic(), "display": display})
             stop.wait(1.0 / fps)
 
     th = threading.Thread(target=pusher, daemon=True)
     th.start()
     try:
         with Browser(W, H) as b:
-            b.call("goto", url=sink.url + ("?canvas=2d" if canvas == "2d" else ""))
+            b.call("goto", url=sink.page_url(**VARIANTS[variant][2]))
             b.call("wait", expr="window.mpar && window.mpar.frames >= 5", timeout_ms=30000, timeout_s=40)
-            for stats in (sink.paint_latency, sink.send_latency, sink.encode_time):
+            for stats in (sink.paint_latency, sink.send_latency, sink.encode_time, sink.vector_encode_time):
                 type(stats).__init__(stats)
             time.sleep(seconds)
-            page = b.call(
-                "eval",
-                expr="({d: window.mpar.decodeMs, p: window.mpar.presentLagMs, r: window.mpar.renderer})",
-            )
+            page = b.call("eval", expr=_PAGE_EXPR)
             time.sleep(0.7)
     finally:
         stop.set()
         th.join(2)
         sink.close()
+    enc, kb = _encode_stats(sink)
     return {
         "paint": sink.paint_latency.values_s(),
         "sent": sink.send_latency.values_s(),
-        "encode": sink.encode_time.values_s(),
-        "jpeg_kb": sink.stats()["jpeg_bytes"] / 1024,
-        "decode_ms": page["d"],
-        "present_lag_ms": page["p"],
-        "renderer": page["r"],
+        "encode": enc,
+        "kb": kb,
+        **_page_info(page),
     }
+
+
+def half_occlusion(views: Any, frames: int, fps: float = 30.0) -> dict:
+    """The moving rig with the left half of every camera frame hidden (grey), as the soak's
+    ``occlude_half`` fault, deterministically: virtual timestamps at ``fps``, no real time.
+
+    Returns the states and, for frames that were not fresh, the session's reasons."""
+    from collections import Counter
+
+    from mpar_addon.frames import Frame
+
+    session = make_session()
+    camera = LiveRig(views, 1000.0)
+    states: Counter = Counter()
+    reasons: Counter = Counter()
+    tags, markers = [], []
+    for k in range(frames + 10):
+        f = camera.read()
+        img = f.image
+        if k >= 10:  # 10 frames unhidden first, so it starts from a settled pose
+            img = img.copy()
+            img[:, : img.shape[1] // 2] = 128
+        res = session.step(Frame(img, f.timestamp_s).image, k / fps)
+        camera.observe_output(res.projector_frame.copy())
+        if k < 10:
+            continue
+        d = res.diag
+        states[d.state] += 1
+        if d.state == "fresh":
+            tags.append(d.tags_used)
+            markers.append(d.markers_used)
+        elif d.reason:
+            reasons[re.sub(r"\d+(\.\d+)?%?", "N", d.reason)] += 1
+    return {
+        "states": dict(states),
+        "reasons": dict(reasons.most_common(6)),
+        "tags_median": float(np.median(tags)) if tags else None,
+        "markers_median": float(np.median(markers)) if markers else None,
+    }
+
+
+def screens(views: Any, out_dir: Path) -> list[str]:
+    """One projector frame of the rig as the worker draws it, as the window sink shows it under
+    Xvfb, and as the page paints it in both modes: PNGs in ``out_dir``; returns one line each."""
+    import subprocess
+
+    from client import Browser, missing
+
+    from mpar_addon.http_sink import HttpSink
+
+    out_dir = out_dir.resolve()  # the browser driver runs in tools/browser
+    out_dir.mkdir(parents=True, exist_ok=True)
+    frame, display = projector_frame_of_the_rig(views)
+    cv2.imwrite(str(out_dir / "worker_frame.png"), frame)
+    lines = [f"{out_dir / 'worker_frame.png'}: the worker's projector frame"]
+
+    def agree(path: Path) -> str:
+        shot = cv2.imread(str(path))
+        if shot is None or shot.shape != frame.shape:
+            return f"size {None if shot is None else shot.shape[:2]}"
+        a, b = frame.max(axis=2) > 96, shot.max(axis=2) > 96
+        exact = float(np.mean(np.all(shot == frame, axis=2)))
+        return f"lit-pixel IoU {(a & b).sum() / max((a | b).sum(), 1):.3f}, pixels identical {exact:.1%}"
+
+    with xvfb_display() as disp:
+        try:
+            if disp is None:
+                raise RuntimeError("Xvfb not installed")
+            from mpar_addon.window_sink import WindowSink
+
+            sink = WindowSink(0, driver="x11", size=(W, H))
+            try:
+                for _ in range(5):
+                    sink.push(frame, {"t_capture_s": time.monotonic()})
+                    time.sleep(0.1)
+                path = out_dir / "window_xvfb.png"
+                subprocess.run(
+                    ["import", "-display", disp, "-window", "root", str(path)],
+                    check=True,
+                    timeout=30,
+                    capture_output=True,
+                )
+                lines.append(f"{path}: window sink under Xvfb ({agree(path)})")
+            finally:
+                sink.close()
+        except Exception as exc:  # noqa: BLE001 - a missing tool skips that picture
+            lines.append(f"window under Xvfb: skipped ({exc})")
+    if missing() is None:
+        for mode in ("vector", "mjpeg"):
+            sink = HttpSink(port=0, mode=mode)
+            stop = threading.Event()
+
+            def push(sink: Any = sink, stop: threading.Event = stop) -> None:
+                while not stop.is_set():
+                    sink.push(frame, {"t_capture_s": time.monotonic(), "display": display})
+                    stop.wait(1 / 30)
+
+            th = threading.Thread(target=push, daemon=True)
+            th.start()
+            try:
+                with Browser(W, H) as b:
+                    b.call("goto", url=sink.url)
+                    b.call(
+                        "wait", expr="window.mpar && window.mpar.frames >= 5", timeout_ms=30000, timeout_s=40
+                    )
+                    path = out_dir / f"page_{mode}.png"
+                    b.call("screenshot", path=str(path))
+                lines.append(f"{path}: the browser page, {mode} ({agree(path)})")
+            finally:
+                stop.set()
+                th.join(2)
+                sink.close()
+    return lines
+
+
+def _page_note(b: dict) -> str:
+    if b["renderer"] == "vector":
+        work = "draw n/a" if b["draw_ms"] is None else f"draw {b['draw_ms']:.1f}"
+    else:
+        work = "decode n/a" if b["decode_ms"] is None else f"decode {b['decode_ms']:.1f}"
+    lag = "n/a" if b["present_lag_ms"] is None else f"{b['present_lag_ms']:.1f}"
+    errs = f", PAGE ERRORS {b['page_errors']}" if b.get("page_errors") else ""
+    return f"{work}, +{lag} to next frame, {b['kb']:.1f} KiB{errs}"
 
 
 def main() -> None:
@@ -230,10 +390,36 @@ def main() -> None:
     ap.add_argument("--loop-frames", type=int, default=240, help="pre-rendered wall views (cached)")
     ap.add_argument("--no-window", action="store_true")
     ap.add_argument("--no-browser", action="store_true")
-    ap.add_argument("--quick", action="store_true", help="browser: the default page only")
+    ap.add_argument(
+        "--half-occlusion",
+        type=int,
+        default=0,
+        metavar="N",
+        help="only: N frames of the moving rig with half of each camera frame hidden (states, reasons)",
+    )
+    ap.add_argument(
+        "--screens", metavar="DIR", help="only: write the pictures (worker frame, window, page) to DIR"
+    )
+    ap.add_argument(
+        "--quick", action="store_true", help="whole worker: the vector and the default MJPEG page only"
+    )
     args = ap.parse_args()
 
     frames = prerender_wall_views(args.loop_frames)
+    if args.screens:
+        for line in screens(frames, Path(args.screens)):
+            print(line)
+        return
+    if args.half_occlusion:
+        r = half_occlusion(frames, args.half_occlusion)
+        n = sum(r["states"].values())
+        print(f"half of the camera frame hidden, moving rig, {n} frames at 30 frames/s (virtual clock):")
+        print("  " + ", ".join(f"{k} {v} ({v / n:.0%})" for k, v in sorted(r["states"].items())))
+        print(f"  fresh frames rest on median {r['tags_median']} wall tags, {r['markers_median']} markers")
+        for why, count in r["reasons"].items():
+            print(f"  not fresh, {count}x: {why}")
+        print(f"reproduce: .venv/bin/python bench/bench_site.py --half-occlusion {args.half_occlusion}")
+        return
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     print(
         f"MPAR site bench: 1280x720 camera replayed at {args.fps:g} fps -> session -> {W}x{H} projector output"
@@ -246,18 +432,26 @@ def main() -> None:
     def row(label: str, values: Any, note: str = "") -> None:
         print(f"{label:<48}{ms(values)}   {note}")
 
-    r = bench_http(frames, args.fps, args.seconds)
-    st = r["states"]
-    fresh = st["fresh"] / max(sum(st.values()), 1)
-    row(
-        "session step (reference, inside every figure)",
-        r["step_s"],
-        f"loop {r['loop_fps']:.1f} frames/s (camera render included), {fresh:.0%} fresh",
-    )
-    row(
-        "http  capture -> JPEG published", r["latency"], f"{r['fps_out']:.1f} fps out, {r['jpeg_kb']:.0f} KiB"
-    )
-    row("http  capture -> written to the client socket", r["sent"], f"encode {ms(r['encode']).strip()}")
+    for mode in ("vector", "mjpeg"):
+        r = bench_http(frames, args.fps, args.seconds, mode)
+        st = r["states"]
+        fresh = st["fresh"] / max(sum(st.values()), 1)
+        row(
+            f"session step (reference; {mode} run)",
+            r["step_s"],
+            f"loop {r['loop_fps']:.1f} frames/s (camera render included), {fresh:.0%} fresh",
+        )
+        what = "display list packed" if mode == "vector" else "JPEG published"
+        row(
+            f"http {mode:<6} capture -> {what}",
+            r["latency"],
+            f"{r['fps_out']:.1f} fps out, {r['kb']:.1f} KiB",
+        )
+        row(
+            f"http {mode:<6} capture -> written to the socket",
+            r["sent"],
+            f"{'pack' if mode == 'vector' else 'encode'} {ms(r['encode']).strip()}",
+        )
 
     if not args.no_window:
         w = bench_window(frames, args.fps, args.seconds, "dummy")
@@ -267,14 +461,10 @@ def main() -> None:
                 w["latency"],
                 f"{w['fps_out']:.1f} fps out; step {ms(w['step_s']).strip()}",
             )
-        xv = start_xvfb()
-        if xv is None:
-            print("window under Xvfb: skipped (Xvfb not installed)")
-        else:
-            proc, display = xv
-            old = os.environ.get("DISPLAY")
-            os.environ["DISPLAY"] = display
-            try:
+        with xvfb_display() as display:
+            if display is None:
+                print("window under Xvfb: skipped (Xvfb not installed)")
+            else:
                 w = bench_window(frames, args.fps, args.seconds, "x11")
                 if w:
                     row(
@@ -282,52 +472,43 @@ def main() -> None:
                         w["latency"],
                         f"{w['fps_out']:.1f} fps out; step {ms(w['step_s']).strip()}",
                     )
-            finally:
-                if old is None:
-                    os.environ.pop("DISPLAY", None)
-                else:
-                    os.environ["DISPLAY"] = old
-                proc.terminate()
-                proc.wait(5)
 
     if not args.no_browser:
-        variants = [("bitmaprenderer", 85), ("2d", 85), ("bitmaprenderer", 70)]
-        frame = projector_frame_of_the_rig(frames)
-        print("output path alone (a projector frame of the rig pushed at 60 fps, capture time = push):")
-        for canvas, q in variants:
-            b = bench_page_only(frame, args.fps, args.seconds, canvas, q)
+        frame, display = projector_frame_of_the_rig(frames)
+        print(
+            f"output path alone (a projector frame of the rig pushed at {args.fps:g} fps, capture time = push):"
+        )
+        for variant in ("vector", "vector-desync", "bmr85", "2d85", "bmr70"):
+            b = bench_page_only(frame, display, args.fps, args.seconds, variant)
             if b is None:
                 break
-            dec = "n/a" if b["decode_ms"] is None else f"{b['decode_ms']:.1f}"
-            lag = "n/a" if b["present_lag_ms"] is None else f"{b['present_lag_ms']:.1f}"
             row(
-                f"  push -> painted ({b['renderer']}, q{q})",
+                f"  push -> painted ({VARIANTS[variant][0]})",
                 b["paint"],
-                f"encode {ms(b['encode']).strip()}, sent {ms(b['sent']).strip()}, decode {dec}, "
-                f"+{lag} to next frame, {b['jpeg_kb']:.0f} KiB",
+                f"{'pack' if b['renderer'] == 'vector' else 'encode'} {ms(b['encode']).strip()}, "
+                f"sent {ms(b['sent']).strip()}, " + _page_note(b),
             )
         print("whole worker (camera replay -> session -> http -> page):")
         variants = (
-            [("bitmaprenderer", 85)]
-            if args.quick
-            else [("bitmaprenderer", 85), ("2d", 85), ("bitmaprenderer", 70)]
+            ["vector", "bmr85"] if args.quick else ["vector", "vector-desync", "bmr85", "2d85", "bmr70"]
         )
-        for canvas, q in variants:
-            b = bench_browser(frames, args.fps, args.seconds, canvas, q)
+        for variant in variants:
+            b = bench_browser(frames, args.fps, args.seconds, variant)
             if b is None:
                 print("browser paint: skipped (run scripts/ci_system_deps.sh)")
                 break
-            dec = "n/a" if b["decode_ms"] is None else f"{b['decode_ms']:.1f}"
-            lag = "n/a" if b["present_lag_ms"] is None else f"{b['present_lag_ms']:.1f}"
+            step_med = float(np.median(b["step_s"]) * 1e3) if len(b["step_s"]) else float("nan")
+            paint_med = float(np.median(b["paint"]) * 1e3) if len(b["paint"]) else float("nan")
             row(
-                f"browser capture -> painted ({b['renderer']}, q{q})",
+                f"browser capture -> painted ({VARIANTS[variant][0]})",
                 b["paint"],
-                f"step {ms(b['step_s']).strip()}, sent {ms(b['sent']).strip()}, decode {dec}, "
-                f"+{lag} to next frame, {b['jpeg_kb']:.0f} KiB",
+                f"= {paint_med / step_med:.1f} x its step {ms(b['step_s']).strip()}, sent {ms(b['sent']).strip()}, "
+                + _page_note(b),
             )
         print(
             "  (headless Chromium, software rendering; 'painted' = the page's frame containing it was rendered)"
         )
+    print(f"load average at the end: {', '.join(f'{x:.1f}' for x in os.getloadavg())}")
     print(f"reproduce: .venv/bin/python bench/bench_site.py --seconds {args.seconds:g} --fps {args.fps:g}")
 
 

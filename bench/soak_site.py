@@ -18,7 +18,8 @@ What it does:
 * checks every pushed frame: a frame drawn with content (state ``fresh``/``held``) must rest on a
   pose no older than ``hold_s``; no ``fresh`` frame while every tag is occluded;
 * samples resident memory and open file descriptors every ``--sample-every`` seconds; after the
-  run, compares them with their values after the first minute (memory within 10 %, no fd growth);
+  run, compares them with their values after the first minute (medians over 30 s: memory within
+  10 %, no fd growth);
 * takes screenshots of the page now and then (``out/soak/shot_*.png``);
 * prints a summary (also ``out/soak/summary.json``); exit status 0 if every check passed.
 """
@@ -378,6 +379,9 @@ def main() -> int:
     ap.add_argument("--shot-every", type=float, default=300.0, help="seconds between screenshots")
     ap.add_argument("--status-interval", type=float, default=10.0)
     ap.add_argument("--out", default=str(OUT))
+    ap.add_argument(
+        "--http-mode", choices=("vector", "mjpeg"), default=None, help="the page's mode (default: the sink's)"
+    )
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     out = Path(args.out).resolve()
@@ -398,7 +402,7 @@ def main() -> int:
     cfg = scene.session_config()
     intr = scene.camera_intrinsics or (scene.rig.camera if scene.rig else None)
     session = ProjectionSession(scene.layout, scene.projector_size, intr, scene.overlay, cfg)
-    sink = HttpSink(port=0)
+    sink = HttpSink(port=0) if args.http_mode is None else HttpSink(port=0, mode=args.http_mode)
     camera = LiveRig(views, args.fps)
     t0 = time.monotonic()
     faults = fault_schedule(t0, args.seconds, args.fault_every)
@@ -520,9 +524,15 @@ def main() -> int:
     browser.close()
     camera.close()
 
-    # memory and fds against their values after the first minute
+    # memory and fds against their values after the first minute.  RSS swings by ~10 % from one
+    # sample to the next (the allocator reusing 6 MB frame buffers), so both ends are medians over
+    # a window (30 s): the samples from the first minute on, and the last ones.
     base = next((s for s in samples if s["t"] >= baseline_at), samples[0] if samples else None)
-    tail = samples[-3:] if samples else []
+    window = max(3, int(round(30.0 / args.sample_every)))
+    if base is not None:
+        head = [s for s in samples if base["t"] <= s["t"] < base["t"] + window * args.sample_every]
+        base = dict(base, rss_kib=float(np.median([s["rss_kib"] for s in head])))
+    tail = samples[-window:] if samples else []
     rss_end = float(np.median([s["rss_kib"] for s in tail])) if tail else float("nan")
     fds_end = int(np.median([s["fds"] for s in tail])) if tail else -1
     rss_ratio = rss_end / base["rss_kib"] if base else float("nan")
@@ -545,6 +555,7 @@ def main() -> int:
     }
     summary = {
         "seconds": round(t_end - t0, 1),
+        "http_mode": sink.mode,
         "faults": Counter(f.kind for f in faults),
         "pushed_frames": checker.n,
         "states": dict(checker.states),
@@ -570,6 +581,10 @@ def main() -> int:
         "rss_kib": {
             "baseline": base and base["rss_kib"],
             "baseline_t_s": base and base["t"],
+            "window_samples": window,
+            "min_after_baseline": min(
+                (s["rss_kib"] for s in samples if base and s["t"] >= base["t"]), default=None
+            ),
             "end": rss_end,
             "ratio": round(rss_ratio, 4),
             "max": max((s["rss_kib"] for s in samples), default=None),
@@ -585,7 +600,7 @@ def main() -> int:
         "latency_capture_to_paint_ms_p95_last": final_stats["paint_latency"].get("p95_ms"),
         "sink": {
             k: final_stats[k]
-            for k in ("pushed", "dropped", "output", "errors", "clients_served", "jpeg_bytes")
+            for k in ("pushed", "dropped", "output", "errors", "clients_served", "jpeg_bytes", "vector_bytes")
         },
         "page": {k: page.get(k) for k in ("connects", "frames", "painted", "skipped", "errors", "state")},
         "page_errors": page_logs,

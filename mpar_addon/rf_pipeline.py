@@ -559,7 +559,9 @@ class ScanPipeline:
         elif self._live_changed is not None:
             img, (vmin, vmax) = self._live_img[1], self._live_img[3]
             x0, y0, x1, y1 = self._live_changed
-            img[y0:y1, x0:x1] = cv2.convertScaleAbs(self.map.to_bgr(vmax, self._live_changed, vmin), alpha=gain)
+            img[y0:y1, x0:x1] = cv2.convertScaleAbs(
+                self.map.to_bgr(vmax, self._live_changed, vmin), alpha=gain
+            )
         self._live_changed = None
         x0, y0, x1, y1 = bbox
         return self._live_img[1][y0:y1, x0:x1].copy()

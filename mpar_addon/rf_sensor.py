@@ -487,7 +487,9 @@ def tag_corners_on_wall(spec: ScannerSpec, wall_from_sensor: np.ndarray) -> np.n
     return tag @ m[:2, :2].T + m[:2, 2]
 
 
-def scanner_polygon_mm(spec: ScannerSpec, wall_from_sensor: np.ndarray, margin_mm: float = 15.0) -> np.ndarray:
+def scanner_polygon_mm(
+    spec: ScannerSpec, wall_from_sensor: np.ndarray, margin_mm: float = 15.0
+) -> np.ndarray:
     """``(4, 2)`` wall mm: the scanner's back face (``spec.body_mm`` centred on the sensor, grown
     by ``margin_mm``) for a scanner placed by ``wall_from_sensor`` (3x3 rigid)."""
     bw, bh = spec.body_mm[0] / 2 + margin_mm, spec.body_mm[1] / 2 + margin_mm

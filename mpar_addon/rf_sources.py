@@ -608,7 +608,9 @@ def render_scanner_on_rig(
         np.eye(3), [0.0, 0.0, spec.thickness_mm]
     )
     camera_from_back = plane_homography(cam, invert_rigid(truth.wall3d_from_camera3d) @ wall3d_from_back3d)
-    projector_from_back = plane_homography(proj, invert_rigid(truth.wall3d_from_projector3d) @ wall3d_from_back3d)
+    projector_from_back = plane_homography(
+        proj, invert_rigid(truth.wall3d_from_projector3d) @ wall3d_from_back3d
+    )
     bw, bh = spec.body_mm
     body = np.array([[-bw / 2, bh / 2], [bw / 2, bh / 2], [bw / 2, -bh / 2], [-bw / 2, -bh / 2]])
     body_px = apply_homography(camera_from_back, body)
@@ -621,7 +623,9 @@ def render_scanner_on_rig(
     if x1 <= x0 or y1 <= y0:
         return out
     s = simrig.supersample
-    roihi_from_camera = np.array([[s, 0, (s - 1) / 2.0 - s * x0], [0, s, (s - 1) / 2.0 - s * y0], [0, 0, 1.0]])
+    roihi_from_camera = np.array(
+        [[s, 0, (s - 1) / 2.0 - s * x0], [0, s, (s - 1) / 2.0 - s * y0], [0, 0, 1.0]]
+    )
     roihi_from_back = roihi_from_camera @ camera_from_back
     size_hi = ((x1 - x0) * s, (y1 - y0) * s)
     alpha = np.zeros(size_hi[::-1], np.uint8)
@@ -634,7 +638,9 @@ def render_scanner_on_rig(
         c = spec.tag_size_mm / 8.0
         a = math.radians(spec.tag_rotation_deg)
         ca, sa = math.cos(a), math.sin(a)
-        back_from_tag = np.array([[ca, -sa, spec.tag_center_mm[0]], [sa, ca, spec.tag_center_mm[1]], [0, 0, 1.0]])
+        back_from_tag = np.array(
+            [[ca, -sa, spec.tag_center_mm[0]], [sa, ca, spec.tag_center_mm[1]], [0, 0, 1.0]]
+        )
         tag_from_cells = np.array([[c, 0.0, (0.5 - 5.0) * c], [0.0, -c, (5.0 - 0.5) * c], [0, 0, 1.0]])
         cells = np.where(tag_image(spec.tag_id, 1, 1) > 127, 0.8, 0.04).astype(np.float32)
         cv2.warpPerspective(
@@ -646,14 +652,18 @@ def render_scanner_on_rig(
         light = np.zeros((*size_hi[::-1], 3), np.float32)
     else:
         if pf.shape != (proj.height, proj.width, 3) or pf.dtype != np.uint8:
-            raise ConfigError(f"projector frame must be ({proj.height}, {proj.width}, 3) uint8, got {pf.shape}")
+            raise ConfigError(
+                f"projector frame must be ({proj.height}, {proj.width}, 3) uint8, got {pf.shape}"
+            )
         lit = cv2.warpPerspective(
             pf, roihi_from_back @ np.linalg.inv(projector_from_back), size_hi,
             flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0,
         )  # fmt: skip
         light = _PROJECTOR_LINEAR[lit]
     a_hi = alpha.astype(np.float32) * np.float32(1 / 255)
-    radiance = (np.float32(simrig.ambient) + np.float32(simrig.projector_gain) * light) * (albedo * a_hi)[..., None]
+    radiance = (np.float32(simrig.ambient) + np.float32(simrig.projector_gain) * light) * (albedo * a_hi)[
+        ..., None
+    ]
     roi_size = (x1 - x0, y1 - y0)
     radiance = cv2.resize(radiance, roi_size, interpolation=cv2.INTER_AREA)
     a_lo = cv2.resize(a_hi, roi_size, interpolation=cv2.INTER_AREA)

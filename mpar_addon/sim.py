@@ -100,7 +100,12 @@ class SimRig:
                 )
                 pix = np.stack([u, v], axis=-1).reshape(-1, 1, 2)
                 ideal = cv2.undistortPointsIter(
-                    pix, cam.K, dist, np.eye(3), cam.K, (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-6)
+                    pix,
+                    cam.K,
+                    dist,
+                    np.eye(3),
+                    cam.K,
+                    (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-6),
                 ).reshape(cam.height, cam.width, 2)
                 self._dist_maps = (ideal[..., 0].astype(np.float32), ideal[..., 1].astype(np.float32))
                 self.camera_distortion = dist

@@ -6,8 +6,10 @@ Conventions:
 * ``meta`` is a plain dict that travels with the frame.  Keys the sinks read:
   ``"t_capture_s"`` (float, the camera capture time on the :func:`time.monotonic` clock, the
   clock every MPAR source stamps frames with) and ``"seq"`` (int, the frame number; when absent
-  the sink numbers pushes itself).  Other JSON scalars are passed through (the folder sink logs
-  them).
+  the sink numbers pushes itself), and ``"display"`` (the frame as drawing operations, a
+  :class:`mpar_addon.session.DisplayList`, for the http sink's vector page; the worker passes
+  the session's, which is not changed after ``step`` returns).  Other JSON scalars are passed
+  through (the folder sink logs them).
 * ``push()`` never blocks the caller (unless a sink was built with ``drop=False``): every sink
   holds at most **one** pending frame.  A newer push replaces a pending frame that the output has
   not started on yet, so a slow output drops frames and never works through a backlog; the
@@ -240,7 +242,7 @@ class ThreadedSink:
         m["t_push_s"] = time.monotonic()
         if not self._drop:
             self._wait_idle(None)
-        frame = frame_bgr.copy() if self._copy else frame_bgr
+        frame = self._prepare(frame_bgr, m)
         accepted, replaced = self._slot.put((frame, m))
         with self._lock:
             if accepted:
@@ -355,6 +357,10 @@ class ThreadedSink:
             self._last_error = message
         if first:
             log.warning("%s: %s", self.kind, message)
+
+    def _prepare(self, frame_bgr: np.ndarray, meta: dict[str, Any]) -> np.ndarray | None:
+        """Hook (caller's thread): what of the frame to keep for :meth:`_output`; a copy by default."""
+        return frame_bgr.copy() if self._copy else frame_bgr
 
     def _thread_start(self) -> None:
         """Hook: open the output on the worker thread."""
@@ -531,8 +537,12 @@ def format_stats(stats: Mapping[str, Any]) -> str:
     return " ".join(parts).replace(" ,", ",")
 
 
-def _split_http_spec(spec: str) -> tuple[str | None, int | None]:
-    """``http``, ``http:8080``, ``http://0.0.0.0:8080`` -> (host, port); None where not given."""
+_HTTP_MODES = ("vector", "mjpeg")
+
+
+def _split_http_spec(spec: str) -> tuple[str | None, int | None, str | None]:
+    """``http``, ``http:8080``, ``http:mjpeg``, ``http:vector:8080``, ``http://0.0.0.0:8080``
+    -> (host, port, mode); None where not given."""
     rest = spec[4:]
     if rest.startswith("://"):
         rest = rest[3:].rstrip("/")
@@ -541,12 +551,21 @@ def _split_http_spec(spec: str) -> tuple[str | None, int | None]:
             port = port.lstrip(":")
         else:
             host, _, port = rest.rpartition(":") if ":" in rest else (rest, "", "")
-        return host or None, _parse_port(port, spec) if port else None
-    if rest.startswith(":"):
-        return None, _parse_port(rest[1:], spec)
+        return host or None, _parse_port(port, spec) if port else None, None
     if rest == "":
-        return None, None
-    raise SinkError(f"unknown sink '{spec}'")
+        return None, None, None
+    if not rest.startswith(":"):
+        raise SinkError(f"unknown sink '{spec}'")
+    port_v: int | None = None
+    mode: str | None = None
+    for part in rest[1:].split(":"):
+        if part.lower() in _HTTP_MODES and mode is None:
+            mode = part.lower()
+        elif port_v is None:
+            port_v = _parse_port(part, spec)
+        else:
+            raise SinkError(f"sink '{spec}': use http[:PORT][:vector|:mjpeg]")
+    return None, port_v, mode
 
 
 def _parse_port(text: str, spec: str) -> int:
@@ -563,9 +582,10 @@ def open_sink(spec: str, **opts: Any) -> Sink:
     """Turn a ``--sink`` string into a sink.
 
     * ``null``: discard frames.
-    * ``http``, ``http:PORT``, ``http://HOST:PORT``: the MJPEG server and fullscreen page
-      (:class:`mpar_addon.http_sink.HttpSink`; ``opts`` such as ``allow_remote``, ``token``,
-      ``max_clients``, ``jpeg_quality``).
+    * ``http``, ``http:PORT``, ``http://HOST:PORT``, with ``:vector`` or ``:mjpeg`` after
+      ``http`` or the port: the server of the fullscreen page, its vector stream and the MJPEG
+      stream (:class:`mpar_addon.http_sink.HttpSink`; ``opts`` such as ``mode``,
+      ``allow_remote``, ``token``, ``max_clients``, ``jpeg_quality``, ``max_fps``).
     * ``window``, ``window:INDEX``, ``window:NAME``: a borderless fullscreen window on a display
       (:class:`mpar_addon.window_sink.WindowSink`).
     * ``a+b``: several sinks at once (:class:`TeeSink`), e.g. ``window:1+http``.
@@ -594,12 +614,14 @@ def open_sink(spec: str, **opts: Any) -> Sink:
     if lower == "http" or lower.startswith(("http:", "http://")):
         from .http_sink import HttpSink
 
-        host, port = _split_http_spec(spec)
+        host, port, mode = _split_http_spec(spec)
         kw = filter_kwargs(HttpSink, opts)
         if host is not None:
             kw["host"] = host
         if port is not None:
             kw["port"] = port
+        if mode is not None:
+            kw["mode"] = mode
         return HttpSink(**kw)
     if lower == "window" or lower.startswith("window:"):
         from .window_sink import WindowSink

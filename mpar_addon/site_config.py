@@ -29,6 +29,8 @@ given as well overrides the file.  TOML example (all keys optional)::
     token = "a-long-random-string"      # default: a new random one each run
     max_clients = 4
     jpeg_quality = 80
+    mode = "vector"                     # the page draws the display list; "mjpeg": JPEG frames
+    max_fps = 60                        # MJPEG encoder cap (the display's refresh), 0 = none
 
     [window]
     vsync = true
@@ -74,6 +76,8 @@ _HTTP = {
     "token": (str,),
     "max_clients": (int,),
     "jpeg_quality": (int,),
+    "mode": (str,),
+    "max_fps": _NUM,
 }
 _WINDOW = {"vsync": (bool,), "hold_s": _NUM, "driver": (str,)}
 _TOP = {
@@ -202,6 +206,10 @@ def site_config_from_dict(data: Any, base_dir: Path | None = None, where: str = 
     _positive(http, "max_clients", f"{where}: [http]", 0, 64)
     if "jpeg_quality" in http and not 1 <= http["jpeg_quality"] <= 100:
         raise ConfigError(f"{where}: [http].jpeg_quality must be 1..100, got {http['jpeg_quality']}")
+    if "mode" in http and http["mode"] not in ("vector", "mjpeg"):
+        raise ConfigError(f'{where}: [http].mode must be "vector" or "mjpeg", got {http["mode"]!r}')
+    if "max_fps" in http and not (math.isfinite(http["max_fps"]) and 0 <= http["max_fps"] <= 1000):
+        raise ConfigError(f"{where}: [http].max_fps must be 0..1000 (0: no cap), got {http['max_fps']}")
     if "token" in http and len(http["token"]) < 16:
         raise ConfigError(
             f"{where}: [http].token must be at least 16 characters (or leave it out for a random one)"

@@ -8,6 +8,7 @@ import http.client
 import json
 import re
 import socket
+import struct
 import threading
 import time
 from collections.abc import Iterator
@@ -33,8 +34,10 @@ def quadrants(w: int = 320, h: int = 240) -> np.ndarray:
 class Pusher:
     """Pushes frames at ``fps`` on a thread, as the worker loop would."""
 
-    def __init__(self, sink: HttpSink, frame: np.ndarray, fps: float = 60.0) -> None:
-        self.sink, self.frame, self.period = sink, frame, 1.0 / fps
+    def __init__(
+        self, sink: HttpSink, frame: np.ndarray, fps: float = 60.0, meta: dict | None = None
+    ) -> None:
+        self.sink, self.frame, self.period, self.meta = sink, frame, 1.0 / fps, dict(meta or {})
         self.stop = threading.Event()
         self.push_s: list[float] = []
         self.thread = threading.Thread(target=self._run, daemon=True)
@@ -43,7 +46,7 @@ class Pusher:
     def _run(self) -> None:
         while not self.stop.is_set():
             t = time.perf_counter()
-            self.sink.push(self.frame, {"t_capture_s": time.monotonic()})
+            self.sink.push(self.frame, {**self.meta, "t_capture_s": time.monotonic()})
             self.push_s.append(time.perf_counter() - t)
             self.stop.wait(self.period)
 
@@ -475,3 +478,201 @@ def test_bad_options() -> None:
         HttpSink(port=0, jpeg_quality=0)
     with pytest.raises(SinkError, match="max_clients"):
         HttpSink(port=0, max_clients=0)
+    with pytest.raises(SinkError, match="mode must be one of"):
+        HttpSink(port=0, mode="webrtc")
+    with pytest.raises(SinkError, match="max_fps"):
+        HttpSink(port=0, max_fps=-1)
+    with pytest.raises(SinkError, match="max_fps"):
+        HttpSink(port=0, max_fps=float("nan"))
+
+
+# -- the vector stream -------------------------------------------------------------------------
+def simple_display(w: int = 320, h: int = 240, colour=(0, 200, 0), raster: bool = True):
+    """A small display list with each kind of op, a dark polygon and two markers."""
+    from mpar_addon.overlay import DrawOp
+    from mpar_addon.projector_markers import Tile
+    from mpar_addon.session import DisplayList
+
+    ops = [
+        DrawOp(
+            "polygon",
+            colour,
+            (0, 0, w, h),
+            [np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], float)],
+        ),
+        DrawOp(
+            "polyline",
+            (0, 0, 255),
+            (10, 10, 200, 60),
+            [np.array([[20.25, 30.5], [180.0, 40.0]]), np.array([[20, 50], [60, 50]])],
+            thickness_px=5,
+        ),
+        DrawOp(
+            "text",
+            (255, 255, 255),
+            (10, 100, 150, 140),
+            text="DN 25",
+            org_px=(20, 130),
+            font_scale=1.0,
+            height_px=22.0,
+            thickness_px=2,
+        ),
+    ]
+    if raster:
+        patch = np.zeros((20, 30, 3), np.uint8)
+        patch[:] = (255, 0, 0)
+        alpha = np.full((20, 30), 255, np.uint8)
+        alpha[:, :10] = 0
+        ops.append(DrawOp("raster", (255, 255, 255), (200, 150, 230, 170), patch=patch, alpha=alpha))
+    dark = [np.array([[100.0, 100.0], [140.0, 100.0], [120.0, 140.0]])]
+    tiles = [Tile(540, 4, 4, 2), Tile(541, w - 20, h - 20, 2)]
+    return DisplayList((w, h), ops, dark, tiles, 2)
+
+
+class VectorReader(StreamReader):
+    """Reads the length-prefixed messages off /vector."""
+
+    def __init__(self, port: int) -> None:
+        super().__init__(port, "/vector")
+
+    def message(self) -> tuple[str, object]:
+        while len(self.buf) < 4:
+            self._fill()
+        (n,) = struct.unpack("<I", self.buf[:4])
+        while len(self.buf) < 4 + n:
+            self._fill()
+        body = bytes(self.buf[4 : 4 + n])
+        del self.buf[: 4 + n]
+        magic = body[:4].decode()
+        if magic == "MPP1":
+            (pid,) = struct.unpack("<I", body[4:8])
+            return magic, (pid, body[8:])
+        assert magic == "MPF1", magic
+        jl, nc, nf = struct.unpack("<III", body[4:16])
+        hdr = json.loads(body[16 : 16 + jl])
+        off = (16 + jl + 3) & ~3
+        counts = np.frombuffer(body, "<i4", nc, off)
+        xy = np.frombuffer(body, "<f4", nf, off + 4 * nc).reshape(-1, 2)
+        jpeg = body[off + 4 * nc + 4 * nf :]
+        assert len(jpeg) == hdr["jpeg"]
+        return magic, (hdr, counts, xy, jpeg)
+
+
+def test_vector_stream_carries_the_display_list(sink: HttpSink) -> None:
+    from mpar_addon.tags import tag_cells
+
+    r = VectorReader(sink.port)
+    assert r.status == 200 and "application/x-mpar-display" in r.headers
+    disp = simple_display()
+    frame = np.zeros((240, 320, 3), np.uint8)
+    sink.push(frame, {"t_capture_s": 12.5, "display": disp})
+    kind, (pid, png) = r.message()  # the raster patch comes first, as a PNG with its alpha
+    assert kind == "MPP1"
+    rgba = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert rgba.shape == (20, 30, 4) and (rgba[0, 0, 3], rgba[0, 15, 3]) == (0, 255)
+    assert tuple(rgba[0, 15, :3]) == (255, 0, 0)  # BGR as cv2 reads it back
+    kind, (hdr, counts, xy, jpeg) = r.message()
+    assert kind == "MPF1" and jpeg == b""
+    assert hdr["cap"] == 12.5 and (hdr["w"], hdr["h"], hdr["q"]) == (320, 240, 2)
+    assert [op[0] for op in hdr["ops"]] == ["G", "L", "T", "R"]
+    assert hdr["ops"][0][1] == "#00c800" and hdr["ops"][1][1] == "#ff0000"
+    assert hdr["ops"][1][2] == 6.0 and hdr["ops"][1][4] == 2  # width: OpenCV's AA lines are ~1 px wider
+    assert hdr["ops"][2][2:5] == ["DN 25", 20.5, 130.5] and hdr["ops"][2][6] > 0  # Hershey width
+    assert hdr["ops"][3] == ["R", pid, 200, 150]
+    assert hdr["nd"] == 1 and list(counts) == [4, 2, 2, 3]
+    # canvas coordinates: OpenCV's + 0.5 (a canvas pixel's centre is at +0.5)
+    assert np.allclose(xy[4], [20.75, 31.0]) and np.allclose(xy[-1], [120.5, 140.5])
+    t540 = hdr["tiles"][0]
+    assert t540[:4] == [540, 4, 4, 2]
+    cells = (tag_cells(540) > 127).astype(int).reshape(-1)
+    assert f"{int(''.join(map(str, cells)), 2):016x}" == t540[4]
+    # the same patch again: not re-sent; a frame without it, then with it: sent again
+    sink.push(frame, {"t_capture_s": 13.0, "display": disp})
+    assert r.message()[0] == "MPF1"
+    sink.push(frame, {"t_capture_s": 13.5, "display": simple_display(raster=False)})
+    assert r.message()[0] == "MPF1"
+    sink.push(frame, {"t_capture_s": 14.0, "display": disp})
+    assert r.message()[0] == "MPP1" and r.message()[0] == "MPF1"
+    r.close()
+    st = sink.stats()
+    assert st["vector_encode_ms"]["n"] == 4 and st["encode_ms"]["n"] == 0  # no JPEG was made
+
+
+def test_vector_stream_sends_frames_without_a_display_list_whole(sink: HttpSink) -> None:
+    r = VectorReader(sink.port)
+    frame = quadrants()
+    sink.push(frame, {"t_capture_s": 1.0})
+    kind, (hdr, counts, xy, jpeg) = r.message()
+    assert hdr["ops"] == [] and hdr["tiles"] == [] and hdr["jpeg"] > 0 and (hdr["w"], hdr["h"]) == (320, 240)
+    img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    assert img.shape == frame.shape and np.abs(img.astype(int) - frame).mean() < 4
+    r.close()
+
+
+def test_both_streams_at_once_and_page_modes() -> None:
+    sink = HttpSink(port=0, mode="mjpeg")
+    try:
+        for query, mode in (("", "mjpeg"), ("?mode=vector", "vector"), ("?mode=mjpeg", "mjpeg")):
+            conn = http.client.HTTPConnection("127.0.0.1", sink.port, timeout=5)
+            conn.request("GET", "/" + query)
+            body = conn.getresponse().read().decode()
+            assert f'data-mode="{mode}"' in body, query
+            conn.close()
+        assert status_of(raw_request(sink.port, b"GET /?mode=webrtc HTTP/1.0\r\n\r\n")) == 400
+        v, m = VectorReader(sink.port), StreamReader(sink.port)
+        time.sleep(0.1)
+        assert (sink.stats()["vector_clients"], sink.stats()["mjpeg_clients"]) == (1, 1)
+        sink.push(quadrants(), {"t_capture_s": 2.0, "display": simple_display()})
+        assert v.message()[0] == "MPP1"
+        hdr, body = m.part()
+        assert body[:2] == b"\xff\xd8" and float(hdr["x-capture-timestamp"]) == 2.0
+        v.close()
+        m.close()
+    finally:
+        sink.close()
+
+
+def test_display_only_push_skips_the_frame_copy_when_nobody_wants_jpeg(sink: HttpSink) -> None:
+    r = VectorReader(sink.port)
+    time.sleep(0.1)
+    frame = quadrants()
+    sink.push(frame, {"display": simple_display()})
+    r.message()
+    r.message()
+    assert sink._last_raw is not None and sink._last_raw[0] is None  # no 6 MB copy per 1080p frame
+    r.close()
+
+
+def test_mjpeg_encoder_is_capped_at_max_fps() -> None:
+    sink = HttpSink(port=0, max_fps=20.0)
+    try:
+        reader = StreamReader(sink.port)
+        time.sleep(0.1)
+        frame = quadrants()
+        t_end = time.monotonic() + 1.0
+        n = 0
+        while time.monotonic() < t_end:  # ~200 frames/s offered
+            n += 1
+            sink.push(frame, {"t_capture_s": time.monotonic(), "seq": n})
+            time.sleep(0.005)
+        last = n
+        sink.push(frame, {"t_capture_s": time.monotonic(), "seq": last + 1})
+        seqs, t_enc = [], []
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline:
+            hdr, _ = reader.part()
+            seqs.append(int(hdr["x-frame-seq"]))
+            t_enc.append(float(hdr["x-encode-timestamp"]))
+            if seqs[-1] == last + 1:
+                break
+        reader.close()
+        enc = sink.stats()["encode_ms"]
+        assert seqs[-1] == last + 1  # the newest frame is encoded in the end, nothing queued
+        # 1 s at 20 frames/s at most (and the last one), not one per push; a loaded machine
+        # may encode fewer, never more
+        assert 3 <= enc["n"] <= 24 and n > 3 * enc["n"], (enc, n)
+        gaps = np.diff(t_enc)
+        assert gaps.min() > 0.045, gaps  # encodes start >= 1/max_fps apart (ends jitter a little)
+        assert sink.stats()["skipped_rate_cap"] + sink.stats()["dropped"] >= n - enc["n"] - 1
+    finally:
+        sink.close()

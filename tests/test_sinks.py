@@ -110,7 +110,8 @@ def test_push_never_blocks_and_drops_when_output_is_slow() -> None:
         assert sink.push(_frame(i), {"t_capture_s": time.monotonic()})
         durations.append(time.perf_counter() - t)
         time.sleep(0.005)
-    assert max(durations) < 0.02
+    # never waits for the 0.1 s output (a loaded machine may still delay a push by a few ms)
+    assert max(durations) < 0.05 and float(np.median(durations)) < 0.01
     sink.close()
     st = sink.stats()
     assert st["pushed"] == 20 and st["output"] + st["dropped"] == 20
@@ -209,8 +210,26 @@ def test_open_sink_specs(tmp_path: Path) -> None:
     finally:
         http.close()
     http = open_sink("http://127.0.0.1:0")
+    assert http.mode == "vector" and http.max_fps == 60.0  # the defaults
     http.close()
-    for bad, pattern in [("gopher://x", "unknown sink"), ("http:abc", "not a number"), ("", "empty sink")]:
+    for spec, opts, mode in [
+        ("http:mjpeg", {"port": 0}, "mjpeg"),
+        ("http:0:mjpeg", {}, "mjpeg"),
+        ("http:vector:0", {"mode": "mjpeg"}, "vector"),  # the spec wins over the option
+        ("http:0", {"mode": "mjpeg", "max_fps": 30}, "mjpeg"),
+    ]:
+        http = open_sink(spec, **opts)
+        try:
+            assert http.mode == mode and http.port > 0, spec
+        finally:
+            http.close()
+    for bad, pattern in [
+        ("gopher://x", "unknown sink"),
+        ("http:abc", "not a number"),
+        ("http:0:0", "use http"),
+        ("http:mjpegx", "not a number"),
+        ("", "empty sink"),
+    ]:
         with pytest.raises(SinkError, match=pattern):
             open_sink(bad)
 
@@ -330,3 +349,35 @@ def test_signal_handler_style_close_from_main_thread() -> None:
     finally:
         signal.signal(signal.SIGUSR1, old)
     assert sink.seen == [1] and sink.stats()["closed"]
+
+
+def test_http_mode_from_the_site_file_and_the_command_line(tmp_path: Path) -> None:
+    import json
+
+    import run_projection
+    from mpar_addon.errors import ConfigError
+    from mpar_addon.site_config import site_config_from_dict
+
+    cfg = site_config_from_dict({"http": {"mode": "mjpeg", "max_fps": 30}})
+    http = open_sink("http:0", **cfg.sink_options())
+    try:
+        assert (http.mode, http.max_fps) == ("mjpeg", 30.0)
+    finally:
+        http.close()
+    for bad, pattern in [
+        ({"mode": "h264"}, "mode must be"),
+        ({"max_fps": -5}, "max_fps must be"),
+        ({"mode": 1}, "mode"),
+    ]:
+        with pytest.raises(ConfigError, match=pattern):
+            site_config_from_dict({"http": bad})
+    site = tmp_path / "site.json"
+    site.write_text(json.dumps({"http": {"mode": "mjpeg"}}))
+    parser = run_projection.build_parser()
+    s = run_projection.resolve_settings(parser.parse_args(["--config", str(site)]))
+    assert s.sink_options["mode"] == "mjpeg"
+    s = run_projection.resolve_settings(parser.parse_args(["--config", str(site), "--http-mode", "vector"]))
+    assert s.sink_options["mode"] == "vector"  # the command line wins
+    assert "mode" not in run_projection.resolve_settings(parser.parse_args([])).sink_options
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--http-mode", "h264"])
