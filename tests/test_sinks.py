@@ -252,8 +252,11 @@ _SIGNAL_SCRIPT = textwrap.dedent(
     from mpar_addon.http_sink import HttpSink
 
     stop = []
-    if sys.argv[3] == "term":
-        signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
+    # as the worker does (run_projection.run_loop): a signal sets a flag the loop checks.  An
+    # asynchronous KeyboardInterrupt can land between a lock's acquire and its `with` block and
+    # leave it held (a CPython limitation), which once hung this test's close() on a loaded
+    # machine; the worker never lets SIGINT raise in the middle of a push.
+    signal.signal(signal.SIGTERM if sys.argv[3] == "term" else signal.SIGINT, lambda *a: stop.append(1))
     folder = FolderSink(sys.argv[1])
     http = HttpSink(port=0)
     print(json.dumps({"port": http.port}), flush=True)
