@@ -575,7 +575,7 @@ class ProjectionSession:
         if pose is not None:
             ops = compile_overlay(self._overlay, pose, self.projector_size)
             rasterize(ops, canvas)
-            dark = self._dark_polygons_px(pose, ops)
+            dark = self._dark_polygons_px(pose, ops, canvas)
             for q in dark:  # one call each: fillPoly on several polygons leaves overlaps unfilled
                 cv2.fillPoly(
                     canvas, [np.round(q * 16).astype(np.int32).reshape(-1, 1, 2)], (0, 0, 0), cv2.LINE_8, 4
@@ -584,11 +584,13 @@ class ProjectionSession:
         display = DisplayList(self.projector_size, ops, dark, list(self.markers.tiles), self.markers.quiet_px)
         return canvas, display
 
-    def _dark_polygons_px(self, projector_from_wall: np.ndarray, ops: list[DrawOp]) -> list[np.ndarray]:
+    def _dark_polygons_px(
+        self, projector_from_wall: np.ndarray, ops: list[DrawOp], canvas: np.ndarray
+    ) -> list[np.ndarray]:
         # Content edges crossing a printed tag would draw false edges into it and spoil its
         # corners (and the tag is there to be seen, not lit over): keep each tag and its quiet
-        # zone dark in the projector frame, and the dark regions too.  Only polygons that some
-        # content touches are needed (the rest of the frame is black already).
+        # zone dark in the projector frame, and the dark regions too.  Only polygons where some
+        # content was drawn are needed (the rest of the frame is black already).
         if not ops:
             return []
         boxes = np.array([op.bbox for op in ops], float)
@@ -603,7 +605,16 @@ class ProjectionSession:
             & (lo[:, None, 1] < boxes[None, :, 3])
             & (boxes[None, :, 1] < hi[:, None, 1])
         ).any(axis=1)
-        out = list(quads[ok & touch])
+        h, w = canvas.shape[:2]
+        sel = ok & touch
+        cand = quads[sel]
+        box = np.concatenate([np.floor(lo[sel]), np.floor(hi[sel]) + 2], axis=1)
+        box = np.clip(box, 0, [w, h, w, h]).astype(int).tolist()
+        flat = canvas.reshape(h, w * 3)  # one channel-interleaved plane for cv2.hasNonZero
+        out = []
+        for q, (x0, y0, x1, y1) in zip(cand, box, strict=True):
+            if x1 > x0 and y1 > y0 and cv2.hasNonZero(flat[y0:y1, 3 * x0 : 3 * x1]):  # content lit there
+                out.append(q)
         for poly in self._dark_mm:
             q = apply_homography(projector_from_wall, poly)
             if np.all(np.isfinite(q)) and np.all(np.abs(q) < 1e6):
