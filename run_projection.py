@@ -315,6 +315,13 @@ class _Throttle:
             self._last[key] = (t, n + 1)
 
 
+def _print_page_url(sink) -> None:
+    """Print the projector page's address (with its token when one is needed) for the operator."""
+    url = getattr(sink, "url", None) or next((s.url for s in _leaves(sink) if getattr(s, "url", None)), None)
+    if url:
+        print(f"projector page: {url}", flush=True)
+
+
 def _leaves(sink: Any) -> list[Any]:
     """A sink and, for a tee, the sinks inside it."""
     inner = getattr(sink, "sinks", None)
@@ -626,11 +633,7 @@ def run(args: argparse.Namespace | Settings) -> dict:
         source.close()
         raise
     try:
-        url = getattr(sink, "url", None) or next(
-            (s.url for s in _leaves(sink) if getattr(s, "url", None)), None
-        )
-        if url:
-            print(f"projector page: {url}", flush=True)
+        _print_page_url(sink)
         res = run_loop(
             source,
             sink,
@@ -764,11 +767,7 @@ def run_scan(
         loop = rf_live.LoopScan(live, source.sensor_frame)
         sink = open_sink(sink_spec, **st.sink_options)
         try:
-            url = getattr(sink, "url", None) or next(
-                (s.url for s in _leaves(sink) if getattr(s, "url", None)), None
-            )
-            if url:
-                print(f"projector page: {url}", flush=True)
+            _print_page_url(sink)
             res = run_loop(
                 source,
                 sink,
