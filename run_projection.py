@@ -7,7 +7,7 @@
     python run_projection.py scene.blend --frames 30  # a .blend read with the bpy module
     blender -b scene.blend --python run_projection.py -- --sink http
 
-With no scene, the built-in demo (samples/pipes_scene.json) runs on the simulated rig and prints
+With no scene, the built-in demo (samples/demo_scene.json, the demo IFC model) runs on the simulated rig and prints
 the registration error on the wall against the simulator's ground truth, the frame rate and the
 per-stage milliseconds.  Any problem with the inputs ends the run with one line on stderr and
 exit status 2 (also under ``blender -b``, which would otherwise exit 0).
@@ -88,7 +88,10 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"folder path | folder:PATH | http[:PORT][:vector|:mjpeg] | http://HOST:PORT | window[:N] | null | a+b (default: {DEFAULT_SINK})",
     )
     p.add_argument(
-        "--frames", type=int, default=None, help="stop after N frames (sim default: 300; 0 = until stopped)"
+        "--frames",
+        type=int,
+        default=None,
+        help="stop after N frames (N > 0; the simulated rig's default is 300; a camera runs until stopped)",
     )
     p.add_argument("--seed", type=int, default=None, help="simulated rig's trajectory and noise seed")
     p.add_argument("--eye", default=None, help="observer eye 'x,y,z' in wall mm (observer-dependent content)")
@@ -118,8 +121,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--scan",
         default=None,
         help="RF scanner job instead of the projection loop: 'sim' (the live scan on the simulated rig: "
-        "300 frames through the session, projector frames to --sink, default out/scan/projector_frames) "
-        "or a recording folder; prints the detections and writes out/scan/",
+        "300 frames through the session, projector frames to --sink, default out/scan/projector_frames; "
+        "--frames N squeezes the same sweep into N frames, i.e. a faster hand: below ~200 the tag is "
+        "often lost) or a recording folder; prints the detections and writes out/scan/",
     )
     p.add_argument("--summary-json", default=None, help="also write the run summary to this JSON file")
     p.add_argument("--no-progress", action="store_true", help="no status line (same as --status-interval 0)")

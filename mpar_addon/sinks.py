@@ -30,6 +30,7 @@ needed for the window).  :func:`open_sink` turns the ``--sink`` string into a si
 
 from __future__ import annotations
 
+import difflib
 import json
 import logging
 import math
@@ -578,6 +579,9 @@ def _parse_port(text: str, spec: str) -> int:
     return port
 
 
+_KINDS = ("http", "window", "null", "folder")
+
+
 def open_sink(spec: str, **opts: Any) -> Sink:
     """Turn a ``--sink`` string into a sink.
 
@@ -635,6 +639,20 @@ def open_sink(spec: str, **opts: Any) -> Sink:
         raise SinkError(
             f"unknown sink '{spec}': use a folder, 'http', 'http://HOST:PORT', 'window' or 'null'"
         )
+    if not lower.startswith("folder:"):
+        # A typo of a sink's kind must not quietly become a folder of frames (on site the
+        # projector would stay dark): refuse "word:..." and near-misses of the kinds' names.
+        head = lower.split(":", 1)[0]
+        is_drive = len(head) == 1 and lower[1:2] == ":"  # C:\frames
+        if (":" in lower and not is_drive) or (
+            "/" not in spec and "\\" not in spec and difflib.get_close_matches(head, _KINDS, n=1, cutoff=0.6)
+        ):
+            hint = difflib.get_close_matches(head, _KINDS, n=1, cutoff=0.6)
+            raise SinkError(
+                f"unknown sink '{spec}'"
+                + (f" (did you mean '{hint[0]}'?)" if hint else "")
+                + f": use http, window, null, or folder:{spec} for a folder of that name"
+            )
     path = spec[7:] if lower.startswith("folder:") else spec
     return FolderSink(path, **filter_kwargs(FolderSink, opts))
 

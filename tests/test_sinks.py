@@ -384,3 +384,13 @@ def test_http_mode_from_the_site_file_and_the_command_line(tmp_path: Path) -> No
     assert "mode" not in run_projection.resolve_settings(parser.parse_args([])).sink_options
     with pytest.raises(SystemExit):
         parser.parse_args(["--http-mode", "h264"])
+
+
+@pytest.mark.parametrize("spec", ["htpp", "widow:1", "bogus:thing", "nul", "https"])
+def test_a_mistyped_sink_is_refused_not_made_a_folder(tmp_path, monkeypatch, spec) -> None:
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SinkError, match="unknown sink"):
+        open_sink(spec)
+    assert not any(tmp_path.iterdir())  # no folder of frames made
+    s = open_sink(f"folder:{spec}")  # what to write when a folder of that name is meant
+    s.close()
