@@ -38,9 +38,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mpar_addon.evaluate import covered_tag_region, grid_in_polygon, summarize, wall_errors_mm  # noqa: E402
+from mpar_addon.geometry import apply_homography  # noqa: E402
 from mpar_addon.overlay import load_overlay  # noqa: E402
 from mpar_addon.projector_markers import Tile  # noqa: E402
-from mpar_addon.registration import TagDetector  # noqa: E402
+from mpar_addon.registration import TagDetector, refine_corners  # noqa: E402
 from mpar_addon.session import ProjectionSession, SessionConfig  # noqa: E402
 from mpar_addon.sim import SimRig, default_layout, random_pose, trajectory  # noqa: E402
 from mpar_addon.tags import PROJECTOR_ID_RANGE, tag_cells  # noqa: E402
@@ -199,6 +200,79 @@ def bench_distortion(n_poses: int, seed: int) -> dict:
     return out
 
 
+def bench_corners(n_poses: int, seed: int) -> dict:
+    """Tag corner error (px, against the simulator's truth) of the edge refinement against aruco's
+    own corners and aruco + ``cornerSubPix`` (the plain method), on the same detections."""
+    layout = default_layout()
+    sim = SimRig(layout, seed=seed)
+    rng = np.random.default_rng(seed + 2)
+    raw = TagDetector(refine="none")
+    subpix = TagDetector(refine="subpix")
+    errs: dict[str, list] = {
+        "edge refinement (MPAR)": [],
+        "aruco, no refinement": [],
+        "aruco + cornerSubPix": [],
+    }
+    for _ in range(n_poses):
+        pose = random_pose(rng, layout, sim.rig)
+        truth = sim.truth(pose)
+        gray = cv2.cvtColor(sim.render(pose, None), cv2.COLOR_BGR2GRAY)
+        for name, det in (("aruco, no refinement", raw), ("aruco + cornerSubPix", subpix)):
+            d = det.detect(gray)
+            keep = np.array([int(i) in layout.by_id for i in d.ids], bool)
+            true_c = np.array(
+                [
+                    apply_homography(truth.camera_from_wall, layout.by_id[int(i)].corners_mm())
+                    for i in d.ids[keep]
+                ]
+            )
+            errs[name].append(np.linalg.norm(d.corners[keep] - true_c, axis=2).ravel())
+            if name == "aruco, no refinement":
+                refined = refine_corners(raw.linearize(gray), d.corners[keep])
+                errs["edge refinement (MPAR)"].append(np.linalg.norm(refined - true_c, axis=2).ravel())
+    return {
+        k: {
+            "median_px": float(np.median(np.concatenate(v))),
+            "p95_px": float(np.percentile(np.concatenate(v), 95)),
+            "n": int(sum(len(x) for x in v)),
+        }
+        for k, v in errs.items()
+    }
+
+
+def bench_occlusion(n_frames: int, seed: int, coverages=(0.15, 0.12, 0.08)) -> dict:
+    """Half of the camera's view hidden (its left half, a person or a ladder) on a moving sweep:
+    how many frames each ``min_marker_coverage`` admits, and their registration error over the
+    whole tagged area the projector covers (the hidden half included)."""
+    layout = default_layout()
+    sim = SimRig(layout, seed=seed)
+    overlay = load_overlay(ROOT / "samples" / "pipes_overlay.json")
+    poses = trajectory(n_frames + 10, layout, seed=seed)
+    out = {}
+    for cov in coverages:
+        session = ProjectionSession(
+            layout, SIZE, sim.rig.camera, overlay, SessionConfig(min_marker_coverage=cov)
+        )
+        frame, errs, states = session.markers.template.copy(), [], {}
+        for k, pose in enumerate(poses):
+            img = sim.render(pose, frame)
+            if k >= 10:
+                img[:, : img.shape[1] // 2] = 20
+            r = session.step(img, k / 30)
+            frame = r.projector_frame.copy()
+            if k < 10:
+                continue
+            states[r.diag.state] = states.get(r.diag.state, 0) + 1
+            if r.diag.state == "fresh":
+                truth = sim.truth(pose).projector_from_wall
+                pts = grid_in_polygon(covered_tag_region(layout, truth, SIZE), 20.0)
+                errs.append(wall_errors_mm(r.diag.projector_from_wall, truth, pts))
+        s = summarize(np.concatenate(errs)) if errs else summarize(np.zeros(0))
+        s["states"] = states
+        out[cov] = s
+    return out
+
+
 class StreamReader(threading.Thread):
     """A local client reading the MJPEG stream (as the projector's browser would)."""
 
@@ -320,10 +394,14 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--skip-accuracy", action="store_true")
     ap.add_argument("--skip-speed", action="store_true")
+    ap.add_argument(
+        "--occlusion", type=int, default=0, metavar="N", help="also: N frames with half the view hidden"
+    )
     args = ap.parse_args()
     cv2.setNumThreads(2)
     print(
         f"command: python bench/bench_loop.py --poses {args.poses} --frames {args.frames} --seed {args.seed}"
+        + (f" --occlusion {args.occlusion}" if args.occlusion else "")
     )
     if not args.skip_accuracy:
         acc = bench_accuracy(args.poses, args.seed)
@@ -339,6 +417,10 @@ def main() -> None:
         print(
             f"  plain / mpar settled: RMS x{p['rms_mm'] / m['rms_mm']:.1f}, max x{p['max_mm'] / m['max_mm']:.1f}"
         )
+        corners = bench_corners(max(4, args.poses // 20), args.seed)
+        print(f"\ntag corner error against the truth ({max(4, args.poses // 20)} poses, px):")
+        for k, c in corners.items():
+            print(f"  {k:32s} median {c['median_px']:.3f}  p95 {c['p95_px']:.3f}  ({c['n']} corners)")
         n_lens = max(5, args.poses // 10)
         lens = bench_distortion(n_lens, args.seed)
         print(f"\nlens distortion {LENS} (k1 k2 p1 p2 k3), {n_lens} random poses, settled (mm):")
@@ -346,6 +428,14 @@ def main() -> None:
             print(
                 f"  {k:32s} RMS {s['rms_mm']:7.3f}  p95 {s['p95_mm']:7.3f}  max {s['max_mm']:7.3f}  "
                 f"poses refused {s['refused_poses']}"
+            )
+    if args.occlusion:
+        occ = bench_occlusion(args.occlusion, args.seed)
+        print(f"\nhalf the view hidden on a moving sweep ({args.occlusion} frames), per min_marker_coverage:")
+        for cov, o in occ.items():
+            print(
+                f"  {cov:.2f}: states {o['states']}; fresh frames' error RMS {o['rms_mm']:.3f}, "
+                f"p95 {o['p95_mm']:.3f}, max {o['max_mm']:.3f} mm"
             )
     if not args.skip_speed:
         sp = bench_speed(args.frames, args.seed)

@@ -426,7 +426,7 @@ _JSON_SCALARS = (str, int, float, bool, type(None))
 
 
 class FolderSink(ThreadedSink):
-    """Writes frames as numbered image files (``frame_000001.png``), each written atomically.
+    """Writes frames as numbered image files (``frame_000000.png``, ...), each written atomically.
 
     Frame numbers are ``meta["seq"]`` (or the push count), so gaps show dropped frames.  Beside
     the images, ``frames.jsonl`` gets one line per written frame with the JSON-scalar meta and
