@@ -200,7 +200,7 @@ def _parse_eye(value: str | list[float]):
 
     text = value if isinstance(value, str) else ",".join(str(v) for v in value)
     try:
-        eye = np.array([float(v) for v in text.split(",")])
+        eye = np.array([float(v) for v in text.replace(",", " ").split()])  # "x,y,z" or "x y z"
     except ValueError:
         raise ConfigError(f"--eye {text!r}: expected three numbers 'x,y,z' (wall mm)") from None
     if eye.shape != (3,) or not np.all(np.isfinite(eye)):

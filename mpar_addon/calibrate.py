@@ -6,7 +6,7 @@ once per camera and lens setting: print a board of tag36h11 tags (:func:`render_
 wall's own layout), photograph it with the rig camera from 10-20 directions (tilted 20-50 degrees
 about different axes, filling different parts of the frame), then::
 
-    python -m mpar_addon.calibrate shots/*.png --grid 6x4 --pitch-mm 50 --size-mm 36 --rig rig.json
+    python -m mpar_addon.calibrate shots/*.png --grid 5x3 --pitch-mm 50 --size-mm 36 --rig rig.json
 
 Every tag of the board seen in a view gives four correspondences (board mm, z = 0 -> pixels);
 ``cv2.calibrateCamera`` fits the pinhole model and the distortion (``k1, k2`` by default).  The
@@ -345,7 +345,8 @@ def main(argv: list[str] | None = None) -> int:
             img, _ = render_board(board, args.px_per_mm)
             atomic_write_image(args.make_board, img)
             print(
-                f"board {args.make_board}: {img.shape[1]}x{img.shape[0]} px at {args.px_per_mm:g} px/mm ({args.px_per_mm * 25.4:.1f} dpi)"
+                f"board {args.make_board}: {img.shape[1]}x{img.shape[0]} px at {args.px_per_mm:g} px/mm ({args.px_per_mm * 25.4:.1f} dpi), "
+                f"{img.shape[1] / args.px_per_mm:.0f} x {img.shape[0] / args.px_per_mm:.0f} mm: print at 100 % scale on paper that large"
             )
             return 0
         files = sorted({f for pat in args.images for f in (glob.glob(pat) or [pat])})
