@@ -40,6 +40,7 @@ from .fileio import atomic_write, atomic_write_image, atomic_write_json
 from .geometry import apply_homography
 from .rf_sensor import ScannerSpec, SensorFrame, sensor3d_from_tag3d, sensor_from_image
 from .rig import Intrinsics, plane_homography
+from .sim import SimSource
 from .tags import tag_image
 
 __all__ = [
@@ -686,7 +687,7 @@ def render_scanner_on_rig(
 _PROJECTOR_LINEAR = ((np.arange(256) / 255.0) ** 2.2).astype(np.float32)  # as SimRig's projector
 
 
-class LiveSweepSource:
+class LiveSweepSource(SimSource):
     """The simulated rig with a scanner sweeping the wall, as a camera frame source for the session.
 
     Each :meth:`read` renders the camera frame at the rig's next pose (the projector moving along
@@ -696,7 +697,8 @@ class LiveSweepSource:
     (:func:`render_scanner_on_rig`); the scanner's RF frame sensed there is
     :meth:`sensor_frame`.  Timestamps are on a virtual clock (``frame / fps``), shared by the
     camera and sensor frames.  ``truth()`` and ``wall_from_sensor_true()`` are the ground truth of
-    the frame last returned.  Same interface as :class:`mpar_addon.sim.SimSource`.
+    the frame last returned.  A :class:`mpar_addon.sim.SimSource` (its interface, its loop) whose
+    frames also show the scanner.
 
     Args:
         n_frames, seed, spec, pipes, targets, sweep_rect, pass_spacing_mm, layout, rig, fps,
@@ -723,47 +725,26 @@ class LiveSweepSource:
         scanner_kw: dict | None = None,
         covered_frames: Sequence[int] = (),
     ):
-        from .frames import Frame
-        from .sim import SimRig
-
         if int(n_frames) < 2:
             raise ConfigError(f"a sweep needs at least 2 frames, got {n_frames}")
-        self._Frame = Frame
         self.sweep = SweepSimulator(
             n_frames, seed, spec, pipes, targets, sweep_rect, pass_spacing_mm, layout, rig,
             fps=fps, scanner_kw=scanner_kw,
         )  # fmt: skip
         sw = self.sweep
-        self.layout, self.spec, self.pipes, self.targets = sw.layout, sw.spec, sw.pipes, sw.targets
-        self.sim = SimRig(sw.layout, sw.rig, seed=seed, **(sim_options or {}))
+        super().__init__(
+            layout=sw.layout, rig=sw.rig, seed=seed, fps=fps, poses=sw.poses, sim_options=sim_options
+        )
+        self.spec, self.pipes, self.targets = sw.spec, sw.pipes, sw.targets
         self.rig = self.sim.rig
-        self.poses = sw.poses
-        self.fps = float(fps)
         self.covered_frames = {int(k) for k in covered_frames}
         self._rng = np.random.default_rng(seed + 303)
-        self._k = 0
-        self._output: np.ndarray | None = None
-        self._truth = None
         self._sensor: SensorFrame | None = None
-        self._ended = False
-
-    def __len__(self) -> int:
-        return len(self.poses)
-
-    @property
-    def ended(self) -> bool:
-        return self._ended
 
     @property
     def index(self) -> int:
         """Index of the frame last returned (-1 before the first)."""
         return self._k - 1
-
-    def observe_output(self, projector_frame: np.ndarray) -> None:
-        self._output = projector_frame
-
-    def truth(self):
-        return self._truth
 
     def wall_from_sensor_true(self) -> np.ndarray | None:
         return None if self._k == 0 else self.sweep.wall_from_sensor[self._k - 1]
@@ -773,42 +754,14 @@ class LiveSweepSource:
         the simulated scanner and camera are triggered together)."""
         return self._sensor
 
-    def read(self, timeout_s: float | None = None):
-        if self._ended or self._k >= len(self.poses):
-            self._ended = True
-            return None
-        k = self._k
-        pose = self.poses[k]
-        truth = self.sim.truth(pose)
+    def _render(self, k: int, pose: np.ndarray, truth) -> np.ndarray:
         image = self.sim.render(pose, self._output)
         image = render_scanner_on_rig(
             image, self.sim, truth, self.sweep.wall_from_sensor[k], self.spec, self._output, self._rng,
             cover_tag=k in self.covered_frames,
         )  # fmt: skip
-        t = k / self.fps
-        self._sensor = self.sweep.scanner.sense(self.sweep.wall_from_sensor[k], t)
-        self._truth = truth
-        self._k += 1
-        return self._Frame(image, t)
-
-    def __iter__(self):
-        while True:
-            f = self.read()
-            if f is None:
-                return
-            yield f
-
-    def close(self) -> None:
-        self._ended = True
-
-    def stats(self) -> dict:
-        return {"ended": self._ended, "frames": self._k}
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
+        self._sensor = self.sweep.scanner.sense(self.sweep.wall_from_sensor[k], k / self.fps)
+        return image
 
 
 def simulate_recording(

@@ -366,12 +366,17 @@ class SimSource:
         if self._ended or self._k >= len(self.poses):
             self._ended = True
             return None
-        pose = self.poses[self._k]
-        image = self.sim.render(pose, self._output)
-        self._truth = self.sim.truth(pose)
-        t = self._k / self.fps
+        k = self._k
+        pose = self.poses[k]
+        truth = self.sim.truth(pose)
+        image = self._render(k, pose, truth)
+        self._truth = truth
         self._k += 1
-        return self._Frame(image, t)
+        return self._Frame(image, k / self.fps)
+
+    def _render(self, k: int, pose: np.ndarray, truth: SimTruth) -> np.ndarray:
+        """Camera frame ``k`` at ``pose`` (subclasses add to the scene, e.g. a scanner)."""
+        return self.sim.render(pose, self._output)
 
     def __iter__(self):
         while True:
