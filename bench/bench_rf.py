@@ -59,6 +59,21 @@ def designed_model() -> list[DesignedElement]:
     return default_design()
 
 
+def pipe_cells(pipes, per: dict) -> list[str]:
+    """One printed cell per pipe: distance | coverage | depth error | confidence, or MISSED."""
+    cells = []
+    for j, pipe in enumerate(pipes):
+        name = pipe.name.split()[0]
+        if j in per:
+            r = per[j]
+            cells.append(
+                f"{name} {r['dist']:5.2f} | {r['cover']:.0%} | {r['depth_err']:+5.1f} | {r['conf']:.2f}"
+            )
+        else:
+            cells.append(f"{name}   MISSED")
+    return cells
+
+
 def match_pipes(dets, pipes, max_dist_mm=30.0, max_angle_deg=10.0):
     """One-to-one match of line detections to the true pipes (``compare_with_design`` against the
     truth); per matched pipe: mean centreline distance, angle, depth error, coverage, confidence."""
@@ -340,15 +355,7 @@ def main(argv=None) -> int:
         dets = p.detections()
         per, missed, false = match_pipes(dets, pipes)
         results[name] = (per, missed, false)
-        cells = []
-        for j, pipe in enumerate(pipes):
-            if j in per:
-                r = per[j]
-                cells.append(
-                    f"{pipe.name.split()[0]} {r['dist']:5.2f} | {r['cover']:.0%} | {r['depth_err']:+5.1f} | {r['conf']:.2f}"
-                )
-            else:
-                cells.append(f"{pipe.name.split()[0]}   MISSED")
+        cells = pipe_cells(pipes, per)
         pts = [d for d in dets if d.kind == "point"]
         print(
             f"  {name:32s} "
@@ -508,15 +515,7 @@ def bench_live(n: int, seed: int, out_dir: Path) -> dict[str, bool]:
         f"  frames fused {p.n_fused}/{n}; skipped {dict(p.skipped)}; scanner tag: "
         + ", ".join(f"{k} {v}" for k, v in sorted(live.tracker.counts.items()))
     )
-    cells = []
-    for j, pipe in enumerate(src.pipes):
-        if j in per:
-            r = per[j]
-            cells.append(
-                f"{pipe.name.split()[0]} {r['dist']:5.2f} | {r['cover']:.0%} | {r['depth_err']:+5.1f} | {r['conf']:.2f}"
-            )
-        else:
-            cells.append(f"{pipe.name.split()[0]}   MISSED")
+    cells = pipe_cells(src.pipes, per)
     print("  detection (mean centreline distance mm | coverage | depth error mm | confidence): " + "; ".join(cells)
           + f"; missed {len(missed)}, false {len(false)}")  # fmt: skip
     for c in p.comparisons():
