@@ -210,10 +210,10 @@ def _to_fixed(points_px: np.ndarray) -> np.ndarray | None:
     return np.round(points_px * (1 << _SHIFT)).astype(np.int32).reshape(-1, 1, 2)
 
 
-def _clip_rect(canvas: np.ndarray) -> tuple[float, float, float, float]:
-    """A generous box around the canvas: drawing is clipped to it so vertices near the horizon
-    (mapped very far away) keep their direction and fit OpenCV's fixed-point coordinates."""
-    h, w = canvas.shape[:2]
+def _clip_rect(w: int, h: int) -> tuple[float, float, float, float]:
+    """A generous box around a ``w`` x ``h`` picture: drawing is clipped to it so vertices near
+    the horizon (mapped very far away) keep their direction and fit OpenCV's fixed-point
+    coordinates."""
     return (-float(w), -float(h), 2.0 * w, 2.0 * h)
 
 
@@ -409,10 +409,21 @@ def _prim_box_mm(prim) -> tuple[float, float, float, float] | None:
     return box
 
 
+def _check_canvas(canvas: np.ndarray) -> None:
+    if (
+        not isinstance(canvas, np.ndarray)
+        or canvas.ndim != 3
+        or canvas.shape[2] != 3
+        or canvas.dtype != np.uint8
+    ):
+        raise GeometryError(
+            f"canvas must be (H, W, 3) uint8, got {getattr(canvas, 'shape', None)} {getattr(canvas, 'dtype', None)}"
+        )
+
+
 def rasterize(ops: list[DrawOp], canvas: np.ndarray) -> np.ndarray:
     """Draw compiled operations onto ``canvas`` (BGR uint8, projector pixels) in place."""
-    if canvas.ndim != 3 or canvas.shape[2] != 3 or canvas.dtype != np.uint8:
-        raise GeometryError(f"canvas must be (H, W, 3) uint8, got {canvas.shape} {canvas.dtype}")
+    _check_canvas(canvas)
     for op in ops:
         if op.kind == "polyline" and op.dashed:
             # dashes as filled rectangles: several times cheaper than thick anti-aliased line
@@ -451,8 +462,7 @@ def rasterize(ops: list[DrawOp], canvas: np.ndarray) -> np.ndarray:
 
 def draw_overlay(overlay: Overlay, projector_from_wall: np.ndarray, canvas: np.ndarray) -> np.ndarray:
     """Draw ``overlay`` onto ``canvas`` (BGR uint8, projector pixels) in place and return it."""
-    if canvas.ndim != 3 or canvas.shape[2] != 3 or canvas.dtype != np.uint8:
-        raise GeometryError(f"canvas must be (H, W, 3) uint8, got {canvas.shape} {canvas.dtype}")
+    _check_canvas(canvas)
     return rasterize(
         compile_overlay(overlay, projector_from_wall, (canvas.shape[1], canvas.shape[0])), canvas
     )
@@ -468,7 +478,7 @@ def _bbox(points: np.ndarray, pad: float, w: int, h: int) -> tuple[int, int, int
 def _compile_polyline(prim: Polyline, m: np.ndarray, w: int, h: int) -> DrawOp | None:
     centre = prim.points_mm.mean(axis=0)
     thickness = max(1, int(round(prim.width_mm * _local_scale_px_per_mm(m, centre))))
-    rect = (-float(w), -float(h), 2.0 * w, 2.0 * h)
+    rect = _clip_rect(w, h)
     pieces: list[np.ndarray] = []
     closed_all = False
     pad = thickness / 2 + 2
@@ -508,7 +518,7 @@ def _compile_polygon(prim: Polygon, m: np.ndarray, w: int, h: int) -> DrawOp | N
     runs = _clip_to_front(prim.points_mm, m, True)
     if not runs:
         return None
-    px = _clip_polygon_px(apply_homography(m, np.vstack(runs)), (-float(w), -float(h), 2.0 * w, 2.0 * h))
+    px = _clip_polygon_px(apply_homography(m, np.vstack(runs)), _clip_rect(w, h))
     if len(px) < 3 or not np.all(np.isfinite(px)):
         return None
     outline_px = 1
@@ -525,11 +535,6 @@ def _compile_polygon(prim: Polygon, m: np.ndarray, w: int, h: int) -> DrawOp | N
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 
 
-def _text_metrics(font_scale: float, thickness: int, text: str) -> tuple[int, int, int]:
-    (tw, th), base = cv2.getTextSize(text, _FONT, font_scale, thickness)
-    return tw, th, base
-
-
 def _compile_text(prim: Text, m: np.ndarray, w: int, h: int) -> DrawOp | None:
     scale_px = _local_scale_px_per_mm(m, prim.anchor_mm)
     if scale_px <= 0:
@@ -541,7 +546,7 @@ def _compile_text(prim: Text, m: np.ndarray, w: int, h: int) -> DrawOp | None:
     font_scale = height_px / 22.0  # HERSHEY_SIMPLEX capitals are ~22 px tall at scale 1
     thickness = max(1, int(round(height_px / 12)))
     ox, oy = int(round(px[0])), int(round(px[1]))
-    tw, th, base = _text_metrics(font_scale, thickness, prim.text)
+    (tw, th), base = cv2.getTextSize(prim.text, _FONT, font_scale, thickness)
     pad = thickness + 2
     box = (max(ox - pad, 0), max(oy - th - pad, 0), min(ox + tw + pad, w), min(oy + base + pad, h))
     if box[2] <= box[0] or box[3] <= box[1]:
