@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from .errors import ConfigError, GeometryError
@@ -202,3 +203,52 @@ class RigModel:
         # camera frame expressed in the projector frame: 90 mm up (-y), 20 mm right, tilted up.
         projector_from_camera3d = rigid(rotation_xyz(6.0, 0.0, 0.0), [20.0, -90.0, 0.0])
         return cls(cam, proj, projector_from_camera3d)
+
+
+# ---------------------------------------------------------------------------------------------
+# Lens distortion (OpenCV's model: k1, k2, p1, p2, k3)
+
+UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-7)
+
+
+def lens_distortion(value) -> np.ndarray | None:
+    """``(k1, k2, p1, p2, k3)`` as a ``(5,)`` array, or ``None`` when all are zero (no distortion);
+    :class:`ConfigError` for anything else."""
+    if value is None:
+        return None
+    try:
+        dist = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise ConfigError(
+            f"camera distortion must be 5 numbers (k1, k2, p1, p2, k3), got {value!r}"
+        ) from None
+    if dist.shape != (5,) or not np.all(np.isfinite(dist)) or np.any(np.abs(dist) > 100):
+        raise ConfigError(
+            f"camera distortion must be 5 finite coefficients (k1, k2, p1, p2, k3), got {value!r}"
+        )
+    return dist if np.any(dist) else None
+
+
+def undistort_px(points_px, k: np.ndarray, dist: np.ndarray, criteria=UNDISTORT_CRITERIA) -> np.ndarray:
+    """Camera pixels as the lens puts them -> ideal pinhole pixels (``(..., 2)``)."""
+    pts = np.asarray(points_px, dtype=np.float64)
+    if pts.size == 0:
+        return pts
+    out = cv2.undistortPointsIter(pts.reshape(-1, 1, 2), k, dist, np.eye(3), k, criteria)
+    return out.reshape(pts.shape)
+
+
+def distort_px(points_px, k: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Ideal pinhole pixels -> where the lens puts them in the frame (``(..., 2)``)."""
+    pts = np.asarray(points_px, dtype=np.float64)
+    if pts.size == 0:
+        return pts
+    flat = pts.reshape(-1, 2)
+    x = (flat[:, 0] - k[0, 2]) / k[0, 0]
+    y = (flat[:, 1] - k[1, 2]) / k[1, 1]
+    k1, k2, p1, p2, k3 = dist
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return np.stack([xd * k[0, 0] + k[0, 2], yd * k[1, 1] + k[1, 2]], axis=-1).reshape(pts.shape)

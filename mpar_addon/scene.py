@@ -36,7 +36,7 @@ import numpy as np
 from .errors import ConfigError, MparError
 from .fileio import atomic_write_json, read_json
 from .overlay import Overlay, load_overlay, overlay_from_dict, overlay_to_dict
-from .rig import Intrinsics, RigModel
+from .rig import Intrinsics, RigModel, lens_distortion
 from .session import SessionConfig
 from .tags import TagLayout, load_layout
 from .wall import WallFrame
@@ -145,20 +145,7 @@ def scene_from_dict(data, base_dir: Path | None = None, where: str = "scene") ->
         rig = RigModel.from_dict(data["rig"]) if data.get("rig") else None
         # the calibration (python -m mpar_addon.calibrate) saves the rig's camera_distortion
         dist_raw = cam.get("distortion", (data.get("rig") or {}).get("camera_distortion"))
-        distortion = None
-        if dist_raw is not None:
-            try:
-                distortion = np.asarray(dist_raw, dtype=np.float64).reshape(-1)
-            except (TypeError, ValueError):
-                raise ConfigError("camera distortion must be 5 numbers (k1, k2, p1, p2, k3)") from None
-            if (
-                distortion.shape != (5,)
-                or not np.all(np.isfinite(distortion))
-                or np.any(np.abs(distortion) > 100)
-            ):
-                raise ConfigError("camera distortion must be 5 finite numbers (k1, k2, p1, p2, k3)")
-            if not np.any(distortion):
-                distortion = None
+        distortion = lens_distortion(dist_raw)
         wall = WallFrame.from_dict(data["wall"]) if data.get("wall") else None
         overlay_path = data.get("overlay_path")
         if overlay_path:

@@ -50,7 +50,7 @@ from .registration import (
     refine_corners,
     verify_codes,
 )
-from .rig import Intrinsics
+from .rig import Intrinsics, distort_px, lens_distortion, undistort_px
 from .tags import TagLayout
 
 
@@ -238,17 +238,9 @@ class ProjectionSession:
         self.layout = layout
         self.config = config or SessionConfig()
         self.intrinsics = camera_intrinsics if self.config.use_intrinsics else None
-        self.camera_distortion: np.ndarray | None = None
-        if camera_distortion is not None:
-            dist = np.asarray(camera_distortion, dtype=np.float64).reshape(-1)
-            if dist.shape != (5,) or not np.all(np.isfinite(dist)) or np.any(np.abs(dist) > 100):
-                raise ConfigError(
-                    f"camera distortion must be 5 finite coefficients (k1 k2 p1 p2 k3), got {camera_distortion!r}"
-                )
-            if np.any(dist != 0):
-                if camera_intrinsics is None:
-                    raise ConfigError("camera distortion needs the camera's intrinsics")
-                self.camera_distortion = dist
+        self.camera_distortion = lens_distortion(camera_distortion)
+        if self.camera_distortion is not None and camera_intrinsics is None:
+            raise ConfigError("camera distortion needs the camera's intrinsics")
         self._K = camera_intrinsics.K if camera_intrinsics is not None else None
         w, h = (int(v) for v in projector_size)
         if w <= 0 or h <= 0:
@@ -293,8 +285,6 @@ class ProjectionSession:
         self._layout_corners_mm = layout.all_corners_mm()
         self._frames_since_detect = 0
         self.frame_index = 0
-        # tracking predictions are within ~1 px: two fine passes, the second only where needed
-        self._track_iters, self._track_coarse, self._track_settle = 2, False, 0.2
 
     # -- content ------------------------------------------------------------------------------
 
@@ -450,29 +440,15 @@ class ProjectionSession:
     def undistort_px(self, points_px: np.ndarray) -> np.ndarray:
         """Camera pixels as the lens puts them -> the ideal pinhole pixels every homography of the
         session is in (``(..., 2)``; unchanged without a calibrated distortion)."""
-        pts = np.asarray(points_px, dtype=np.float64)
-        if self.camera_distortion is None or pts.size == 0:
-            return pts
-        out = cv2.undistortPointsIter(
-            pts.reshape(-1, 1, 2), self._K, self.camera_distortion, np.eye(3), self._K, _UNDISTORT_CRITERIA
-        )
-        return out.reshape(pts.shape)
+        if self.camera_distortion is None:
+            return np.asarray(points_px, dtype=np.float64)
+        return undistort_px(points_px, self._K, self.camera_distortion)
 
     def distort_px(self, points_px: np.ndarray) -> np.ndarray:
         """Ideal pinhole camera pixels -> where the lens puts them in the frame (the inverse)."""
-        pts = np.asarray(points_px, dtype=np.float64)
-        if self.camera_distortion is None or pts.size == 0:
-            return pts
-        flat = pts.reshape(-1, 2)
-        k = self._K
-        x = (flat[:, 0] - k[0, 2]) / k[0, 0]
-        y = (flat[:, 1] - k[1, 2]) / k[1, 1]
-        k1, k2, p1, p2, k3 = self.camera_distortion
-        r2 = x * x + y * y
-        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-        return np.stack([xd * k[0, 0] + k[0, 2], yd * k[1, 1] + k[1, 2]], axis=-1).reshape(pts.shape)
+        if self.camera_distortion is None:
+            return np.asarray(points_px, dtype=np.float64)
+        return distort_px(points_px, self._K, self.camera_distortion)
 
     def _estimate(self, dets: Detections) -> tuple[tuple[PlaneFit, PlaneFit, np.ndarray] | None, str]:
         cfg = self.config
@@ -679,11 +655,11 @@ class ProjectionSession:
         refined, ok_corner = refine_corners(
             linear,
             pred[inside],
-            iterations=self._track_iters,
+            iterations=2,  # tracking predictions are within ~1 px: two fine passes,
             max_shift_px=4.0,
             return_ok=True,
-            coarse_first=self._track_coarse,
-            settle_px=self._track_settle,
+            coarse_first=False,
+            settle_px=0.2,  # the second only where the first still moved a corner
         )
         ok = ok_corner.all(axis=1)  # a corner that was not re-measured is stale: drop its tag
         ok &= verify_codes(linear, ids_a[inside], refined)  # and a quad showing another tag
@@ -692,9 +668,6 @@ class ProjectionSession:
         if tags_ok < max(4, 0.5 * n_tags) or markers_ok < 3:
             return None
         return Detections(ids_a[inside][ok], refined[ok])
-
-
-_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-7)
 
 
 def _spread(points: np.ndarray, k: int) -> np.ndarray:

@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from .geometry import apply_homography, normalize_homography
-from .rig import RigModel, invert_rigid, plane_homography, rigid, rotation_xyz
+from .rig import RigModel, invert_rigid, lens_distortion, plane_homography, rigid, rotation_xyz, undistort_px
 from .tags import TagLayout, tag_cells
 
 
@@ -87,28 +87,20 @@ class SimRig:
         self._camhi_from_camera = np.array([[s, 0, (s - 1) / 2.0], [0, s, (s - 1) / 2.0], [0, 0, 1.0]])
         # lens distortion (OpenCV's k1, k2, p1, p2, k3): the ideal pinhole image is rendered, then
         # each camera pixel takes the ideal image where its ray really lands (truth stays ideal)
-        self.camera_distortion = None
+        self.camera_distortion = lens_distortion(camera_distortion)
         self._dist_maps = None
-        if camera_distortion is not None:
-            dist = np.asarray(camera_distortion, dtype=np.float64).reshape(-1)
-            if dist.shape != (5,) or not np.all(np.isfinite(dist)):
-                raise ValueError(f"camera_distortion must be 5 finite numbers, got {camera_distortion!r}")
-            if np.any(dist != 0):
-                cam = self.rig.camera
-                u, v = np.meshgrid(
-                    np.arange(cam.width, dtype=np.float64), np.arange(cam.height, dtype=np.float64)
-                )
-                pix = np.stack([u, v], axis=-1).reshape(-1, 1, 2)
-                ideal = cv2.undistortPointsIter(
-                    pix,
-                    cam.K,
-                    dist,
-                    np.eye(3),
-                    cam.K,
-                    (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-6),
-                ).reshape(cam.height, cam.width, 2)
-                self._dist_maps = (ideal[..., 0].astype(np.float32), ideal[..., 1].astype(np.float32))
-                self.camera_distortion = dist
+        if self.camera_distortion is not None:
+            cam = self.rig.camera
+            u, v = np.meshgrid(
+                np.arange(cam.width, dtype=np.float64), np.arange(cam.height, dtype=np.float64)
+            )
+            ideal = undistort_px(
+                np.stack([u, v], axis=-1),
+                cam.K,
+                self.camera_distortion,
+                (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-6),
+            )
+            self._dist_maps = (ideal[..., 0].astype(np.float32), ideal[..., 1].astype(np.float32))
 
     # -- geometry -----------------------------------------------------------------------------
 
