@@ -86,44 +86,6 @@ def _extrapolate(hist: list[tuple[float, np.ndarray]], t: float) -> np.ndarray:
     return out
 
 
-class _MarkersAvoiding:
-    """The session's projected markers (:class:`mpar_addon.projector_markers.MarkerTiles`), kept
-    off extra wall regions (the scanner) as they are kept off the printed tags.
-
-    Wraps the session's instance: ``select`` is given a layout whose corners are the printed
-    tags' plus ``avoid_quads_mm``; everything else is the instance's own.  (A marker thrown on
-    the scanner would light its tag, and be measured 32 mm off the wall.)
-    """
-
-    def __init__(self, tiles):
-        self._tiles = tiles
-        self.avoid_quads_mm = np.zeros((0, 4, 2))
-        self._view = None
-
-    def __getattr__(self, name):
-        return getattr(self._tiles, name)
-
-    def select(self, projector_from_wall, layout, margin_px: float = 8.0, **kw) -> bool:
-        if "avoid_mm" in kw or not len(self.avoid_quads_mm):
-            # (a session that passes its dark regions itself needs no help)
-            return self._tiles.select(projector_from_wall, layout, margin_px, **kw)
-        # a new view per call while the previous one is alive: MarkerTiles caches by id(layout)
-        view = _LayoutWith(layout, self.avoid_quads_mm)
-        changed = self._tiles.select(projector_from_wall, view, margin_px, **kw)
-        self._view = view
-        return changed
-
-
-class _LayoutWith:
-    """A tag layout's corners plus extra quads, for :meth:`MarkerTiles.select` only."""
-
-    def __init__(self, layout, quads_mm: np.ndarray):
-        self._corners = np.vstack([layout.all_corners_mm(), quads_mm.reshape(-1, 2)])
-
-    def all_corners_mm(self) -> np.ndarray:
-        return self._corners
-
-
 class ScannerTagTracker:
     """Finds the scanner's back tag in the session's frame, cheaply between full detections.
 
@@ -385,8 +347,6 @@ class LiveScan:
         self._dt = None
         self.results: list[ScanResult] = []
         self._scan_overlay = Overlay()
-        if not isinstance(session.markers, _MarkersAvoiding):
-            session.markers = _MarkersAvoiding(session.markers)
         session.set_overlay(self.base)
         session.set_dark_regions([])
 
@@ -452,7 +412,6 @@ class LiveScan:
         if not scan.fused and self._dark and t - self._dark_t > self.dark_hold_s:
             self._dark = []
             self.session.set_dark_regions([])
-            self.session.markers.avoid_quads_mm = np.zeros((0, 4, 2))
             self._apply_overlay()
         stage["overlay"] = (time.perf_counter() - t0) * 1e3
         stage["total"] = stage["tag"] + stage["chain"] + stage["fusion"] + stage["detect"] + stage["overlay"]
@@ -472,8 +431,7 @@ class LiveScan:
         hull = scanner_polygon_mm(self.pipeline.spec, now, self.dark_margin_mm + reach)
         self._dark = [hull]
         self._dark_t = t
-        self.session.set_dark_regions(self._dark)
-        self.session.markers.avoid_quads_mm = hull.reshape(1, 4, 2)
+        self.session.set_dark_regions(self._dark)  # kept unlit, and the session's markers kept off it
 
     # the session's other entry points, for the worker's loop
     def no_frame(self, timestamp_s: float, reason: str = "no camera frame"):
