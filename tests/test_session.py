@@ -178,17 +178,26 @@ def test_no_frame_holds_then_blanks(rig):
     assert good.diag.state == "fresh"
 
 
-def test_dark_regions_stay_dark_and_last_frame_is_shared(rig):
+SQUARE_MM = np.array([[-60.0, -60.0], [60.0, -60.0], [60.0, 60.0], [-60.0, 60.0]])
+
+
+def lit_wall_session(rig):
+    """A session lighting the whole wall red, at a random pose: (sim, pose, truth, the wall point
+    at the picture's centre, session)."""
+    from mpar_addon.overlay import Polygon
+
     layout, sim = rig
     pose = random_pose(np.random.default_rng(2), layout, sim.rig)
     truth = sim.truth(pose)
     wall = apply_homography(np.linalg.inv(truth.projector_from_wall), np.array([[960.0, 540.0]]))[0]
-    from mpar_addon.overlay import Polygon
-
     big = np.array([[-2000.0, -2000.0], [6000.0, -2000.0], [6000.0, 5000.0], [-2000.0, 5000.0]])
     s = ProjectionSession(layout, SIZE, sim.rig.camera, Overlay([Polygon(big, (0, 0, 255))]))
-    dark = wall + np.array([[-60.0, -60.0], [60.0, -60.0], [60.0, 60.0], [-60.0, 60.0]])
-    s.set_dark_regions([dark])
+    return sim, pose, truth, wall, s
+
+
+def test_dark_regions_stay_dark_and_last_frame_is_shared(rig):
+    sim, pose, truth, wall, s = lit_wall_session(rig)
+    s.set_dark_regions([wall + SQUARE_MM])
     r = run_pose(s, sim, pose)
     assert r.diag.state == "fresh"
     assert s.last_gray is not None and s.last_linear is not None and s.last_detections is not None
@@ -237,16 +246,8 @@ def test_jump_allowance_grows_with_the_gap_between_frames(rig):
 
 def test_overlapping_dark_regions_are_all_dark(rig):
     # OpenCV's fillPoly on several polygons fills their overlap by even-odd: it must not be lit
-    layout, sim = rig
-    pose = random_pose(np.random.default_rng(2), layout, sim.rig)
-    truth = sim.truth(pose)
-    wall = apply_homography(np.linalg.inv(truth.projector_from_wall), np.array([[960.0, 540.0]]))[0]
-    from mpar_addon.overlay import Polygon
-
-    big = np.array([[-2000.0, -2000.0], [6000.0, -2000.0], [6000.0, 5000.0], [-2000.0, 5000.0]])
-    s = ProjectionSession(layout, SIZE, sim.rig.camera, Overlay([Polygon(big, (0, 0, 255))]))
-    sq = np.array([[-60.0, -60.0], [60.0, -60.0], [60.0, 60.0], [-60.0, 60.0]])
-    s.set_dark_regions([wall + sq, wall + sq + [30.0, 0.0]])  # overlapping
+    sim, pose, truth, wall, s = lit_wall_session(rig)
+    s.set_dark_regions([wall + SQUARE_MM, wall + SQUARE_MM + [30.0, 0.0]])  # overlapping
     r = run_pose(s, sim, pose)
     assert r.diag.state == "fresh"
     c = apply_homography(truth.projector_from_wall, (wall + [15.0, 0.0])[None])[0]  # in both
