@@ -156,7 +156,7 @@ class Settings:
 
 def resolve_settings(args: argparse.Namespace) -> Settings:
     """Merge: a value given on the command line wins over the site file, which wins over defaults."""
-    from mpar_addon.site_config import SiteConfig, load_site_config
+    from mpar_addon.worker.site_config import SiteConfig, load_site_config
 
     cfg = load_site_config(args.config) if getattr(args, "config", None) else SiteConfig()
 
@@ -250,7 +250,7 @@ def check_scene(scene) -> None:
 def make_overlay(scene):
     """The scene's overlay, plus its BIM content when it names an IFC model."""
     if scene.ifc:
-        from mpar_addon.bim_overlay import provider_from_scene
+        from mpar_addon.bim.overlay import provider_from_scene
 
         return provider_from_scene(scene)
     return scene.overlay
@@ -403,7 +403,7 @@ def run_loop(
     ``read_timeout_s``: the content is held for ``hold_s``, then blanked, markers stay on.
 
     Args:
-        source, sink, session: see :mod:`mpar_addon.sources`, :mod:`mpar_addon.sinks`,
+        source, sink, session: see :mod:`mpar_addon.io.sources`, :mod:`mpar_addon.io.sinks`,
             :class:`mpar_addon.session.ProjectionSession`.  The caller closes them.
         frames: stop after this many camera frames (``None``/0: until the source ends or a stop).
         virtual_clock: the source's timestamps are not on :func:`time.monotonic` (the simulator):
@@ -417,7 +417,7 @@ def run_loop(
     """
     import numpy as np
 
-    from mpar_addon.status import StatusLine
+    from mpar_addon.worker.status import StatusLine
 
     res = LoopResult()
     stop = stop or threading.Event()
@@ -569,10 +569,10 @@ def run(args: argparse.Namespace | Settings) -> dict:
 
     from mpar_addon.errors import ConfigError, SourceError
     from mpar_addon.evaluate import summarize
+    from mpar_addon.io.sinks import open_sink
+    from mpar_addon.io.sources import open_source
     from mpar_addon.rig import RigModel
     from mpar_addon.session import ProjectionSession
-    from mpar_addon.sinks import open_sink
-    from mpar_addon.sources import open_source
 
     st = args if isinstance(args, Settings) else resolve_settings(args)
     scene = load_any_scene(st.scene)
@@ -754,8 +754,10 @@ def run_scan(
     """
     import numpy as np
 
-    from mpar_addon import rf_live, rf_pipeline, rf_sources
     from mpar_addon.errors import ConfigError
+    from mpar_addon.rf import live as rf_live
+    from mpar_addon.rf import pipeline as rf_pipeline
+    from mpar_addon.rf import sources as rf_sources
 
     if frames is not None and frames <= 0:
         raise ConfigError(f"--frames must be positive, got {frames}")
@@ -763,7 +765,7 @@ def run_scan(
     if spec == "sim":
         from types import SimpleNamespace
 
-        from mpar_addon.sinks import open_sink
+        from mpar_addon.io.sinks import open_sink
 
         st = settings or Settings()
         sink_spec = st.sink if st.sink != DEFAULT_SINK else str(out / "projector_frames")

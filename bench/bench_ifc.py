@@ -32,7 +32,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from mpar_addon.ifc_model import (  # noqa: E402
+from mpar_addon.bim.model import (  # noqa: E402
     ElementInfo,
     ElementMesh,
     auto_wall_frame,
@@ -40,14 +40,14 @@ from mpar_addon.ifc_model import (  # noqa: E402
     open_ifc,
     wall_face,
 )
-from mpar_addon.rig import Intrinsics, invert_rigid, look_at  # noqa: E402
-from mpar_addon.silhouettes import (  # noqa: E402
+from mpar_addon.bim.silhouettes import (  # noqa: E402
     OutlineRenderer,
     WallScene,
     outline_distance_mm,
     silhouettes,
     static_projector_from_wall,
 )
+from mpar_addon.rig import Intrinsics, invert_rigid, look_at  # noqa: E402
 from mpar_addon.wall import WallFrame  # noqa: E402
 
 SHARED_IFC = ROOT.parent / "shared" / "ifc"

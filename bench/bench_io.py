@@ -37,8 +37,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tools" / "browser"))
 
-from mpar_addon.http_sink import HttpSink  # noqa: E402
-from mpar_addon.sinks import ThreadedSink  # noqa: E402
+from mpar_addon.io.http import HttpSink  # noqa: E402
+from mpar_addon.io.sinks import ThreadedSink  # noqa: E402
 
 W, H = 1920, 1080
 
@@ -197,7 +197,7 @@ def bench_window(
     frame: np.ndarray, fps: float, seconds: float, driver: str, vsync: bool = True
 ) -> dict | None:
     try:
-        from mpar_addon.window_sink import WindowSink
+        from mpar_addon.io.window import WindowSink
     except ImportError:
         return None
     size = (W, H) if driver == "x11" else None

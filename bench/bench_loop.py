@@ -43,7 +43,7 @@ from mpar_addon.overlay import load_overlay  # noqa: E402
 from mpar_addon.projector_markers import Tile  # noqa: E402
 from mpar_addon.registration import TagDetector, refine_corners  # noqa: E402
 from mpar_addon.session import ProjectionSession, SessionConfig  # noqa: E402
-from mpar_addon.sim import SimRig, default_layout, random_pose, trajectory  # noqa: E402
+from mpar_addon.sim.rig import SimRig, default_layout, random_pose, trajectory  # noqa: E402
 from mpar_addon.tags import PROJECTOR_ID_RANGE, tag_cells  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -323,7 +323,7 @@ def bench_speed(n_frames: int, seed: int) -> dict:
         session = ProjectionSession(layout, SIZE, sim.rig.camera, overlay)
         sink, reader = None, None
         if sink_name == "http":
-            from mpar_addon.http_sink import HttpSink
+            from mpar_addon.io.http import HttpSink
 
             sink = HttpSink(port=0, jpeg_quality=80)
             reader = StreamReader(sink.stream_url)

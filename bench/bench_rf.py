@@ -1,7 +1,7 @@
 """Benchmark of the RF-scanner path (issue 5): accuracy, drift, cost, and a picture.
 
 A simulated sweep on the simulated rig: the projector moves throughout (the lead's
-``mpar_addon.sim.trajectory``, ground-truth homographies from ``SimRig.truth``); the session's
+``mpar_addon.sim.rig.trajectory``, ground-truth homographies from ``SimRig.truth``); the session's
 estimates are simulated from noisy measurements (wall-tag corners -> the pose-constrained
 ``registration.estimate_camera_from_wall``; projected-marker corners -> ``camera_from_projector``
 by DLT); the scanner's back tag is rendered into a 1280 x 720 camera frame at its true pose and
@@ -42,12 +42,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from mpar_addon.fileio import atomic_write_image  # noqa: E402
 from mpar_addon.geometry import apply_homography, normalize_homography  # noqa: E402
 from mpar_addon.overlay import draw_overlay  # noqa: E402
-from mpar_addon.rf_detect import DesignedElement, compare_with_design, polyline_distance, sample_segment  # noqa: E402
-from mpar_addon.rf_fusion import MapGeometry, TwoFrameFusion, WallMap  # noqa: E402
-from mpar_addon.rf_live import make_simulated  # noqa: E402
-from mpar_addon.rf_pipeline import ScanPipeline  # noqa: E402
-from mpar_addon.rf_sensor import ScannerTagDetector, sensor_from_image  # noqa: E402
-from mpar_addon.rf_sources import DEFAULT_SWEEP_RECT, SimulatedScanner, SweepSimulator, default_design  # noqa: E402
+from mpar_addon.rf.detect import DesignedElement, compare_with_design, polyline_distance, sample_segment  # noqa: E402
+from mpar_addon.rf.fusion import MapGeometry, TwoFrameFusion, WallMap  # noqa: E402
+from mpar_addon.rf.live import make_simulated  # noqa: E402
+from mpar_addon.rf.pipeline import ScanPipeline  # noqa: E402
+from mpar_addon.rf.sensor import ScannerTagDetector, sensor_from_image  # noqa: E402
+from mpar_addon.rf.sources import DEFAULT_SWEEP_RECT, SimulatedScanner, SweepSimulator, default_design  # noqa: E402
 
 SWEEP_RECT = DEFAULT_SWEEP_RECT
 MAP_RECT = (1250.0, 550.0, 2350.0, 1450.0)

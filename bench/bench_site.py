@@ -106,7 +106,7 @@ def run_for(sink: Any, frames: Any, fps: float, seconds: float, warmup_s: float 
 
 def bench_window(frames: Any, fps: float, seconds: float, driver: str) -> dict | None:
     try:
-        from mpar_addon.window_sink import WindowSink
+        from mpar_addon.io.window import WindowSink
     except ImportError:
         return None
     sink = WindowSink(0, driver=driver, size=(W, H), vsync=False)
@@ -119,7 +119,7 @@ def bench_window(frames: Any, fps: float, seconds: float, driver: str) -> dict |
 
 
 def bench_http(frames: Any, fps: float, seconds: float, mode: str = "mjpeg") -> dict:
-    from mpar_addon.http_sink import HttpSink
+    from mpar_addon.io.http import HttpSink
 
     sink = HttpSink(port=0, mode=mode)
     drain = Drain(sink.port, "/stream" if mode == "mjpeg" else "/vector")
@@ -162,7 +162,7 @@ def _page_info(page: dict) -> dict:
 
 
 def _sink_for(variant: str) -> Any:
-    from mpar_addon.http_sink import HttpSink
+    from mpar_addon.io.http import HttpSink
 
     _label, mode, _q = VARIANTS[variant]
     return HttpSink(port=0, mode=mode, jpeg_quality=QUALITY.get(variant, 85))
@@ -306,7 +306,7 @@ def screens(views: Any, out_dir: Path) -> list[str]:
 
     from client import Browser, missing
 
-    from mpar_addon.http_sink import HttpSink
+    from mpar_addon.io.http import HttpSink
 
     out_dir = out_dir.resolve()  # the browser driver runs in tools/browser
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -326,7 +326,7 @@ def screens(views: Any, out_dir: Path) -> list[str]:
         try:
             if disp is None:
                 raise RuntimeError("Xvfb not installed")
-            from mpar_addon.window_sink import WindowSink
+            from mpar_addon.io.window import WindowSink
 
             sink = WindowSink(0, driver="x11", size=(W, H))
             try:

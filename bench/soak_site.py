@@ -65,7 +65,7 @@ log = logging.getLogger("mpar.soak")
 class WallViews:
     """The wall as the rig's camera sees it at each pose of a trajectory, lit by ambient light only.
 
-    ``bases``: grey JPEG q95 bytes, one per pose (rendered by :class:`mpar_addon.sim.SimRig` at its
+    ``bases``: grey JPEG q95 bytes, one per pose (rendered by :class:`mpar_addon.sim.rig.SimRig` at its
     full fidelity, no noise); ``camera_from_projector``: the ground-truth homography per pose.
     """
 
@@ -85,7 +85,7 @@ def prerender_wall_views(n: int, seed: int = 0, cache_dir: Path | None = OUT) ->
     the recording session, which a live session no longer matches once it diverges).
     """
     from mpar_addon.rig import RigModel
-    from mpar_addon.sim import SimRig, trajectory
+    from mpar_addon.sim.rig import SimRig, trajectory
 
     scene = load_scene(SCENE)
     rig = scene.rig or RigModel.default()
@@ -123,7 +123,7 @@ class LiveRig:
 
     Each read shows the next pose (played forth and back: a rig swept to and fro, no jump where
     the trajectory ends) lit by ambient light plus the projector frame the worker pushed last
-    (:meth:`observe_output`), like :class:`mpar_addon.sim.SimSource` but ~10x cheaper: the wall is
+    (:meth:`observe_output`), like :class:`mpar_addon.sim.rig.SimSource` but ~10x cheaper: the wall is
     pre-rendered (:func:`prerender_wall_views`), the light is warped in at camera resolution with
     bilinear sampling, then a little blur, gamma and sensor noise.  ``jump(k)`` moves the rig on
     by ``k`` poses at once.  Timestamps are taken when the frame is ready (render time is not
@@ -388,7 +388,7 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     from client import Browser, missing
 
-    from mpar_addon.http_sink import HttpSink
+    from mpar_addon.io.http import HttpSink
 
     reason = missing()
     if reason:

@@ -1,7 +1,7 @@
 """Camera calibration from views of a tag board, saved with the rig.
 
 The rig camera's intrinsics are what turn a tag's four corners into a pose (the scanner tag of
-:mod:`mpar_addon.rf_sensor`, the pose-constrained wall registration of the session).  Calibrate
+:mod:`mpar_addon.rf.sensor`, the pose-constrained wall registration of the session).  Calibrate
 once per camera and lens setting: print a board of tag36h11 tags (:func:`render_board`, or use the
 wall's own layout), photograph it with the rig camera from 10-20 directions (tilted 20-50 degrees
 about different axes, filling different parts of the frame), then::

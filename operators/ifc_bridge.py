@@ -2,7 +2,7 @@
 meshes in and out of Blender, silhouettes of the element objects on the wall.
 
 Element objects carry ``ifc_global_id``, ``ifc_class``, ``ifc_system`` (:mod:`.conventions`);
-their meshes are in world metres.  Silhouettes are computed by ``mpar_addon.silhouettes`` from
+their meshes are in world metres.  Silhouettes are computed by ``mpar_addon.bim.silhouettes`` from
 the objects' *current* meshes (a user may have moved one), in wall millimetres.
 """
 
@@ -30,13 +30,13 @@ def bonsai_ifc_path() -> str | None:
 
 
 def load_elements(path: str) -> list:
-    """``mpar_addon.ifc_model`` element meshes (world m) of Bonsai's open project, else of ``path``.
+    """``mpar_addon.bim.model`` element meshes (world m) of Bonsai's open project, else of ``path``.
 
     Raises ``IfcError`` (missing, empty, truncated or unreadable file) before anything changes.
     The geometry runs in this process: a worker process would re-run the ``__main__`` that
     imported bpy (a script, or Blender itself), where bpy cannot start.
     """
-    ifc_model = core.require("ifc_model", "the IFC core")
+    ifc_model = core.require("bim.model", "the IFC core")
     return ifc_model.load_model(bonsai_ifc_path() or path, processes=1).elements
 
 
@@ -57,7 +57,7 @@ def add_element_objects(scene, elements) -> list:
 
 def element_meshes(scene) -> list:
     """Every IFC element object as an ``ifc_model.ElementMesh`` (current mesh, world metres)."""
-    ifc_model = core.require("ifc_model", "the IFC core")
+    ifc_model = core.require("bim.model", "the IFC core")
     out = []
     for obj in tools.objects_with_role(scene, cv.ROLE_IFC):
         if obj.type != "MESH":
@@ -96,7 +96,7 @@ def silhouettes(scene, wall_obj, eye_mm: np.ndarray | None, max_depth_mm: float)
     """``[(meta, [(N, 2) wall-mm outline, ...]), ...]`` of the element objects behind the wall
     object's face (inside its extent): orthographic when ``eye_mm`` is None, else as seen from
     the eye through the wall (paper equation 4)."""
-    sil = core.require("silhouettes", "the silhouette core")
+    sil = core.require("bim.silhouettes", "the silhouette core")
     meshes = element_meshes(scene)
     if not meshes:
         raise core.ConfigError("no IFC elements in the scene (import an IFC first)")
@@ -114,7 +114,7 @@ def silhouettes(scene, wall_obj, eye_mm: np.ndarray | None, max_depth_mm: float)
 
 def wall_face(path: str, global_id: str = ""):
     """``ifc_model.WallFace`` of the file's ``IfcWall`` ``global_id`` (or its only wall)."""
-    ifc_model = core.require("ifc_model", "the IFC core")
+    ifc_model = core.require("bim.model", "the IFC core")
     f = ifc_model.open_ifc(path)
     if not global_id:
         walls = f.by_type("IfcWall")

@@ -320,7 +320,7 @@ class MPAR_OT_add_rig(MparOperatorMixin, bpy.types.Operator):
     def run(self, context):
         scene = context.scene
         wall = adapters.wall_frame(adapters.the_wall(scene))
-        sim = core.load("sim")
+        sim = core.load("sim.rig")
         model = core.rig.RigModel.default()
         if adapters.tags_of(scene):
             corners = adapters.tag_layout(scene, wall).all_corners_mm()

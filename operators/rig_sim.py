@@ -282,7 +282,7 @@ class BlenderRigSource:
 
     def truth(self):
         """``SimTruth``-like ground truth (homographies) of the rig object's current pose."""
-        sim = core.load("sim")
+        sim = core.load("sim.rig")
         return sim.SimRig(self.layout, self.model).truth(
             self._pose if self._pose is not None else self.pose()
         )

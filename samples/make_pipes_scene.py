@@ -16,7 +16,7 @@ sys.path.insert(0, str(ROOT))
 
 from mpar_addon.fileio import atomic_write_json  # noqa: E402
 from mpar_addon.rig import RigModel  # noqa: E402
-from mpar_addon.sim import default_layout  # noqa: E402
+from mpar_addon.sim.rig import default_layout  # noqa: E402
 
 
 def overlay() -> dict:

@@ -1,4 +1,4 @@
-"""Write a simulated RF-scanner recording (the format of ``mpar_addon.rf_sources``) and replay it.
+"""Write a simulated RF-scanner recording (the format of ``mpar_addon.rf.sources``) and replay it.
 
 The recording is a directory: ``recording.json`` (scanner, camera, per camera frame the scanner
 tag's corners as found in the rendered frame, the session-like registration and the wall tags'
@@ -21,8 +21,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mpar_addon.errors import MparError  # noqa: E402
-from mpar_addon.rf_pipeline import replay  # noqa: E402
-from mpar_addon.rf_sources import load_recording, simulate_recording  # noqa: E402
+from mpar_addon.rf.pipeline import replay  # noqa: E402
+from mpar_addon.rf.sources import load_recording, simulate_recording  # noqa: E402
 
 
 def main(argv=None) -> int:

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# System packages and the npm package the I/O tests need (tests/test_browser.py,
-# tests/test_window_sink.py, bench/bench_io.py):
+# System packages and the npm package the I/O tests need (tests/io/test_browser.py,
+# tests/io/test_window.py, bench/bench_io.py):
 #   - Debian's chromium (headless browser for the http sink's page), xvfb (a real X server for the
 #     window sink) and imagemagick (`import`, for screenshots of it);
 #   - playwright-core, pinned in tools/browser/package-lock.json, which drives that chromium

@@ -21,11 +21,11 @@ from hypothesis import strategies as st
 import run_projection
 from mpar_addon.errors import MparError
 from mpar_addon.frames import Frame
+from mpar_addon.io.sinks import NullSink
 from mpar_addon.rig import RigModel
 from mpar_addon.scene import load_scene, scene_from_dict
 from mpar_addon.session import ProjectionSession
-from mpar_addon.sinks import NullSink
-from mpar_addon.site_config import load_site_config, site_config_from_dict
+from mpar_addon.worker.site_config import load_site_config, site_config_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENE_PATH = ROOT / "samples" / "pipes_scene.json"

@@ -6,7 +6,7 @@ from mpar_addon.geometry import apply_homography
 from mpar_addon.projector_markers import MarkerTiles
 from mpar_addon.registration import Detections, TagDetector
 from mpar_addon.session import to_gray
-from mpar_addon.sim import SimRig, default_layout, random_pose
+from mpar_addon.sim.rig import SimRig, default_layout, random_pose
 from mpar_addon.tags import PROJECTOR_ID_RANGE
 
 

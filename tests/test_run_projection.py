@@ -84,7 +84,7 @@ def test_folder_source_of_recorded_frames(root, tmp_path):
     # Record 4 simulated camera frames, then run the worker on the folder as a user would.
     import cv2
 
-    from mpar_addon.sim import SimSource
+    from mpar_addon.sim.rig import SimSource
 
     src = SimSource(frames=4, seed=2)
     from mpar_addon.projector_markers import MarkerTiles

@@ -6,7 +6,7 @@ from mpar_addon.evaluate import covered_tag_region, grid_in_polygon, wall_errors
 from mpar_addon.geometry import apply_homography
 from mpar_addon.overlay import Overlay, Polyline
 from mpar_addon.session import ProjectionSession, SessionConfig
-from mpar_addon.sim import SimRig, default_layout, random_pose, trajectory
+from mpar_addon.sim.rig import SimRig, default_layout, random_pose, trajectory
 
 SIZE = (1920, 1080)
 

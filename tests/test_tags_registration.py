@@ -11,7 +11,7 @@ from mpar_addon.registration import (
     fit_homography_robust,
     refine_corners,
 )
-from mpar_addon.sim import SimRig, default_layout, random_pose
+from mpar_addon.sim.rig import SimRig, default_layout, random_pose
 from mpar_addon.tags import Tag, TagLayout, load_layout, tag_image
 
 

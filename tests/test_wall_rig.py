@@ -4,7 +4,7 @@ import pytest
 from mpar_addon.errors import ConfigError, GeometryError
 from mpar_addon.geometry import apply_homography
 from mpar_addon.rig import Intrinsics, RigModel, invert_rigid, plane_homography, pose_from_homography
-from mpar_addon.sim import pose_facing_wall
+from mpar_addon.sim.rig import pose_facing_wall
 from mpar_addon.wall import WallFrame
 
 

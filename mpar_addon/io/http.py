@@ -1,0 +1,1218 @@
+"""The http sink: a fullscreen page for a browser on the projector's machine, its vector stream,
+and an MJPEG stream.
+
+Endpoints (nothing else is served; no path from a request ever touches the file system):
+
+* ``GET /`` — the page (HTML/JS inline, no external resources).  It fills the screen with a
+  canvas, asks for fullscreen (browsers allow that only after a click or a key, or when started
+  with ``--kiosk``/``--start-fullscreen``), reconnects with back-off when its stream drops, goes
+  black when no new frame came for ``?hold=`` ms (default 2000: a stale overlay must not stay on
+  the wall when the worker stops), and reports when each frame was painted.  Its mode is the
+  sink's ``mode`` unless ``?mode=`` says otherwise:
+
+  - ``vector`` (default): it reads ``/vector`` and draws each frame's display list on a 2D canvas
+    (markers as cached per-id bitmaps at integer pixels with smoothing off, so they are the
+    session's pixels exactly);
+  - ``mjpeg``: it reads ``/stream``, decodes frames off the main thread (``createImageBitmap``)
+    and hands them to a ``bitmaprenderer`` canvas without a copy (``?canvas=2d`` uses a 2D
+    context's ``drawImage``).
+* ``GET /vector`` — the display lists, one long response of length-prefixed binary messages
+  (:func:`encode_display`; docs/IO.md): frames (``MPF1``: a JSON header, Int32 point counts,
+  Float32 canvas coordinates) and raster patches (``MPP1``: PNG, sent once per connection while
+  consecutive frames use it).  A frame pushed without ``meta["display"]`` goes whole, as JPEG.
+* ``GET /stream`` — ``multipart/x-mixed-replace; boundary=mparframe`` of JPEG parts.  Each part
+  carries ``X-Frame-Seq`` (the sink's own increasing frame number) and ``X-Capture-Timestamp``
+  (the frame's capture time, seconds on the worker's :func:`time.monotonic` clock).  Plain MJPEG
+  clients (VLC, ffmpeg, OpenCV) can read it.
+* ``GET /clock`` — ``{"t": <worker monotonic seconds>}``; the page estimates its clock offset
+  from the lowest round trip, so paint times are converted to the worker's clock even when the
+  browser runs on another machine.
+* ``POST /paint`` — ``{"reports": [[seq, t_paint_s], ...]}`` with paint times on the worker's
+  clock; the sink turns them into capture-to-paint latency (``stats()["paint_latency"]``).
+
+Security model: binds 127.0.0.1 by default and then checks the ``Host`` header (a DNS-rebinding
+page cannot read the stream).  Another address needs ``allow_remote=True`` and then always a
+token (random, 128 bits, unless given) that every request must carry as ``?token=``; compare is
+constant-time.  Stream clients are limited (``max_clients``, then 503), total connections too;
+sockets time out (slow or stuck clients are dropped, ``socket_timeout_s``).  Packing and JPEG
+encoding run on the sink's own thread, newest frame only, and only for the kind of stream someone
+watches (JPEG at most ``max_fps`` times a second); every client thread sends the newest frame of
+its kind and skips what it missed, so a slow client never blocks ``push``.
+Malformed requests get a 4xx from the handler (the stdlib's 501/505 are mapped to 405/400) and
+never a traceback.
+"""
+
+from __future__ import annotations
+
+import base64
+import functools
+import hashlib
+import hmac
+import ipaddress
+import json
+import logging
+import math
+import secrets
+import select
+import socket
+import struct
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+from http import HTTPStatus
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import Any
+from urllib.parse import parse_qs, urlencode, urlsplit
+
+import cv2
+import numpy as np
+
+from ..errors import SinkError
+from ..overlay import color_hex
+from ..tags import tag_cells
+from .sinks import LatencyStats, ThreadedSink
+
+__all__ = ["HttpSink", "MODES", "PAGE_HTML", "encode_display", "is_loopback_host", "page_html"]
+
+log = logging.getLogger(__name__)
+
+BOUNDARY = "mparframe"
+VECTOR_CONTENT_TYPE = "application/x-mpar-display"
+_MAX_BODY = 64 * 1024
+_FRESH_S = 2.0  # a new client gets the last frame only if it is this recent
+
+_PAGE_SCRIPT = r"""
+"use strict";
+(() => {
+  const P = new URLSearchParams(location.search);
+  const token = P.get("token") || "";
+  const holdMs = Number(P.get("hold")) || 2000;
+  const q = token ? "?token=" + encodeURIComponent(token) : "";
+  // "vector": the page draws the worker's display list itself; "mjpeg": it shows JPEG frames.
+  const mode = (P.get("mode") || document.documentElement.dataset.mode || "vector") === "mjpeg" ? "mjpeg" : "vector";
+  const canvas = document.getElementById("c");
+  // MJPEG: "bitmaprenderer" hands the decoded bitmap to the canvas without a copy; a 2D context's
+  // drawImage copies 1920x1080 pixels per frame (several ms in software rendering).
+  const bmr = mode === "mjpeg" && P.get("canvas") !== "2d" ? canvas.getContext("bitmaprenderer") : null;
+  const ctxOpts = { alpha: false, desynchronized: P.get("desync") === "1" };
+  let ctx = bmr ? null : canvas.getContext("2d", ctxOpts);
+  const msg = document.getElementById("msg");
+  const S = (window.mpar = {
+    mode, state: "connecting", connects: 0, received: 0, frames: 0, painted: 0, skipped: 0,
+    lastSeq: -1, lastCaptureS: null, offsetMs: null, rttMs: null, blank: true, errors: 0,
+    lastError: null, fullscreen: false, fullscreenRequested: false, fullscreenError: null,
+    renderer: bmr ? "bitmaprenderer" : (mode === "vector" ? "vector" : "2d"), decodeMs: null,
+    drawMs: null, presentLagMs: null, patches: 0, fallbackFrames: 0,
+  });
+  const ema = (old, v) => (old === null ? v : old + 0.05 * (v - old));
+  let lastFrameAt = -1e9, reports = [], pending = null, decoding = false;
+  let toDraw = null, rafPending = false, backoff = 250;
+  const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
+
+  async function syncClock() {
+    let best = null;
+    for (let i = 0; i < 5; i++) {
+      const t0 = performance.now();
+      const r = await fetch("/clock" + q, { cache: "no-store" });
+      if (!r.ok) throw new Error("clock HTTP " + r.status);
+      const j = await r.json();
+      const t1 = performance.now();
+      if (!best || t1 - t0 < best.rtt) best = { rtt: t1 - t0, off: j.t * 1000 - (t0 + t1) / 2 };
+    }
+    S.offsetMs = best.off;
+    S.rttMs = best.rtt;
+  }
+
+  class Buf {
+    constructor() { this.a = new Uint8Array(1 << 20); this.s = 0; this.n = 0; }
+    push(c) {
+      if (this.n + c.length > this.a.length) {
+        const live = this.n - this.s;
+        if (live + c.length > this.a.length) {
+          let cap = this.a.length * 2;
+          while (cap < live + c.length) cap *= 2;
+          const b = new Uint8Array(cap);
+          b.set(this.a.subarray(this.s, this.n));
+          this.a = b;
+        } else {
+          this.a.copyWithin(0, this.s, this.n);
+        }
+        this.n = live; this.s = 0;
+      }
+      this.a.set(c, this.n); this.n += c.length;
+    }
+    headerEnd() {
+      const a = this.a;
+      for (let i = this.s; i + 3 < this.n; i++) {
+        if (a[i] === 13 && a[i + 1] === 10 && a[i + 2] === 13 && a[i + 3] === 10) return i;
+      }
+      return -1;
+    }
+  }
+
+  function parseHeaders(text) {
+    const h = {};
+    for (const line of text.split("\r\n")) {
+      const k = line.indexOf(":");
+      if (k > 0 && !line.startsWith("--")) h[line.slice(0, k).trim().toLowerCase()] = line.slice(k + 1).trim();
+    }
+    return h;
+  }
+
+  async function openStream(path) {
+    const r = await fetch(path + q, { cache: "no-store" });
+    if (!r.ok) throw new Error(path + " HTTP " + r.status);
+    S.state = "streaming"; S.connects++; backoff = 250;
+    return r.body.getReader();
+  }
+
+  // ---- MJPEG ---------------------------------------------------------------------------------
+  async function readMjpeg() {
+    const rd = await openStream("/stream");
+    const B = new Buf();
+    let need = null, hdr = null;
+    for (;;) {
+      const { value, done } = await rd.read();
+      if (done) throw new Error("stream ended");
+      B.push(value);
+      for (;;) {
+        if (need === null) {
+          const e = B.headerEnd();
+          if (e < 0) break;
+          hdr = parseHeaders(new TextDecoder().decode(B.a.subarray(B.s, e)));
+          B.s = e + 4;
+          need = parseInt(hdr["content-length"], 10);
+          if (!(need >= 0)) throw new Error("part without Content-Length");
+        }
+        if (B.n - B.s < need) break;
+        const jpeg = B.a.slice(B.s, B.s + need);
+        B.s += need; need = null;
+        S.received++;
+        pending = { seq: Number(hdr["x-frame-seq"]), cap: Number(hdr["x-capture-timestamp"]), jpeg };
+        if (!decoding) decodeNext();
+      }
+    }
+  }
+
+  const decodeJpeg = (bytes) => createImageBitmap(new Blob([bytes], { type: "image/jpeg" }), {
+    colorSpaceConversion: "none", premultiplyAlpha: "none", imageOrientation: "none",
+  });
+
+  async function decodeNext() {
+    decoding = true;
+    while (pending) {
+      const f = pending; pending = null;
+      try {
+        const t0 = performance.now();
+        const bmp = await decodeJpeg(f.jpeg);
+        S.decodeMs = ema(S.decodeMs, performance.now() - t0);
+        if (toDraw) { if (toDraw.bmp) toDraw.bmp.close(); S.skipped++; }
+        toDraw = { bmp, f };
+        if (!rafPending) { rafPending = true; requestAnimationFrame(drawNow); }
+      } catch (e) { S.errors++; S.lastError = String(e); }
+    }
+    decoding = false;
+  }
+
+  // ---- vector --------------------------------------------------------------------------------
+  // Messages: u32 length (little endian), then "MPP1" u32 id PNG (a raster patch, sent before the
+  // first frame that uses it) or "MPF1" u32 jsonLen u32 nCounts u32 nFloats, the JSON header,
+  // padding to 4, Int32 point counts, Float32 x,y canvas coordinates, an optional full-frame JPEG.
+  let patches = new Map();  // id -> Promise<ImageBitmap>; mirrors what the server thinks we hold
+  const tiles = new Map();  // "id/cell/quiet" -> canvas with the marker and its quiet zone
+  let chain = Promise.resolve();
+
+  async function readVector() {
+    const rd = await openStream("/vector");
+    patches = new Map();
+    const B = new Buf();
+    for (;;) {
+      const { value, done } = await rd.read();
+      if (done) throw new Error("stream ended");
+      B.push(value);
+      for (;;) {
+        if (B.n - B.s < 4) break;
+        const a = B.a, s = B.s;
+        const len = (a[s] | (a[s + 1] << 8) | (a[s + 2] << 16) | (a[s + 3] << 24)) >>> 0;
+        if (len < 8 || len > 256 * 1024 * 1024) throw new Error("bad message length " + len);
+        if (B.n - s - 4 < len) break;
+        const m = a.slice(s + 4, s + 4 + len);  // its own buffer: typed views start aligned
+        B.s = s + 4 + len;
+        onVectorMessage(m);
+      }
+    }
+  }
+
+  function onVectorMessage(m) {
+    const dv = new DataView(m.buffer);
+    const magic = String.fromCharCode(m[0], m[1], m[2], m[3]);
+    if (magic === "MPP1") {
+      const id = dv.getUint32(4, true);
+      patches.set(id, createImageBitmap(new Blob([m.subarray(8)], { type: "image/png" })));
+      S.patches++;
+      return;
+    }
+    if (magic !== "MPF1") throw new Error("unknown message " + magic);
+    const jl = dv.getUint32(4, true), nc = dv.getUint32(8, true), nf = dv.getUint32(12, true);
+    const hdr = JSON.parse(new TextDecoder().decode(m.subarray(16, 16 + jl)));
+    let off = (16 + jl + 3) & ~3;
+    const counts = new Int32Array(m.buffer, off, nc); off += 4 * nc;
+    const xy = new Float32Array(m.buffer, off, nf); off += 4 * nf;
+    S.received++;
+    const used = new Map(), waits = [];
+    for (const op of hdr.ops) {
+      if (op[0] !== "R") continue;
+      const p = patches.get(op[1]);
+      if (!p) throw new Error("raster patch " + op[1] + " never received");
+      used.set(op[1], p);
+      waits.push(p);
+    }
+    patches = used;  // the server re-sends a patch the previous frame did not use
+    if (hdr.jpeg) { waits.push(decodeJpeg(m.subarray(off, off + hdr.jpeg))); S.fallbackFrames++; }
+    const f = { seq: hdr.seq, cap: hdr.cap, hdr, counts, xy };
+    const ready = Promise.all(waits);
+    chain = chain.then(() => ready).then((imgs) => {
+      f.imgs = imgs;
+      if (toDraw) S.skipped++;
+      toDraw = { f };
+      if (!rafPending) { rafPending = true; requestAnimationFrame(drawNow); }
+    }).catch((e) => { S.errors++; S.lastError = String(e); });
+  }
+
+  function tileCanvas(t, quiet) {
+    const key = t[0] + "/" + t[3] + "/" + quiet;
+    let c = tiles.get(key);
+    if (c) return c;
+    const cell = t[3], hex = t[4], n = 8 * cell + 2 * quiet;
+    c = document.createElement("canvas");
+    c.width = n; c.height = n;
+    const g = c.getContext("2d");
+    g.fillStyle = "#fff"; g.fillRect(0, 0, n, n);
+    g.fillStyle = "#000";
+    for (let k = 0; k < 64; k++) {
+      const bit = (parseInt(hex[k >> 2], 16) >> (3 - (k & 3))) & 1;  // 1 = white cell
+      if (!bit) g.fillRect(quiet + (k & 7) * cell, quiet + (k >> 3) * cell, cell, cell);
+    }
+    if (tiles.size > 256) tiles.clear();
+    tiles.set(key, c);
+    return c;
+  }
+
+  function drawVector(f) {
+    const h = f.hdr, xy = f.xy, counts = f.counts;
+    if (canvas.width !== h.w || canvas.height !== h.h) {
+      canvas.width = h.w; canvas.height = h.h;
+      ctx = canvas.getContext("2d", ctxOpts);
+    }
+    ctx.setTransform(1, 0, 0, 1, 0, 0);
+    ctx.imageSmoothingEnabled = false;
+    ctx.globalAlpha = 1;
+    ctx.fillStyle = "#000";
+    ctx.fillRect(0, 0, h.w, h.h);
+    let ci = 0, pi = 0, ri = 0;
+    const imgs = f.imgs;
+    if (h.jpeg) ctx.drawImage(imgs[imgs.length - 1], 0, 0);
+    const path = () => {
+      const n = counts[ci++];
+      ctx.moveTo(xy[pi], xy[pi + 1]);
+      for (let k = 1; k < n; k++) ctx.lineTo(xy[pi + 2 * k], xy[pi + 2 * k + 1]);
+      pi += 2 * n;
+    };
+    ctx.lineJoin = "round"; ctx.lineCap = "round";
+    for (const op of h.ops) {
+      switch (op[0]) {
+        case "L":  // ["L", colour, width, closed, pieces]
+          ctx.beginPath();
+          for (let k = 0; k < op[4]; k++) { path(); if (op[3]) ctx.closePath(); }
+          ctx.strokeStyle = op[1]; ctx.lineWidth = op[2]; ctx.stroke();
+          break;
+        case "G":  // ["G", colour, outline colour or null, outline width]
+          ctx.beginPath(); path(); ctx.closePath();
+          ctx.fillStyle = op[1]; ctx.fill();
+          if (op[2]) { ctx.strokeStyle = op[2]; ctx.lineWidth = op[3]; ctx.stroke(); }
+          break;
+        case "T": {  // ["T", colour, text, x, y (baseline left), cap height, width, stroke]
+          ctx.save();
+          ctx.font = (op[5] / 0.73).toFixed(2) + "px sans-serif";
+          ctx.textBaseline = "alphabetic";
+          const w = ctx.measureText(op[2]).width;
+          ctx.translate(op[3], op[4]);
+          if (w > 0 && op[6] > 0) ctx.scale(op[6] / w, 1);
+          ctx.fillStyle = op[1]; ctx.fillText(op[2], 0, 0);
+          ctx.restore();
+          break;
+        }
+        case "R":  // ["R", patch id, x0, y0]
+          ctx.drawImage(imgs[ri++], op[2], op[3]);
+          break;
+      }
+    }
+    ctx.fillStyle = "#000";
+    for (let k = 0; k < h.nd; k++) { ctx.beginPath(); path(); ctx.closePath(); ctx.fill(); }
+    for (const t of h.tiles) ctx.drawImage(tileCanvas(t, h.q), t[1] - h.q, t[2] - h.q);
+  }
+
+  // ---- common --------------------------------------------------------------------------------
+  function drawNow() {
+    rafPending = false;
+    const d = toDraw; toDraw = null;
+    if (!d) return;
+    const t0 = performance.now();
+    if (d.bmp) {
+      if (canvas.width !== d.bmp.width || canvas.height !== d.bmp.height) {
+        canvas.width = d.bmp.width; canvas.height = d.bmp.height;
+      }
+      if (bmr) {
+        bmr.transferFromImageBitmap(d.bmp);  // the canvas now owns the bitmap
+      } else {
+        ctx.drawImage(d.bmp, 0, 0);
+        d.bmp.close();
+      }
+    } else {
+      try { drawVector(d.f); } catch (e) { S.errors++; S.lastError = String(e); return; }
+    }
+    S.drawMs = ema(S.drawMs, performance.now() - t0);
+    S.frames++; S.lastSeq = d.f.seq; S.lastCaptureS = d.f.cap; S.blank = false;
+    lastFrameAt = performance.now();
+    // A task queued from an animation-frame callback runs once that frame's rendering (style,
+    // layout, paint, commit to the compositor) is done: that is the paint time reported.  The
+    // next animation frame (the frame after, when the compositor has presented this one) is
+    // kept as presentLagMs, for benchmarks that want the more conservative figure.
+    setTimeout(() => {
+      const tPaint = performance.now();
+      S.painted++;
+      if (S.offsetMs !== null && reports.length < 1000) reports.push([d.f.seq, (tPaint + S.offsetMs) / 1000]);
+      requestAnimationFrame(() => { S.presentLagMs = ema(S.presentLagMs, performance.now() - tPaint); });
+    }, 0);
+  }
+
+  function blank() {
+    if (bmr) {
+      bmr.transferFromImageBitmap(null);  // transparent: the black page shows through
+    } else {
+      ctx.setTransform(1, 0, 0, 1, 0, 0);
+      ctx.fillStyle = "#000"; ctx.fillRect(0, 0, canvas.width, canvas.height);
+    }
+    S.blank = true;
+  }
+
+  setInterval(() => {
+    if (!reports.length) return;
+    const body = JSON.stringify({ reports }); reports = [];
+    fetch("/paint" + q, { method: "POST", body, headers: { "Content-Type": "application/json" }, cache: "no-store" })
+      .catch(() => {});
+  }, 500);
+
+  setInterval(() => {
+    if (!S.blank && performance.now() - lastFrameAt > holdMs) {
+      blank();
+    }
+    msg.textContent = S.state === "streaming" ? "" : "MPAR: " + S.state;
+  }, 100);
+
+  setInterval(() => { if (S.state === "streaming") syncClock().catch(() => {}); }, 10000);
+
+  function goFullscreen() {
+    S.fullscreenRequested = true;
+    const el = document.documentElement;
+    if (document.fullscreenElement || !el.requestFullscreen) return;
+    el.requestFullscreen({ navigationUI: "hide" }).then(() => { S.fullscreenError = null; })
+      .catch((e) => { S.fullscreenError = String(e); });
+  }
+  document.addEventListener("fullscreenchange", () => { S.fullscreen = !!document.fullscreenElement; });
+  for (const ev of ["click", "keydown", "touchend"]) addEventListener(ev, goFullscreen);
+  goFullscreen();
+  if (navigator.wakeLock) navigator.wakeLock.request("screen").catch(() => {});
+
+  (async () => {
+    for (;;) {
+      try { await syncClock(); await (mode === "vector" ? readVector() : readMjpeg()); }
+      catch (e) { S.lastError = String(e); }
+      S.state = "reconnecting";
+      await sleep(backoff);
+      backoff = Math.min(backoff * 2, 2000);
+    }
+  })();
+})();
+"""
+
+MODES = ("vector", "mjpeg")
+
+
+def page_html(mode: str) -> str:
+    """The page; ``mode`` (``"vector"``/``"mjpeg"``) is what it shows unless ``?mode=`` says otherwise."""
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    return (
+        f'<!doctype html>\n<html data-mode="{mode}"><head><meta charset="utf-8">'
+        '<meta name="viewport" content="width=device-width,initial-scale=1">'
+        "<title>MPAR projector</title><style>"
+        "html,body{margin:0;height:100%;background:#000;overflow:hidden;cursor:none}"
+        "canvas{display:block;width:100vw;height:100vh;object-fit:contain;background:#000}"
+        "#msg{position:fixed;left:8px;bottom:6px;font:12px sans-serif;color:#444}"
+        '</style></head><body><canvas id="c" width="16" height="9"></canvas><div id="msg"></div>'
+        f"<script>{_PAGE_SCRIPT}</script></body></html>\n"
+    )
+
+
+PAGE_HTML = page_html("vector")
+_SCRIPT_HASH = base64.b64encode(hashlib.sha256(_PAGE_SCRIPT.encode()).digest()).decode()
+_CSP = (
+    f"default-src 'none'; script-src 'sha256-{_SCRIPT_HASH}'; style-src 'unsafe-inline'; "
+    "connect-src 'self'; img-src 'self' blob:; base-uri 'none'; form-action 'none'; frame-ancestors 'none'"
+)
+_PAGE_BYTES = {m: page_html(m).encode() for m in MODES}
+
+
+def is_loopback_host(host: str) -> bool:
+    """``True`` if ``host`` (a name or an address) only reaches this machine."""
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        pass
+    try:
+        infos = socket.getaddrinfo(host, None)
+    except OSError:
+        return False
+    return bool(infos) and all(ipaddress.ip_address(i[4][0]).is_loopback for i in infos)
+
+
+# ---------------------------------------------------------------------------------------------
+# The vector stream's messages
+
+
+@functools.lru_cache(maxsize=1024)
+def _cells_hex(tag_id: int) -> str:
+    """A marker's 8x8 cells, row by row, 1 = white, as 16 hex digits (the page's tile cache key)."""
+    bits = (tag_cells(tag_id) > 127).astype(np.uint8).reshape(-1)
+    return f"{int(''.join(map(str, bits)), 2):016x}"
+
+
+def _stroke_px(thickness_px: int) -> float:
+    """The canvas line width that covers what ``cv2.polylines(..., thickness, LINE_AA)`` lights:
+    OpenCV's anti-aliased thick lines come out about one pixel wider than ``thickness``."""
+    t = int(thickness_px)
+    return float(t) if t <= 1 else t + 1.0
+
+
+class _PatchCache:
+    """Raster patches by content: a patch is PNG-encoded once, and gets an id the page keeps."""
+
+    def __init__(self, keep: int = 64) -> None:
+        self._by_digest: OrderedDict[bytes, tuple[int, bytes]] = OrderedDict()
+        self._keep = keep
+        self._next_id = 1
+
+    def get(self, patch: np.ndarray, alpha: np.ndarray) -> tuple[int, bytes]:
+        """``(id, message)`` for a BGR ``patch`` with its ``alpha`` (``MPP1`` message, length first)."""
+        h = hashlib.blake2b(digest_size=16)
+        h.update(np.asarray(patch.shape, np.int64).tobytes())
+        h.update(np.ascontiguousarray(patch).data)
+        h.update(np.ascontiguousarray(alpha).data)
+        key = h.digest()
+        hit = self._by_digest.get(key)
+        if hit is not None:
+            self._by_digest.move_to_end(key)
+            return hit
+        bgra = np.dstack([patch, alpha])
+        ok, png = cv2.imencode(".png", bgra, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        if not ok:
+            raise SinkError("PNG encoding of a raster patch failed")
+        pid = self._next_id
+        self._next_id += 1
+        body = b"MPP1" + struct.pack("<I", pid) + png.tobytes()
+        entry = (pid, struct.pack("<I", len(body)) + body)
+        self._by_digest[key] = entry
+        while len(self._by_digest) > self._keep:
+            self._by_digest.popitem(last=False)
+        return entry
+
+
+def encode_display(
+    display: Any,
+    seq: int,
+    t_capture_s: float | None,
+    patches: _PatchCache,
+    frame_jpeg: bytes | None = None,
+    frame_size: tuple[int, int] | None = None,
+) -> tuple[bytes, list[tuple[int, bytes]]]:
+    """One ``MPF1`` message (length first) for a :class:`mpar_addon.session.DisplayList`.
+
+    Layout after the u32 length: ``b"MPF1"``, u32 JSON length, u32 point-count entries, u32 float
+    entries, the JSON header (``seq``, ``cap``, ``w``, ``h``, ``q`` quiet px, ``tiles``, ``ops``,
+    ``nd`` dark polygons, ``jpeg`` bytes), zero padding to 4, Int32 point counts (one per path,
+    in drawing order), Float32 ``x, y`` in canvas coordinates (OpenCV's pixel coordinates + 0.5:
+    a canvas pixel's centre is at +0.5), then the JPEG when ``frame_jpeg`` is given (a frame with
+    no display list: drawn whole).  ``display`` may be ``None`` only with ``frame_jpeg`` and
+    its ``frame_size`` ``(width, height)``.
+
+    Returns the message and the ``(id, MPP1 message)`` of every raster patch it uses.
+    """
+    counts: list[int] = []
+    coords: list[np.ndarray] = []
+    ops: list[list[Any]] = []
+    used: list[tuple[int, bytes]] = []
+    tiles: list[list[Any]] = []
+    n_dark, quiet = 0, 0
+    if display is None and (frame_jpeg is None or frame_size is None):
+        raise ValueError("encode_display: no display list, and no whole frame with its size either")
+    w, h = (int(v) for v in (frame_size if display is None else display.size))
+
+    def add(points: Any) -> bool:
+        p = np.asarray(points, np.float64).reshape(-1, 2)
+        if len(p) < 2 or not np.all(np.isfinite(p)):
+            return False
+        counts.append(len(p))
+        coords.append(p)
+        return True
+
+    if display is not None:
+        quiet = int(display.quiet_px)
+        for op in display.ops:
+            colour = color_hex(op.color)
+            if op.kind == "polyline":
+                n = sum(add(p) for p in op.paths_px)
+                if n:
+                    ops.append(["L", colour, _stroke_px(op.thickness_px), int(bool(op.closed)), n])
+            elif op.kind == "polygon":
+                if op.paths_px and add(op.paths_px[0]):
+                    outline = None if op.outline is None else color_hex(op.outline)
+                    ops.append(["G", colour, outline, _stroke_px(op.outline_px)])
+            elif op.kind == "text":
+                (tw, _th), _base = cv2.getTextSize(
+                    op.text, cv2.FONT_HERSHEY_SIMPLEX, op.font_scale, op.thickness_px
+                )
+                ox, oy = op.org_px
+                ops.append(
+                    [
+                        "T",
+                        colour,
+                        op.text,
+                        ox + 0.5,
+                        oy + 0.5,
+                        round(float(op.height_px), 2),
+                        int(tw),
+                        int(op.thickness_px),
+                    ]
+                )
+            elif op.kind == "raster" and op.patch is not None and op.alpha is not None:
+                pid, pmsg = patches.get(op.patch, op.alpha)
+                used.append((pid, pmsg))
+                ops.append(["R", pid, int(op.bbox[0]), int(op.bbox[1])])
+        for q in display.dark_px:
+            n_dark += add(q)
+        tiles = [
+            [int(t.id), int(t.x0), int(t.y0), int(t.cell_px), _cells_hex(int(t.id))] for t in display.tiles
+        ]
+    header = {
+        "seq": int(seq),
+        "cap": t_capture_s,
+        "w": w,
+        "h": h,
+        "q": quiet,
+        "tiles": tiles,
+        "ops": ops,
+        "nd": n_dark,
+        "jpeg": len(frame_jpeg) if frame_jpeg else 0,
+    }
+    js = json.dumps(header, separators=(",", ":")).encode()
+    xy = (np.concatenate(coords) + 0.5).astype("<f4") if coords else np.zeros((0, 2), "<f4")
+    head = b"MPF1" + struct.pack("<III", len(js), len(counts), xy.size) + js
+    head += b"\0" * (-len(head) % 4)
+    body = b"".join((head, np.asarray(counts, "<i4").tobytes(), xy.tobytes(), frame_jpeg or b""))
+    return struct.pack("<I", len(body)) + body, used
+
+
+@dataclass(frozen=True)
+class _Encoded:
+    """A frame ready for the clients of one kind of stream."""
+
+    seq: int
+    data: bytes  # JPEG (mjpeg) or the length-prefixed MPF1 message (vector)
+    t_capture_s: float | None
+    t_encoded_s: float
+    patches: tuple[tuple[int, bytes], ...] = ()  # vector: raster patches the frame uses
+
+
+class _Server(ThreadingHTTPServer):
+    daemon_threads = True
+    allow_reuse_address = True
+    request_queue_size = 16
+
+    def __init__(self, address: tuple[str, int], sink: HttpSink, family: socket.AddressFamily) -> None:
+        self.address_family = family
+        self.sink = sink
+        super().__init__(address, _Handler)
+
+    def process_request(self, request: Any, client_address: Any) -> None:
+        if not self.sink._conn_acquire():
+            try:
+                request.sendall(
+                    b"HTTP/1.0 503 Service Unavailable\r\nRetry-After: 2\r\nContent-Length: 0\r\n\r\n"
+                )
+            except OSError:
+                pass
+            self.shutdown_request(request)
+            return
+        try:
+            super().process_request(request, client_address)
+        except BaseException:
+            self.sink._conn_release()
+            raise
+
+    def process_request_thread(self, request: Any, client_address: Any) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self.sink._conn_release()
+
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        import sys
+
+        exc = sys.exc_info()[1]
+        log.debug("http sink: connection from %s ended: %r", client_address, exc)
+
+
+class _Handler(BaseHTTPRequestHandler):
+    server: _Server
+    server_version = "MPAR"
+    sys_version = ""
+    # The stdlib's default, HTTP/0.9, answers a garbled request line with a bare body and no
+    # status line; every answer here has one.
+    default_request_version = "HTTP/1.0"
+
+    def setup(self) -> None:
+        self.timeout = self.server.sink.socket_timeout_s
+        super().setup()
+
+    def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - stdlib signature
+        log.debug("http sink: %s %s", self.address_string(), format % args)
+
+    def send_error(self, code: int, message: str | None = None, explain: str | None = None) -> None:
+        # The stdlib answers an unknown method with 501 and a bad version with 505: both are the
+        # client's fault, so they get a 4xx here.
+        if code == HTTPStatus.NOT_IMPLEMENTED:
+            code, message = HTTPStatus.METHOD_NOT_ALLOWED, "method not allowed"
+        elif code == HTTPStatus.HTTP_VERSION_NOT_SUPPORTED:
+            code = HTTPStatus.BAD_REQUEST
+        try:
+            super().send_error(code, message, explain)
+        except OSError:
+            pass
+
+    # -- routing -------------------------------------------------------------------------------
+    def _route(self) -> tuple[str, dict[str, list[str]]] | None:
+        """Parse the target and check host and token; ``None`` when an error was sent."""
+        sink = self.server.sink
+        try:
+            parts = urlsplit(self.path)
+            query = parse_qs(parts.query, max_num_fields=8)
+        except ValueError:
+            self.send_error(HTTPStatus.BAD_REQUEST, "bad request target")
+            return None
+        # An absolute-form target ("GET http://host/ HTTP/1.1") names the host itself.
+        if not sink._host_ok(parts.netloc or self.headers.get("Host")):
+            self.send_error(HTTPStatus.FORBIDDEN, "unexpected Host header")
+            return None
+        if sink.token is not None:
+            given = (query.get("token") or [""])[0]
+            if not hmac.compare_digest(given.encode(), sink.token.encode()):
+                self.send_error(HTTPStatus.FORBIDDEN, "missing or wrong token")
+                return None
+        return parts.path, query
+
+    def do_GET(self) -> None:  # noqa: N802 - stdlib naming
+        routed = self._route()
+        if routed is None:
+            return
+        path, query = routed
+        if path in ("/", "/index.html"):
+            mode = (query.get("mode") or [self.server.sink.mode])[0]
+            if mode not in MODES:
+                self.send_error(HTTPStatus.BAD_REQUEST, f"mode must be one of {', '.join(MODES)}")
+                return
+            self._send_bytes(
+                _PAGE_BYTES[mode],
+                "text/html; charset=utf-8",
+                {
+                    "Content-Security-Policy": _CSP,
+                    "X-Frame-Options": "DENY",
+                    "Referrer-Policy": "no-referrer",
+                },
+            )
+        elif path == "/stream":
+            self._stream("mjpeg")
+        elif path == "/vector":
+            self._stream("vector")
+        elif path == "/clock":
+            self._send_bytes(json.dumps({"t": time.monotonic()}).encode(), "application/json")
+        elif path == "/favicon.ico":  # browsers ask for it; an empty answer keeps their console clean
+            self.send_response(HTTPStatus.NO_CONTENT)
+            self.end_headers()
+        else:
+            self.send_error(HTTPStatus.NOT_FOUND, "not found")
+
+    def do_POST(self) -> None:  # noqa: N802 - stdlib naming
+        routed = self._route()
+        if routed is None:
+            return
+        if routed[0] != "/paint":
+            self.send_error(HTTPStatus.NOT_FOUND, "not found")
+            return
+        length_text = self.headers.get("Content-Length")
+        if length_text is None:
+            self.send_error(HTTPStatus.LENGTH_REQUIRED, "Content-Length required")
+            return
+        try:
+            length = int(length_text)
+        except ValueError:
+            self.send_error(HTTPStatus.BAD_REQUEST, "bad Content-Length")
+            return
+        if length < 0:
+            self.send_error(HTTPStatus.BAD_REQUEST, "bad Content-Length")
+            return
+        if length > _MAX_BODY:
+            self.send_error(HTTPStatus.REQUEST_ENTITY_TOO_LARGE, "body too large")
+            return
+        body = self.rfile.read(length)
+        try:
+            data = json.loads(body)
+            reports = data["reports"]
+            parsed = [(int(seq), float(t)) for seq, t in reports]
+        except (ValueError, TypeError, KeyError):
+            self.send_error(HTTPStatus.BAD_REQUEST, 'expected {"reports": [[seq, t_paint_s], ...]}')
+            return
+        self.server.sink._on_paint(parsed)
+        self.send_response(HTTPStatus.NO_CONTENT)
+        self.send_header("Cache-Control", "no-store")
+        self.end_headers()
+
+    # -- responses -----------------------------------------------------------------------------
+    def _send_bytes(self, data: bytes, ctype: str, extra: dict[str, str] | None = None) -> None:
+        self.send_response(HTTPStatus.OK)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(data)))
+        self.send_header("Cache-Control", "no-store")
+        self.send_header("X-Content-Type-Options", "nosniff")
+        for k, v in (extra or {}).items():
+            self.send_header(k, v)
+        self.end_headers()
+        self.wfile.write(data)
+
+    def _stream(self, kind: str) -> None:
+        sink = self.server.sink
+        if not sink._stream_acquire(self.connection, kind):
+            self.send_response(HTTPStatus.SERVICE_UNAVAILABLE, "too many stream clients")
+            self.send_header("Retry-After", "2")
+            self.send_header("Content-Length", "0")
+            self.end_headers()
+            return
+        try:
+            self.connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self.send_response(HTTPStatus.OK)
+            if kind == "mjpeg":
+                self.send_header("Content-Type", f"multipart/x-mixed-replace; boundary={BOUNDARY}")
+            else:
+                self.send_header("Content-Type", VECTOR_CONTENT_TYPE)
+            self.send_header("Cache-Control", "no-store, no-cache, must-revalidate")
+            self.send_header("Pragma", "no-cache")
+            self.send_header("X-Content-Type-Options", "nosniff")
+            self.end_headers()
+            last = sink._initial_seq(kind)
+            has: set[int] = set()  # vector: the patch ids the page holds (those of the last frame)
+            while True:
+                enc = sink._wait_frame(kind, last, 0.5)
+                if sink._closing:
+                    if kind == "mjpeg":
+                        self.wfile.write(f"--{BOUNDARY}--\r\n".encode())
+                    break
+                if enc is None:
+                    if self._client_gone():  # no frames to write, so check the socket itself
+                        break
+                    continue
+                if kind == "mjpeg":
+                    head = (
+                        f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(enc.data)}\r\n"
+                        f"X-Frame-Seq: {enc.seq}\r\n"
+                        f"X-Capture-Timestamp: {'' if enc.t_capture_s is None else f'{enc.t_capture_s:.6f}'}\r\n"
+                        f"X-Encode-Timestamp: {enc.t_encoded_s:.6f}\r\n\r\n"
+                    ).encode()
+                    self.wfile.write(b"".join((head, enc.data, b"\r\n")))
+                else:
+                    new = [m for pid, m in enc.patches if pid not in has]
+                    self.wfile.write(b"".join((*new, enc.data)))
+                    has = {pid for pid, _ in enc.patches}
+                sink._on_sent(enc)
+                last = enc.seq
+        except OSError as exc:  # the client went away or stalled past the socket timeout
+            log.debug("http sink: stream client %s gone: %r", self.client_address, exc)
+        finally:
+            sink._stream_release(self.connection)
+        self.close_connection = True
+
+    def _client_gone(self) -> bool:
+        """``True`` if the stream client hung up (a stream client sends nothing after its request)."""
+        try:
+            readable, _, _ = select.select([self.connection], [], [], 0)
+            return bool(readable) and self.connection.recv(1, socket.MSG_PEEK) == b""
+        except (OSError, ValueError):
+            return True
+
+
+class HttpSink(ThreadedSink):
+    """MJPEG and vector streams and the fullscreen page; see the module docstring.
+
+    Args:
+        host: address to bind; loopback by default.  Any other address needs ``allow_remote``.
+        port: TCP port, 0 for one chosen by the OS (see :attr:`port`).
+        mode: what the page at ``/`` shows: ``"vector"`` (default: the page draws the display
+            list the worker pushes with each frame, ``meta["display"]``) or ``"mjpeg"`` (the JPEG
+            stream).  Both streams are always served (``/vector``, ``/stream``); ``/?mode=``
+            overrides per page.
+        allow_remote: the explicit opt-in to bind a non-loopback address.
+        token: the URL token; generated when binding remotely and not given.  When given with a
+            loopback bind, it is required there too.
+        max_clients: concurrent stream clients (both kinds together); more get 503.
+        jpeg_quality: 1..100.
+        max_fps: the MJPEG encoder starts a frame no sooner than ``1 / max_fps`` after the previous
+            start (newest frame wins, nothing is queued): no projector shows more than its refresh
+            rate, and a 1080p encode takes ~10 ms of a core.  0 = no cap.
+        socket_timeout_s: a client that does not read (or send its request) for this long is
+            dropped.
+        copy: copy frames on push (the caller may then reuse its buffer).
+    """
+
+    kind = "http"
+
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        *,
+        mode: str = "vector",
+        allow_remote: bool = False,
+        token: str | None = None,
+        max_clients: int = 4,
+        jpeg_quality: int = 85,
+        max_fps: float = 60.0,
+        socket_timeout_s: float = 5.0,
+        copy: bool = True,
+    ) -> None:
+        super().__init__(copy=copy, drop=True)
+        if mode not in MODES:
+            raise SinkError(f"http sink: mode must be one of {', '.join(MODES)}, got {mode!r}")
+        if not 1 <= int(jpeg_quality) <= 100:
+            raise SinkError(f"http sink: jpeg_quality must be 1..100, got {jpeg_quality}")
+        if max_clients < 1:
+            raise SinkError(f"http sink: max_clients must be >= 1, got {max_clients}")
+        if not isinstance(max_fps, int | float) or not (math.isfinite(max_fps) and max_fps >= 0):
+            raise SinkError(f"http sink: max_fps must be a number >= 0 (0: no cap), got {max_fps!r}")
+        host = host.strip("[]")
+        self.loopback = is_loopback_host(host)
+        if not self.loopback and not allow_remote:
+            raise SinkError(
+                f"http sink: binding {host} would expose the projector stream to the network; "
+                "pass allow_remote (--allow-remote) to do it, a token is then required"
+            )
+        self.token: str | None = token if token else (None if self.loopback else secrets.token_urlsafe(16))
+        self.host = host
+        self.mode = mode
+        self.max_clients = int(max_clients)
+        self.max_fps = float(max_fps)
+        self.socket_timeout_s = float(socket_timeout_s)
+        self._params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
+        self._min_encode_period_s = 1.0 / self.max_fps if self.max_fps > 0 else 0.0
+        self._last_encode_start = -1e9
+        self._deferred: tuple[np.ndarray, dict[str, Any]] | None = None  # mjpeg, waiting for its slot
+        self._max_connections = self.max_clients + 8
+        self._connections = 0
+        self._streams: dict[socket.socket, str] = {}
+        self._clients_served = 0
+        self._closing = False
+        self._frame_cond = threading.Condition()
+        self._latest: dict[str, _Encoded | None] = {k: None for k in MODES}
+        self._last_raw: tuple[np.ndarray | None, dict[str, Any]] | None = None
+        self._capture_by_seq: OrderedDict[int, float] = OrderedDict()
+        self._patches = _PatchCache()
+        self._last_sent_seq = -1
+        self._last_output_seq = -1
+        self._skipped_no_client = 0
+        self._skipped_rate = 0
+        self._jpeg_bytes = 0
+        self._vector_bytes = 0
+        self.encode_time = LatencyStats()
+        self.vector_encode_time = LatencyStats()
+        self.send_latency = LatencyStats()
+        self.paint_latency = LatencyStats()
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        try:
+            self._server = _Server((host, int(port)), self, family)
+        except OSError as exc:
+            raise SinkError(f"http sink: cannot listen on {host}:{port}: {exc.strerror or exc}") from exc
+        self.port: int = self._server.server_address[1]
+        self._allowed_hosts = self._loopback_host_names() if self.loopback else None
+        self._serve_thread = threading.Thread(
+            target=self._server.serve_forever,
+            kwargs={"poll_interval": 0.1},
+            name="mpar-http-serve",
+            daemon=True,
+        )
+        self._serve_thread.start()
+        try:
+            self._start_thread("mpar-http-encode")
+        except BaseException:
+            self._server.shutdown()
+            self._server.server_close()
+            raise
+        log.info("http sink: serving %s (%s page)", self.url, self.mode)
+
+    # -- public ----------------------------------------------------------------------------------
+    @property
+    def url(self) -> str:
+        """The page's address, with the token when one is required: print it for the operator."""
+        host = self.host
+        if host in ("0.0.0.0", "::", ""):
+            host = socket.gethostname()
+        elif ":" in host:
+            host = f"[{host}]"
+        return f"http://{host}:{self.port}/" + (f"?token={self.token}" if self.token else "")
+
+    @property
+    def stream_url(self) -> str:
+        """The bare MJPEG stream's address (for VLC, ffmpeg, OpenCV)."""
+        base = self.url.split("?")[0] + "stream"
+        return base + (f"?token={self.token}" if self.token else "")
+
+    def page_url(self, mode: str | None = None, **params: Any) -> str:
+        """The page's address for ``mode`` (default: the sink's) and extra query ``params``."""
+        q = {"token": self.token} if self.token else {}
+        if mode is not None:
+            q["mode"] = mode
+        q.update({k: str(v) for k, v in params.items()})
+        return self.url.split("?")[0] + ("?" + urlencode(q) if q else "")
+
+    def stats(self) -> dict[str, Any]:
+        out = super().stats()
+        with self._frame_cond:
+            kinds = list(self._streams.values())
+        out.update(
+            mode=self.mode,
+            clients=len(kinds),
+            mjpeg_clients=kinds.count("mjpeg"),
+            vector_clients=kinds.count("vector"),
+            clients_served=self._clients_served,
+            skipped_no_client=self._skipped_no_client,
+            skipped_rate_cap=self._skipped_rate,
+            jpeg_bytes=self._jpeg_bytes,
+            vector_bytes=self._vector_bytes,
+            encode_ms=self.encode_time.summary(),
+            vector_encode_ms=self.vector_encode_time.summary(),
+            send_latency=self.send_latency.summary(),
+            paint_latency=self.paint_latency.summary(),
+            url=self.url,
+        )
+        return out
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Encode and send the pending frame (clients get ~0.5 s), then stop serving."""
+        if self._closing:
+            return
+        super().close(timeout_s)
+        deadline = time.monotonic() + 0.5
+        with self._frame_cond:
+            latest = max((e.seq for e in self._latest.values() if e is not None), default=-1)
+            while self._streams and self._last_sent_seq < latest and time.monotonic() < deadline:
+                self._frame_cond.wait(0.05)
+            self._closing = True
+            self._frame_cond.notify_all()
+            streams = list(self._streams)
+        time.sleep(0.05)  # let stream threads write the closing boundary
+        for sock in streams:  # unblock threads stuck sending to a stalled client
+            try:
+                sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+        self._server.shutdown()
+        self._server.server_close()
+        self._serve_thread.join(timeout_s)
+
+    # -- caller side -----------------------------------------------------------------------------
+    def _prepare(self, frame_bgr: np.ndarray, meta: dict[str, Any]) -> np.ndarray | None:
+        # A frame with a display list needs its pixels only for MJPEG clients: skip the copy
+        # (~1 ms for 1080p) when none watches; a client that comes later starts with the next frame.
+        if meta.get("display") is not None:
+            with self._frame_cond:
+                mjpeg = "mjpeg" in self._streams.values()
+            if not mjpeg:
+                return None
+        return super()._prepare(frame_bgr, meta)
+
+    # -- encoder thread --------------------------------------------------------------------------
+    def _output(self, frame_bgr: np.ndarray | None, meta: dict[str, Any]) -> None:
+        with self._frame_cond:
+            kinds = set(self._streams.values())
+            self._last_raw = (frame_bgr, meta)
+        if not kinds:
+            self._skipped_no_client += 1
+            self._deferred = None
+            return
+        if "vector" in kinds:
+            self._publish_vector(frame_bgr, meta)
+        if "mjpeg" in kinds and frame_bgr is not None:
+            if self._deferred is not None:
+                self._skipped_rate += 1  # superseded while it waited for the encoder's slot
+            self._deferred = (frame_bgr, meta)
+            self._encode_due()
+
+    def _tick(self) -> None:
+        self._encode_due()
+
+    def _thread_stop(self) -> None:
+        self._encode_due(force=True)  # the last frame is sent on close, cap or not
+
+    def _publish_vector(self, frame_bgr: np.ndarray | None, meta: dict[str, Any]) -> None:
+        display = meta.get("display")
+        t0 = time.monotonic()
+        jpeg = None
+        if display is None:  # a frame without a display list (raw frames): sent whole
+            if frame_bgr is None:
+                return
+            ok, buf = cv2.imencode(".jpg", frame_bgr, self._params)
+            if not ok:
+                raise SinkError("JPEG encoding failed")
+            jpeg = buf.tobytes()
+        seq = int(meta["push_index"])
+        t_cap = _capture_time(meta)
+        size = None if frame_bgr is None else (frame_bgr.shape[1], frame_bgr.shape[0])
+        data, used = encode_display(display, seq, t_cap, self._patches, jpeg, size)
+        t1 = time.monotonic()
+        self.vector_encode_time.record(t1 - t0, t1)
+        self._vector_bytes = len(data)
+        self._publish("vector", _Encoded(seq, data, t_cap, t1, tuple(used)), meta)
+
+    def _encode_due(self, force: bool = False) -> None:
+        """Encode the deferred MJPEG frame if the rate cap allows it now (or ``force``)."""
+        if self._deferred is None:
+            self._poll_s = 0.05
+            return
+        now = time.monotonic()
+        due = self._last_encode_start + self._min_encode_period_s
+        if now < due and not force:
+            self._poll_s = max(due - now, 0.0005)  # the encoder thread wakes up when it is due
+            return
+        self._poll_s = 0.05
+        frame_bgr, meta = self._deferred
+        self._deferred = None
+        self._last_encode_start = now
+        ok, buf = cv2.imencode(".jpg", frame_bgr, self._params)
+        if not ok:
+            raise SinkError("JPEG encoding failed")
+        t1 = time.monotonic()
+        self.encode_time.record(t1 - now, t1)
+        enc = _Encoded(int(meta["push_index"]), buf.tobytes(), _capture_time(meta), t1)
+        self._jpeg_bytes = len(enc.data)
+        self._publish("mjpeg", enc, meta)
+
+    def _publish(self, kind: str, enc: _Encoded, meta: dict[str, Any]) -> None:
+        with self._frame_cond:
+            self._latest[kind] = enc
+            if enc.t_capture_s is not None:
+                self._capture_by_seq[enc.seq] = enc.t_capture_s
+                while len(self._capture_by_seq) > 512:
+                    self._capture_by_seq.popitem(last=False)
+            first = enc.seq > self._last_output_seq
+            if first:
+                self._last_output_seq = enc.seq
+            self._frame_cond.notify_all()
+        if first:  # capture -> output counts the first stream a frame was published on
+            self._record_output(meta, enc.t_encoded_s)
+
+    # -- client threads --------------------------------------------------------------------------
+    def _conn_acquire(self) -> bool:
+        with self._frame_cond:
+            if self._closing or self._connections >= self._max_connections:
+                return False
+            self._connections += 1
+            return True
+
+    def _conn_release(self) -> None:
+        with self._frame_cond:
+            self._connections -= 1
+
+    def _stream_acquire(self, sock: socket.socket, kind: str) -> bool:
+        with self._frame_cond:
+            if self._closing or len(self._streams) >= self.max_clients:
+                return False
+            first = kind not in self._streams.values()
+            self._streams[sock] = kind
+            self._clients_served += 1
+            raw = self._last_raw
+            latest = self._latest[kind]
+        # Nobody watched this kind, so the newest frame was not encoded for it: do it now.
+        if first and raw is not None and time.monotonic() - raw[1]["t_push_s"] < _FRESH_S:
+            usable = raw[0] is not None or (kind == "vector" and raw[1].get("display") is not None)
+            if usable and (latest is None or latest.seq < raw[1]["push_index"]):
+                self._slot.put(raw)
+        return True
+
+    def _stream_release(self, sock: socket.socket) -> None:
+        with self._frame_cond:
+            self._streams.pop(sock, None)
+            self._frame_cond.notify_all()
+
+    def _initial_seq(self, kind: str = "mjpeg") -> int:
+        """A new client starts with the latest frame if it is recent, else waits for the next."""
+        with self._frame_cond:
+            latest = self._latest[kind]
+            if latest is not None and time.monotonic() - latest.t_encoded_s < _FRESH_S:
+                return latest.seq - 1
+            return latest.seq if latest is not None else -1
+
+    def _wait_frame(self, kind: str, after_seq: int, timeout_s: float) -> _Encoded | None:
+        with self._frame_cond:
+
+            def newer() -> bool:
+                e = self._latest[kind]
+                return e is not None and e.seq > after_seq
+
+            self._frame_cond.wait_for(lambda: self._closing or newer(), timeout_s)
+            return self._latest[kind] if newer() else None
+
+    def _on_sent(self, enc: _Encoded) -> None:
+        t = time.monotonic()
+        with self._frame_cond:
+            first = enc.seq > self._last_sent_seq
+            if first:
+                self._last_sent_seq = enc.seq
+            self._frame_cond.notify_all()
+        if first:
+            self.send_latency.record(None if enc.t_capture_s is None else t - enc.t_capture_s, t)
+
+    def _on_paint(self, reports: list[tuple[int, float]]) -> None:
+        for seq, t_paint in reports:
+            with self._frame_cond:
+                t_cap = self._capture_by_seq.get(seq)
+            if t_cap is None:
+                continue
+            lat = t_paint - t_cap
+            if -0.05 < lat < 60.0:  # a report from a badly synchronised clock is ignored
+                self.paint_latency.record(max(lat, 0.0), t_paint)
+
+    def _host_ok(self, host_header: str | None) -> bool:
+        if self._allowed_hosts is None or host_header is None:
+            return True
+        return host_header.strip().lower() in self._allowed_hosts
+
+    def _loopback_host_names(self) -> set[str]:
+        names = {"localhost", "127.0.0.1", "[::1]", self.host.lower()}
+        if ":" in self.host:
+            names.add(f"[{self.host.lower()}]")
+        return names | {f"{n}:{self.port}" for n in names}
+
+
+def _capture_time(meta: dict[str, Any]) -> float | None:
+    t = meta.get("t_capture_s")
+    return float(t) if isinstance(t, int | float) and not isinstance(t, bool) else None

@@ -1,0 +1,1 @@
+"""MPAR tests: one module per core module, folders mirroring ``mpar_addon/``."""

@@ -1,0 +1,190 @@
+"""mpar_addon.bim.writeback: a detected pipe written into IFC4 and IFC2X3, atomically, read back."""
+
+from __future__ import annotations
+
+import importlib.util
+import shutil
+from pathlib import Path
+
+import ifcopenshell
+import ifcopenshell.validate
+import numpy as np
+import pytest
+
+from mpar_addon.bim.model import load_model, wall_face
+from mpar_addon.bim.writeback import (
+    DETECTION_PSET,
+    Detection,
+    add_detected_pipe,
+    record_detection,
+    save_ifc_atomic,
+)
+from mpar_addon.errors import IfcError
+
+REPO = Path(__file__).resolve().parents[2]
+DEMO = REPO / "samples" / "demo_wall.ifc"
+SHARED_IFC = Path(__file__).resolve().parents[3] / "shared" / "ifc"
+needs_shared = pytest.mark.skipif(
+    not SHARED_IFC.is_dir(), reason=f"the shared real IFC models are not at {SHARED_IFC}"
+)
+
+DET = Detection(
+    start_m=(1.0, 0.35, 1.5),
+    end_m=(2.2, 0.35, 1.5),
+    diameter_mm=22.0,
+    confidence=0.8,
+    source="Walabot RF scan",
+    time="2025-03-01T10:15:00",
+    name="RF pipe 1",
+)
+
+
+def _check_pipe(element_mesh, det: Detection):
+    v = element_mesh.vertices_m
+    r = det.diameter_mm / 2000.0
+    lo = np.minimum(det.start_m, det.end_m) - [0, r, r]
+    hi = np.maximum(det.start_m, det.end_m) + [0, r, r]
+    # a tessellated circle: its polygon lies up to r (1 - cos(pi / n)) inside the true one
+    np.testing.assert_allclose(v.min(axis=0), lo, atol=1e-3)
+    np.testing.assert_allclose(v.max(axis=0), hi, atol=1e-3)
+
+
+def test_ifc4_record_and_read_back(tmp_path):
+    path = tmp_path / "demo.ifc"
+    shutil.copy(DEMO, path)
+    before = load_model(path, processes=1)
+    gid = record_detection(path, Detection(**{**DET.__dict__, "system": "Heating flow"}))
+    after = load_model(path, processes=1)
+    new = after.by_global_id(gid)
+    i = new.info
+    assert (i.ifc_class, i.kind, i.role, i.name, i.predefined_type) == (
+        "IfcPipeSegment",
+        "pipe",
+        "segment",
+        "RF pipe 1",
+        "RIGIDSEGMENT",
+    )
+    assert i.properties[DETECTION_PSET] == {
+        "DetectedAt": "2025-03-01T10:15:00",
+        "Confidence": pytest.approx(0.8),
+        "Source": "Walabot RF scan",
+    }
+    assert i.sizes_mm["OuterDiameter"] == pytest.approx(22.0)
+    assert [s.name for s in i.systems] == ["Heating flow"]
+    assert i.storey == "Ground floor"
+    _check_pipe(new, DET)
+    # everything that was there is still there, unchanged
+    assert len(after.elements) == len(before.elements) + 1
+    for a in before.elements:
+        b = after.by_global_id(a.info.global_id)
+        np.testing.assert_array_equal(a.vertices_m, b.vertices_m)
+        assert a.info.systems == b.info.systems
+    f = ifcopenshell.open(str(path))
+    log = ifcopenshell.validate.json_logger()
+    ifcopenshell.validate.validate(f, log)
+    assert log.statements == []
+    # and it projects: the wall frame puts it 350 mm deep, at 1.5 m height
+    face = wall_face(after, "W-01 demo wall")
+    wall_mm = face.frame.to_wall_mm(new.vertices_m)
+    assert -wall_mm[:, 2].max() == pytest.approx(339.0, abs=0.5)
+
+
+def test_record_twice_is_refused_and_a_second_detection_is_fine(tmp_path):
+    path = tmp_path / "demo.ifc"
+    shutil.copy(DEMO, path)
+    record_detection(path, DET)
+    with pytest.raises(IfcError, match="already used"):
+        record_detection(path, DET)
+    other = Detection(**{**DET.__dict__, "start_m": (0.5, 0.4, 2.0), "end_m": (0.5, 0.4, 2.5)})
+    record_detection(path, other)
+    m = load_model(path, classes=["IfcPipeSegment"], processes=1)
+    assert sum(e.info.name == "RF pipe 1" for e in m.elements) == 2
+
+
+def test_out_path_leaves_the_input_alone(tmp_path):
+    src = tmp_path / "in.ifc"
+    shutil.copy(DEMO, src)
+    out = tmp_path / "sub" / "out.ifc"
+    record_detection(src, DET, out)
+    assert src.read_bytes() == DEMO.read_bytes()
+    assert len(load_model(out, processes=1).elements) == 11
+
+
+@needs_shared
+def test_ifc2x3_gets_a_flow_segment_with_a_pipe_type(tmp_path):
+    path = tmp_path / "duplex.ifc"
+    shutil.copy(SHARED_IFC / "Duplex_A_20110907.ifc", path)
+    gid = record_detection(path, DET)
+    m = load_model(path, classes=["IfcFlowSegment"], processes=1)
+    (new,) = m.elements
+    i = new.info
+    assert i.global_id == gid and i.ifc_class == "IfcFlowSegment"
+    assert (i.type_class, i.type_name, i.kind) == ("IfcPipeSegmentType", "MPAR detected pipe", "pipe")
+    assert i.properties[DETECTION_PSET]["DetectedAt"] == "2025-03-01T10:15:00"
+    assert i.sizes_mm["OuterDiameter"] == pytest.approx(22.0)  # file in metres, size in mm
+    _check_pipe(new, DET)
+    f = ifcopenshell.open(str(path))
+    e = f.by_guid(gid)
+    assert e.OwnerHistory is not None  # required in IFC2X3
+    # a second detection shares the type
+    record_detection(
+        path, Detection(**{**DET.__dict__, "start_m": (3.0, 0.3, 1.0), "end_m": (3.0, 0.3, 2.0)})
+    )
+    f = ifcopenshell.open(str(path))
+    assert len([t for t in f.by_type("IfcPipeSegmentType") if t.Name == "MPAR detected pipe"]) == 1
+
+
+def test_feet_file_gets_the_same_world_geometry(tmp_path):
+    spec = importlib.util.spec_from_file_location("make_demo_ifc", REPO / "samples" / "make_demo_ifc.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    path = mod.build_demo(tmp_path / "feet.ifc", unit="ft")
+    gid = record_detection(path, DET)
+    new = load_model(path, processes=1).by_global_id(gid)
+    _check_pipe(new, DET)
+    assert new.info.sizes_mm["OuterDiameter"] == pytest.approx(22.0)
+
+
+def test_a_crash_mid_save_leaves_the_original_intact(tmp_path, monkeypatch):
+    path = tmp_path / "demo.ifc"
+    shutil.copy(DEMO, path)
+    original = path.read_bytes()
+    f = ifcopenshell.open(str(path))
+    add_detected_pipe(f, DET)
+
+    def crash(self, target, *a, **k):
+        Path(target).write_bytes(b"ISO-10303-21;\nHEADER;\n")  # half a file, then the crash
+        raise KeyboardInterrupt("power cut")
+
+    monkeypatch.setattr(ifcopenshell.file, "write", crash)
+    with pytest.raises(KeyboardInterrupt):
+        save_ifc_atomic(f, path)
+    assert path.read_bytes() == original
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["demo.ifc"]  # no temporary left behind
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"start_m": (1.0, 0.35, np.nan)}, "finite"),
+        ({"end_m": (1.0, 0.35, 1.5)}, "coincide"),
+        ({"diameter_mm": -3.0}, "diameter"),
+        ({"confidence": 1.5}, "confidence"),
+        ({"time": "yesterday"}, "ISO 8601"),
+        ({"system": "Gas"}, "system 'Gas' is not in the file"),
+    ],
+)
+def test_bad_detections(tmp_path, change, message):
+    path = tmp_path / "demo.ifc"
+    shutil.copy(DEMO, path)
+    with pytest.raises(IfcError, match=message):
+        record_detection(path, Detection(**{**DET.__dict__, **change}))
+    assert path.read_bytes() == DEMO.read_bytes()
+
+
+def test_default_time_is_now_and_save_needs_ifc_suffix(tmp_path):
+    det = Detection(**{**DET.__dict__, "time": None}).checked()
+    assert det.time and det.time[4] == "-" and "T" in det.time
+    f = ifcopenshell.open(str(DEMO))
+    with pytest.raises(IfcError, match=r"\.ifc"):
+        save_ifc_atomic(f, tmp_path / "x.json")

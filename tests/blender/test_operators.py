@@ -1,0 +1,321 @@
+"""The Blender layer inside bpy (from the repository, not the built zip): scene building, the
+checks that refuse bad input without changing the scene, tag sheets at true scale, the scene
+export, and the optics that make Blender's camera and spot light MPAR's pinhole devices."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+import operators  # noqa: E402
+from mpar_addon import rig as rigm  # noqa: E402
+from mpar_addon.sim import rig as sim  # noqa: E402
+from operators import adapters, blend_scene, optics, tag_sheet  # noqa: E402
+from operators import blender_tools as tools  # noqa: E402
+from operators import conventions as cv  # noqa: E402
+
+ROOT_SHARED = Path(__file__).resolve().parents[3] / "shared"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def registered():
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    operators.register()
+    yield
+    operators.unregister()
+
+
+@pytest.fixture
+def scene():
+    """A clean scene with the MPAR pointer (factory settings, extension kept registered)."""
+    for o in list(bpy.data.objects):
+        bpy.data.objects.remove(o, do_unlink=True)
+    for c in list(bpy.data.collections):
+        bpy.data.collections.remove(c)
+    sc = bpy.context.scene
+    for k in list(sc.mpar.keys()):
+        sc.mpar.property_unset(k)
+    sc.cursor.location = (0.0, 0.0, 0.0)
+    return sc
+
+
+def snapshot(sc) -> dict:
+    return {
+        o.name: (o.get(cv.ROLE), tuple(round(v, 6) for v in o.matrix_world.translation)) for o in sc.objects
+    }
+
+
+def expect_error(op, match: str, **kw):
+    with pytest.raises(RuntimeError, match=match):
+        op(**kw)
+
+
+def wall_with_grid(sc, cols=3, rows=2):
+    assert bpy.ops.mpar.add_wall() == {"FINISHED"}
+    sc.mpar.grid_cols, sc.mpar.grid_rows = cols, rows
+    assert bpy.ops.mpar.add_tag_grid() == {"FINISHED"}
+
+
+def test_polls_say_why(scene):
+    assert not bpy.ops.mpar.add_tag.poll()
+    assert not bpy.ops.mpar.export_scene.poll()
+    assert bpy.ops.mpar.add_wall.poll()
+    bpy.ops.mpar.add_wall()
+    assert not bpy.ops.mpar.add_wall.poll()  # one wall per scene
+    assert bpy.ops.mpar.add_tag_grid.poll()
+
+
+def test_wall_and_grid_give_the_layout(scene):
+    scene.cursor.location = (1.0, 2.0, 0.0)
+    wall_with_grid(scene)
+    wall = adapters.wall_frame(adapters.the_wall(scene))
+    assert np.allclose(wall.origin_m, [1.0, 2.0, 0.0])
+    assert np.allclose(wall.normal, [0.0, -1.0, 0.0], atol=1e-6)
+    assert np.allclose(wall.y_axis, [0.0, 0.0, 1.0], atol=1e-6)
+    layout = adapters.tag_layout(scene, wall)
+    want = sim.TagLayout.grid(3, 2, 400.0, 120.0, (300.0, 300.0))
+    got = {t.id: t for t in layout.tags}
+    assert sorted(got) == [t.id for t in want.tags]
+    for t in want.tags:
+        assert np.allclose(got[t.id].corners_mm(), t.corners_mm(), atol=1e-3)
+    tag_obj = next(o for o in scene.objects if o.get(cv.TAG_ID) == 4)
+    img = tag_obj.active_material.node_tree.nodes["Image Texture"].image
+    assert tuple(img.size) == (10, 10) and img.packed_file is not None  # the real tag, in the .blend
+
+
+def test_duplicate_tag_id_is_refused_and_changes_nothing(scene):
+    wall_with_grid(scene)
+    before = snapshot(scene)
+    scene.mpar.tag_id = 2
+    expect_error(bpy.ops.mpar.add_tag, "tag id 2 is used twice")
+    scene.mpar.tag_id = 0
+    expect_error(bpy.ops.mpar.add_tag_grid, "tag id 0 is used twice")
+    assert snapshot(scene) == before
+    # a duplicate made by hand (copy of a tag object) is caught when the layout is read
+    dup = next(o for o in scene.objects if o.get(cv.TAG_ID) == 1).copy()
+    scene.collection.objects.link(dup)
+    expect_error(bpy.ops.mpar.export_scene, "tag id 1 is used twice", filepath="/tmp/never.json")
+
+
+def test_reserved_tag_ids_are_refused(scene):
+    bpy.ops.mpar.add_wall()
+    scene.mpar.tag_id = 540
+    before = snapshot(scene)
+    expect_error(bpy.ops.mpar.add_tag, "reserved for projected markers")
+    assert snapshot(scene) == before
+
+
+def test_wall_without_tags(scene, tmp_path):
+    bpy.ops.mpar.add_wall()
+    assert not bpy.ops.mpar.export_scene.poll()
+    with pytest.raises(operators._core.ConfigError, match="no tags"):
+        blend_scene.scene_dict(scene)
+
+
+def test_observer_on_the_wrong_side_is_refused(scene):
+    wall_with_grid(scene)
+    scene.cursor.location = (1.0, 2.0, 0.0)  # the room is at -Y: this is behind the wall
+    before = snapshot(scene)
+    expect_error(bpy.ops.mpar.add_observer, "wrong side of the wall")
+    assert snapshot(scene) == before
+    scene.cursor.location = (1.0, -2.5, 0.0)
+    assert bpy.ops.mpar.add_observer() == {"FINISHED"}
+    obs = tools.objects_with_role(scene, cv.ROLE_OBSERVER)[0]
+    assert obs.location.z == pytest.approx(cv.EYE_HEIGHT_M)
+    obs.location.y = 0.5  # moved through the wall by hand: every reader refuses it
+    bpy.context.view_layer.update()
+    with pytest.raises(operators._core.ConfigError, match="wrong side"):
+        blend_scene.scene_dict(scene)
+
+
+def test_export_scene_round_trip(scene, tmp_path):
+    wall_with_grid(scene)
+    bpy.ops.mpar.add_rig()
+    scene.cursor.location = (1.0, -2.0, 0.0)
+    bpy.ops.mpar.add_observer()
+    path = tmp_path / "scene.json"
+    assert bpy.ops.mpar.export_scene(filepath=str(path)) == {"FINISHED"}
+    data = json.loads(path.read_text())
+    assert data["mpar_scene"] == 1
+    assert len(data["layout"]["tags"]) == 6
+    from mpar_addon.scene import load_scene
+
+    loaded = load_scene(path)  # the worker's reader accepts it
+    assert len(loaded.layout.tags) == 6 and loaded.wall is not None and loaded.rig is not None
+    assert data["observers"][0]["eye_mm"] == pytest.approx([1000.0, 1600.0, 2000.0], abs=1e-3)
+    assert data["projector"] == {"width": 1920, "height": 1080}
+    assert "sim" not in data  # SimRig options only; the pose is the worker's to measure
+    pose = adapters.rig_pose(adapters.the_rig(scene), adapters.wall_frame(adapters.the_wall(scene)))
+    assert pose[2, 3] == pytest.approx(2000.0, abs=1e-3)  # 2 m in front, facing the wall
+    assert pose[2, 2] == pytest.approx(-1.0)
+
+
+def test_print_tag_sheet_true_scale(scene, tmp_path):
+    wall_with_grid(scene, 2, 1)
+    scene.mpar.sheet_dpi = 300
+    assert bpy.ops.mpar.print_tag_sheet(directory=str(tmp_path)) == {"FINISHED"}
+    pages = sorted(tmp_path.glob("tags_page_*.png"))
+    assert len(pages) == 2 and (tmp_path / "tags.pdf").read_bytes().startswith(b"%PDF")
+    data = pages[0].read_bytes()
+    assert tag_sheet.png_dpi(data) == pytest.approx(300.0, abs=0.01)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    assert img.shape == (round(297 / 25.4 * 300), round(210 / 25.4 * 300))  # A4 portrait
+    # the black square of tag 0: its outer border is black, so the ink's bounding box is the tag
+    ink = np.argwhere(img[: img.shape[0] // 2] < 60)
+    (y0, x0), (y1, x1) = ink.min(axis=0), ink.max(axis=0)
+    px_per_mm = 300 / 25.4
+    assert (x1 - x0 + 1) / px_per_mm == pytest.approx(120.0, abs=0.15)
+    assert (y1 - y0 + 1) / px_per_mm == pytest.approx(120.0, abs=0.15)
+
+    # the scale bar at the bottom is 100 mm long
+    def longest_run(row):
+        d = np.diff(np.concatenate([[0], (row < 60).astype(int), [0]]))
+        return int(((np.where(d == -1)[0]) - np.where(d == 1)[0]).max(initial=0))
+
+    bar = max(longest_run(r) for r in img[-int(20 * px_per_mm) :])
+    assert bar / px_per_mm == pytest.approx(100.0, abs=0.3)
+
+
+def test_pdf_page_is_true_size():
+    layout = sim.TagLayout.grid(1, 1, 100.0, 80.0)
+    pdf = tag_sheet.pdf_bytes(tag_sheet.compose_pages(layout, "A4", 150), 150)
+    box = pdf[pdf.index(b"/MediaBox") :].split(b"]")[0]
+    w_pt, h_pt = (float(v) for v in box.split(b"[")[1].split()[2:])
+    assert w_pt / 72 * 25.4 == pytest.approx(210.0, abs=0.2)
+    assert h_pt / 72 * 25.4 == pytest.approx(297.0, abs=0.2)
+
+
+# -- optics: Blender's camera / light against the pinhole model ----------------------------------
+
+
+def test_blender_camera_matches_intrinsics(scene):
+    from bpy_extras.object_utils import world_to_camera_view
+
+    intr = rigm.Intrinsics.from_hfov(1280, 720, 75.0, shift_x=0.03, shift_y=0.2)
+    bc = optics.blender_camera(intr)
+    data = bpy.data.cameras.new("t")
+    data.sensor_fit, data.sensor_width, data.lens = "HORIZONTAL", bc.sensor_width_mm, bc.lens_mm
+    data.shift_x, data.shift_y = bc.shift_x, bc.shift_y
+    cam = bpy.data.objects.new("t", data)
+    scene.collection.objects.link(cam)
+    scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = 1280, 720, 100
+    cam.matrix_world = tools.to_blender_matrix(np.diag([1.0, 1.0, 1.0, 1.0]))  # looks down -Z
+    bpy.context.view_layer.update()
+    from mathutils import Vector
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        p_cv = np.array([rng.uniform(-1, 1), rng.uniform(-0.6, 0.6), rng.uniform(1, 5)])  # OpenCV frame
+        p_bl = optics.CV_FROM_BLENDER @ p_cv
+        ndc = world_to_camera_view(scene, cam, Vector(p_bl))
+        u_bl, v_bl = ndc.x * 1280 - 0.5, (1.0 - ndc.y) * 720 - 0.5
+        uv = intr.K @ p_cv
+        assert (u_bl, v_bl) == pytest.approx((uv[0] / uv[2], uv[1] / uv[2]), abs=1e-3)  # float32 matrices
+
+
+def test_spot_texture_mapping_hits_pixel_centres():
+    intr = rigm.RigModel.default().projector
+    m = optics.spot_texture_mapping(intr)
+    w, h = intr.size
+    px = np.array([[0.0, 0.0], [w - 1.0, h - 1.0], [intr.cx, intr.cy], [100.0, 900.0]])
+    rays_cv = np.column_stack(
+        [(px[:, 0] - intr.cx) / intr.fx, (px[:, 1] - intr.cy) / intr.fy, np.ones(len(px))]
+    )
+    tex = optics.texture_coords(m, rays_cv @ optics.CV_FROM_BLENDER.T)
+    assert np.allclose(tex[:, 0], (px[:, 0] + 0.5) / w)
+    assert np.allclose(tex[:, 1], 1.0 - (px[:, 1] + 0.5) / h)
+    corner_ray = np.array([(-0.5 - intr.cx) / intr.fx, (-0.5 - intr.cy) / intr.fy])
+    assert m.half_angle_rad >= math.atan(np.linalg.norm(corner_ray)) - 1e-12
+
+
+def test_rig_pose_round_trip(scene):
+    wall_with_grid(scene)
+    wall = adapters.wall_frame(adapters.the_wall(scene))
+    pose = sim.trajectory(3, sim.default_layout(), seed=2)[1]
+    obj = tools.make_rig(scene, rigm.RigModel.default(), optics.local_from_device(pose, wall))
+    bpy.context.view_layer.update()
+    assert np.allclose(adapters.rig_pose(obj, wall), pose, atol=1e-6)
+    # a rig turned away from the wall is refused
+    obj.rotation_euler.x += math.pi
+    bpy.context.view_layer.update()
+    with pytest.raises(operators._core.ConfigError, match="does not face the wall"):
+        adapters.rig_pose(obj, wall)
+
+
+def test_missing_blend(tmp_path):
+    with pytest.raises(operators._core.ConfigError, match=r"\.blend file not found"):
+        blend_scene.scene_from_blend(tmp_path / "nope.blend")
+
+
+def test_ifc_that_fails_to_load_changes_nothing(scene, tmp_path):
+    wall_with_grid(scene)
+    before = snapshot(scene)
+    expect_error(bpy.ops.mpar.import_ifc, "IFC file not found", filepath=str(tmp_path / "missing.ifc"))
+    bad = tmp_path / "bad.ifc"
+    bad.write_text("this is not STEP\n")
+    expect_error(bpy.ops.mpar.import_ifc, r"(?i)ifc", filepath=str(bad))
+    assert snapshot(scene) == before
+    assert not bpy.ops.mpar.compute_silhouettes.poll()  # still no elements
+
+
+def test_import_ifc_keeps_metadata(scene):
+    pytest.importorskip("mpar_addon.bim.model")
+    ifc = ROOT_SHARED / "ifc" / "1269--Project_IfcDuctFitting.ifc"
+    if not ifc.is_file():
+        pytest.skip(f"{ifc} is not there")
+    assert bpy.ops.mpar.import_ifc(filepath=str(ifc)) == {"FINISHED"}
+    objs = tools.objects_with_role(scene, cv.ROLE_IFC)
+    assert objs and all(o.type == "MESH" and len(o.data.polygons) > 0 for o in objs)
+    assert all(len(o[cv.IFC_GLOBAL_ID]) == 22 and o[cv.IFC_CLASS].startswith("Ifc") for o in objs)
+    assert all(o.users_collection[0].name == cv.COLLECTION_IFC for o in objs)
+    # importing again replaces the elements instead of doubling them
+    assert bpy.ops.mpar.import_ifc(filepath=str(ifc)) == {"FINISHED"}
+    assert len(tools.objects_with_role(scene, cv.ROLE_IFC)) == len(objs)
+
+
+def test_worker_reads_a_blend(scene, tmp_path):
+    """``python run_projection.py scene.blend``: the worker reads wall, tags, rig and overlay from
+    a .blend this test builds (the bpy module form), and a missing .blend is one line, exit 2."""
+    import re
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[2]
+    if not (root / "run_projection.py").is_file():
+        pytest.skip("run_projection.py is not there")
+    wall_with_grid(scene, 10, 6)
+    bpy.ops.mpar.add_rig()
+    scene.cursor.location = (1.5, -2.5, 0.0)
+    bpy.ops.mpar.add_observer()
+    blend = tmp_path / "scene.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend), copy=True)
+    cmd = [
+        sys.executable,
+        str(root / "run_projection.py"),
+        str(blend),
+        "--frames",
+        "12",
+        "--sink",
+        "null",
+        "--no-progress",
+    ]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    m = re.search(r"RMS ([0-9.]+) mm", res.stdout)
+    assert m and float(m.group(1)) <= 2.0, res.stdout
+    res = subprocess.run(
+        cmd[:2] + [str(tmp_path / "missing.blend"), "--sink", "null"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert (
+        res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1 and ".blend" in res.stderr.lower()
+    ), res.stderr

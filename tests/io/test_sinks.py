@@ -1,0 +1,396 @@
+"""Sinks: drop-not-queue policy, flush on close, folder output, open_sink, signal shutdown."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from mpar_addon.errors import SinkError
+from mpar_addon.io.sinks import (
+    FolderSink,
+    LatencyStats,
+    LatestSlot,
+    NullSink,
+    Sink,
+    TeeSink,
+    ThreadedSink,
+    check_frame,
+    format_stats,
+    open_sink,
+)
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _frame(value: int = 0, size: tuple[int, int] = (64, 48)) -> np.ndarray:
+    return np.full((size[1], size[0], 3), value % 256, np.uint8)
+
+
+class SlowSink(ThreadedSink):
+    """Output takes ``delay_s``; records what it output."""
+
+    kind = "slow"
+
+    def __init__(self, delay_s: float, fail_on: int | None = None, **kw) -> None:
+        super().__init__(**kw)
+        self.delay_s = delay_s
+        self.fail_on = fail_on
+        self.seen: list[int] = []
+        self._start_thread("slow")
+
+    def _output(self, frame_bgr, meta) -> None:
+        time.sleep(self.delay_s)
+        if meta["seq"] == self.fail_on:
+            raise OSError("disk full")
+        self.seen.append(int(meta["seq"]))
+        self._record_output(meta)
+
+
+def test_check_frame_shapes() -> None:
+    check_frame(_frame())
+    for bad in (np.zeros((4, 4), np.uint8), np.zeros((4, 4, 3), np.float32), np.zeros((0, 4, 3), np.uint8)):
+        with pytest.raises(ValueError, match=r"\(.*\)"):
+            check_frame(bad)
+    with pytest.raises(ValueError, match="numpy array"):
+        check_frame([[1, 2, 3]])  # type: ignore[arg-type]
+
+
+def test_latest_slot_replaces_never_queues() -> None:
+    slot = LatestSlot()
+    assert slot.put(1) == (True, False)
+    assert slot.put(2) == (True, True)
+    assert slot.take(0.1) == (True, 2)
+    assert slot.take(0.01) == (False, None)
+    assert not slot.wait_idle(0.01)  # taken but not done
+    slot.done()
+    assert slot.wait_idle(0.01)
+    slot.close()
+    assert slot.put(3) == (False, False)
+
+
+def test_latency_stats_summary() -> None:
+    st = LatencyStats(window=10)
+    assert st.summary()["median_ms"] is None
+    for i in range(20):
+        st.record(0.001 * i, t_out_s=100 + i * 0.01)
+    s = st.summary()
+    assert s["n"] == 10 and s["median_ms"] == pytest.approx(14.5)
+    assert s["fps"] == pytest.approx(100.0)
+    st.record(float("nan"))
+    assert st.summary()["n"] == 10
+
+
+def test_null_sink() -> None:
+    sink = NullSink()
+    assert isinstance(sink, Sink)
+    assert sink.push(_frame(), {"t_capture_s": time.monotonic() - 0.01})
+    assert not sink.push(np.zeros((4, 4), np.uint8))
+    st = sink.stats()
+    assert st["pushed"] == 1 and st["latency"]["median_ms"] >= 10
+    sink.close()
+    assert not sink.push(_frame())
+
+
+def test_push_never_blocks_and_drops_when_output_is_slow() -> None:
+    sink = SlowSink(0.1)
+    durations = []
+    for i in range(20):
+        t = time.perf_counter()
+        assert sink.push(_frame(i), {"t_capture_s": time.monotonic()})
+        durations.append(time.perf_counter() - t)
+        time.sleep(0.005)
+    # never waits for the 0.1 s output (a loaded machine may still delay a push by a few ms)
+    assert max(durations) < 0.05 and float(np.median(durations)) < 0.01
+    sink.close()
+    st = sink.stats()
+    assert st["pushed"] == 20 and st["output"] + st["dropped"] == 20
+    assert st["dropped"] >= 15
+    assert sink.seen[-1] == 20  # close flushed the newest frame
+    assert sink.seen == sorted(sink.seen)
+
+
+def test_drop_false_gives_back_pressure_and_every_frame() -> None:
+    sink = SlowSink(0.01, drop=False)
+    for i in range(10):
+        sink.push(_frame(i))
+    sink.close()
+    assert sink.seen == list(range(1, 11))
+    assert sink.stats()["dropped"] == 0
+
+
+def test_output_error_does_not_stop_the_sink() -> None:
+    sink = SlowSink(0.0, fail_on=2)
+    for i in range(4):
+        sink.push(_frame(i))
+        time.sleep(0.03)
+    sink.close()
+    st = sink.stats()
+    assert st["errors"] == 1 and "disk full" in st["last_error"]
+    assert sink.seen == [1, 3, 4]
+
+
+def test_push_copies_by_default() -> None:
+    sink = SlowSink(0.05)
+    got = []
+    sink._output = lambda f, m: got.append(int(f[0, 0, 0]))  # type: ignore[method-assign]
+    frame = _frame(7)
+    sink.push(frame)
+    frame[:] = 99  # the caller reuses its buffer at once
+    sink.close()
+    assert got == [7]
+
+
+def test_folder_sink_writes_numbered_frames_atomically(tmp_path: Path) -> None:
+    out = tmp_path / "frames"
+    sink = FolderSink(out)
+    for i in range(30):
+        sink.push(
+            _frame(i * 8, (320, 240)), {"t_capture_s": time.monotonic(), "state": "fresh", "H": np.eye(3)}
+        )
+    sink.close()
+    files = sorted(out.glob("frame_*.png"))
+    st = sink.stats()
+    assert len(files) == st["output"] and st["output"] + st["dropped"] == 30
+    assert (out / "frame_000030.png").exists()  # the last one is flushed on close
+    img = cv2.imread(str(out / "frame_000030.png"))
+    assert img.shape == (240, 320, 3) and int(img[0, 0, 0]) == (29 * 8) % 256
+    assert not list(out.glob(".*tmp*"))
+    lines = [json.loads(x) for x in (out / "frames.jsonl").read_text().splitlines()]
+    assert len(lines) == len(files)
+    assert lines[-1]["file"] == "frame_000030.png" and lines[-1]["state"] == "fresh"
+    assert "H" not in lines[-1]  # non-JSON meta is left out
+    assert lines[-1]["t_written_s"] >= lines[-1]["t_capture_s"]
+
+
+def test_folder_sink_jpg_and_every_frame(tmp_path: Path) -> None:
+    sink = FolderSink(tmp_path, ext="jpg", jpeg_quality=80, drop=False, log_meta=False)
+    for i in range(5):
+        sink.push(_frame(40 * i), {"seq": 100 + i})
+    sink.close()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"frame_{100 + i:06d}.jpg" for i in range(5)]
+
+
+def test_folder_sink_errors(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(SinkError, match="cannot create"):
+        FolderSink(blocker / "sub")
+    with pytest.raises(SinkError, match="not a folder"):
+        FolderSink(blocker)
+    with pytest.raises(SinkError, match="unsupported image type"):
+        FolderSink(tmp_path / "x", ext=".gif")
+
+
+def test_open_sink_specs(tmp_path: Path) -> None:
+    assert isinstance(open_sink("null"), NullSink)
+    s = open_sink(str(tmp_path / "a"), ext=".jpg", jpeg_quality=70, max_clients=3)
+    assert isinstance(s, FolderSink) and s._ext == ".jpg"
+    s.close()
+    s = open_sink("folder:" + str(tmp_path / "b"))
+    assert isinstance(s, FolderSink) and s.folder == tmp_path / "b"
+    s.close()
+    tee = open_sink("null+folder:" + str(tmp_path / "c"))
+    assert isinstance(tee, TeeSink) and len(tee.sinks) == 2
+    assert tee.push(_frame())
+    tee.close()
+    http = open_sink("http:0", jpeg_quality=60, ext=".png")
+    try:
+        assert http.kind == "http" and http.port > 0 and http.host == "127.0.0.1"
+    finally:
+        http.close()
+    http = open_sink("http://127.0.0.1:0")
+    assert http.mode == "vector" and http.max_fps == 60.0  # the defaults
+    http.close()
+    for spec, opts, mode in [
+        ("http:mjpeg", {"port": 0}, "mjpeg"),
+        ("http:0:mjpeg", {}, "mjpeg"),
+        ("http:vector:0", {"mode": "mjpeg"}, "vector"),  # the spec wins over the option
+        ("http:0", {"mode": "mjpeg", "max_fps": 30}, "mjpeg"),
+    ]:
+        http = open_sink(spec, **opts)
+        try:
+            assert http.mode == mode and http.port > 0, spec
+        finally:
+            http.close()
+    for bad, pattern in [
+        ("gopher://x", "unknown sink"),
+        ("http:abc", "not a number"),
+        ("http:0:0", "use http"),
+        ("http:mjpegx", "not a number"),
+        ("", "empty sink"),
+    ]:
+        with pytest.raises(SinkError, match=pattern):
+            open_sink(bad)
+
+
+def test_format_stats() -> None:
+    sink = NullSink()
+    for _ in range(3):
+        sink.push(_frame(), {"t_capture_s": time.monotonic() - 0.004})
+    text = format_stats(sink.stats())
+    assert text.startswith("null:") and "lat " in text and "dropped 0" in text
+    assert format_stats(TeeSink([sink, NullSink()]).stats()).count("null:") == 2
+
+
+_SIGNAL_SCRIPT = textwrap.dedent(
+    """
+    import signal, sys, time, json
+    import numpy as np
+    sys.path.insert(0, sys.argv[2])
+    from mpar_addon.io.sinks import FolderSink
+    from mpar_addon.io.http import HttpSink
+
+    stop = []
+    # as the worker does (run_projection.run_loop): a signal sets a flag the loop checks.  An
+    # asynchronous KeyboardInterrupt can land between a lock's acquire and its `with` block and
+    # leave it held (a CPython limitation), which once hung this test's close() on a loaded
+    # machine; the worker never lets SIGINT raise in the middle of a push.
+    signal.signal(signal.SIGTERM if sys.argv[3] == "term" else signal.SIGINT, lambda *a: stop.append(1))
+    folder = FolderSink(sys.argv[1])
+    http = HttpSink(port=0)
+    print(json.dumps({"port": http.port}), flush=True)
+    i = 0
+    try:
+        with folder, http:
+            while not stop:
+                i += 1
+                f = np.full((270, 480, 3), i % 256, np.uint8)
+                folder.push(f, {"seq": i, "t_capture_s": time.monotonic()})
+                http.push(f, {"seq": i})
+                time.sleep(0.005)
+            folder.push(np.full((270, 480, 3), 255, np.uint8), {"seq": i + 1, "last": True})
+    except KeyboardInterrupt:
+        pass
+    print(json.dumps({"last": i}), flush=True)
+    """
+)
+
+
+@pytest.mark.parametrize("how", ["term", "int"])
+def test_signal_shutdown_flushes_and_closes(tmp_path: Path, how: str) -> None:
+    script = tmp_path / "loop.py"
+    script.write_text(_SIGNAL_SCRIPT)
+    out = tmp_path / "frames"
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(out), str(REPO), how],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        port = json.loads(proc.stdout.readline())["port"]
+        deadline = time.monotonic() + 10
+        while len(list(out.glob("frame_*.png"))) < 3 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM if how == "term" else signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, stderr
+    assert "Traceback" not in stderr
+    last = json.loads(stdout.strip().splitlines()[-1])["last"]
+    lines = [json.loads(x) for x in (out / "frames.jsonl").read_text().splitlines()]
+    final = lines[-1]
+    if how == "term":  # the loop's own last frame was written, after the signal
+        assert final.get("last") is True and final["seq"] == last + 1
+    else:  # KeyboardInterrupt mid-loop: the newest pushed frame was still flushed
+        assert final["seq"] >= last - 1
+    img = cv2.imread(str(out / final["file"]))
+    assert img is not None and img.shape == (270, 480, 3)
+    assert not list(out.glob(".*tmp*"))
+    # the server is gone and its port is free again
+    import socket
+
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind(("127.0.0.1", port))
+
+
+def test_threaded_sink_close_is_idempotent_and_refuses_after() -> None:
+    sink = SlowSink(0.0)
+    sink.close()
+    sink.close()
+    assert not sink.push(_frame())
+    assert sink.stats()["closed"]
+
+
+def test_many_pushers_are_safe() -> None:
+    sink = SlowSink(0.001)
+    threads = [threading.Thread(target=lambda: [sink.push(_frame(i)) for i in range(50)]) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(5)
+    sink.close()
+    st = sink.stats()
+    assert st["pushed"] == 200 and st["output"] + st["dropped"] == 200
+
+
+@pytest.mark.skipif(os.name != "posix", reason="signals")
+def test_signal_handler_style_close_from_main_thread() -> None:
+    """close() may run from a signal handler on the main thread while the worker is mid-output."""
+    sink = SlowSink(0.05)
+    sink.push(_frame(1))
+    time.sleep(0.01)
+    old = signal.signal(signal.SIGUSR1, lambda *a: sink.close())
+    try:
+        os.kill(os.getpid(), signal.SIGUSR1)
+        time.sleep(0.01)
+    finally:
+        signal.signal(signal.SIGUSR1, old)
+    assert sink.seen == [1] and sink.stats()["closed"]
+
+
+def test_http_mode_from_the_site_file_and_the_command_line(tmp_path: Path) -> None:
+    import json
+
+    import run_projection
+    from mpar_addon.errors import ConfigError
+    from mpar_addon.worker.site_config import site_config_from_dict
+
+    cfg = site_config_from_dict({"http": {"mode": "mjpeg", "max_fps": 30}})
+    http = open_sink("http:0", **cfg.sink_options())
+    try:
+        assert (http.mode, http.max_fps) == ("mjpeg", 30.0)
+    finally:
+        http.close()
+    for bad, pattern in [
+        ({"mode": "h264"}, "mode must be"),
+        ({"max_fps": -5}, "max_fps must be"),
+        ({"mode": 1}, "mode"),
+    ]:
+        with pytest.raises(ConfigError, match=pattern):
+            site_config_from_dict({"http": bad})
+    site = tmp_path / "site.json"
+    site.write_text(json.dumps({"http": {"mode": "mjpeg"}}))
+    parser = run_projection.build_parser()
+    s = run_projection.resolve_settings(parser.parse_args(["--config", str(site)]))
+    assert s.sink_options["mode"] == "mjpeg"
+    s = run_projection.resolve_settings(parser.parse_args(["--config", str(site), "--http-mode", "vector"]))
+    assert s.sink_options["mode"] == "vector"  # the command line wins
+    assert "mode" not in run_projection.resolve_settings(parser.parse_args([])).sink_options
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--http-mode", "h264"])
+
+
+@pytest.mark.parametrize("spec", ["htpp", "widow:1", "bogus:thing", "nul", "https"])
+def test_a_mistyped_sink_is_refused_not_made_a_folder(tmp_path, monkeypatch, spec) -> None:
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SinkError, match="unknown sink"):
+        open_sink(spec)
+    assert not any(tmp_path.iterdir())  # no folder of frames made
+    s = open_sink(f"folder:{spec}")  # what to write when a folder of that name is meant
+    s.close()
