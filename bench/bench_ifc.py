@@ -32,21 +32,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from mpar_addon.bim.model import (  # noqa: E402
-    ElementInfo,
-    ElementMesh,
-    auto_wall_frame,
-    load_model,
-    open_ifc,
-    wall_face,
-)
-from mpar_addon.bim.silhouettes import (  # noqa: E402
-    OutlineRenderer,
-    WallScene,
-    outline_distance_mm,
-    silhouettes,
-    static_projector_from_wall,
-)
+from mpar_addon.bim.model import ElementInfo, ElementMesh, load_model, open_ifc  # noqa: E402
+from mpar_addon.bim.outline_renderer import OutlineRenderer  # noqa: E402
+from mpar_addon.bim.projection import static_projector_from_wall  # noqa: E402
+from mpar_addon.bim.silhouettes import outline_distance_mm, silhouettes  # noqa: E402
+from mpar_addon.bim.wall_face import auto_wall_frame, wall_face  # noqa: E402
+from mpar_addon.bim.wall_scene import WallScene  # noqa: E402
 from mpar_addon.rig import Intrinsics, invert_rigid, look_at  # noqa: E402
 from mpar_addon.wall import WallFrame  # noqa: E402
 

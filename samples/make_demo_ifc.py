@@ -21,7 +21,7 @@ The junction T-CW-1 has a stub through the face into the room (it feeds the basi
 pokes out of the wall: its nearest depth is negative.  The basin is entirely in front of the
 wall and is left out of the silhouettes ("in front of the wall face").
 
-The wall frame of :func:`mpar_addon.bim.model.wall_face` for this wall: origin at world
+The wall frame of :func:`mpar_addon.bim.wall_face.wall_face` for this wall: origin at world
 (0, 0, 0) (bottom-left of the room face), x = world +X, y = world +Z, normal = world -Y, so
 wall mm ``(x, y)`` = world ``(X, Z)`` in mm and depth = world Y in mm.  The tag anchors in
 ``demo_layout.json`` are in that frame: 120 mm tag36h11 tags on a 400 mm grid (ids 0..59),

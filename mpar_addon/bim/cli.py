@@ -31,9 +31,11 @@ from ..fileio import atomic_write_image, atomic_write_json
 from ..overlay import overlay_to_dict
 from ..tags import load_layout
 from ..wall import WallFrame
-from .model import IfcModel, auto_wall_frame, load_model, wall_face
+from .model import IfcModel, load_model
 from .overlay import BimOverlayProvider, BimStyle, default_eye_mm, preview_bounds_mm, render_preview
-from .silhouettes import WallScene, check_eye
+from .projection import check_eye
+from .wall_face import auto_wall_frame, wall_face
+from .wall_scene import WallScene
 
 __all__ = ["main", "build_scene"]
 

@@ -33,7 +33,10 @@ import numpy as np
 from ..errors import ConfigError, GeometryError
 from ..overlay import Overlay, Polygon, Polyline, Text, parse_color
 from .model import ElementInfo
-from .silhouettes import OutlineRenderer, SilhouetteSet, WallScene, check_eye, silhouettes
+from .outline_renderer import OutlineRenderer
+from .projection import check_eye
+from .silhouettes import SilhouetteSet, silhouettes
+from .wall_scene import WallScene
 
 __all__ = [
     "BimStyle",
@@ -495,7 +498,8 @@ def provider_from_scene(scene) -> BimOverlayProvider:
     BIM content.  Raises :class:`~mpar_addon.errors.ConfigError` for a malformed ``"ifc"``
     object and :class:`~mpar_addon.errors.IfcError` for the model.
     """
-    from .model import auto_wall_frame, load_model, wall_face
+    from .model import load_model
+    from .wall_face import auto_wall_frame, wall_face
 
     cfg = getattr(scene, "ifc", None)
     if not isinstance(cfg, dict) or "path" not in cfg:

@@ -1,24 +1,15 @@
-"""mpar_addon.bim.model: loading real and generated IFC, selection, metadata, units, walls, bad input."""
+"""mpar_addon.bim.model: loading real and generated IFC, selection, metadata, units, bad input."""
 
 from __future__ import annotations
 
 import importlib.util
-import time
 from pathlib import Path
 
 import ifcopenshell
 import numpy as np
 import pytest
 
-from mpar_addon.bim.model import (
-    DEFAULT_CLASSES,
-    auto_wall_frame,
-    check_classes,
-    element_info,
-    load_model,
-    open_ifc,
-    wall_face,
-)
+from mpar_addon.bim.model import DEFAULT_CLASSES, check_classes, element_info, load_model, open_ifc
 from mpar_addon.errors import IfcError
 
 REPO = Path(__file__).resolve().parents[2]
@@ -241,54 +232,6 @@ def test_real_proxies_without_representation_are_listed():
     }
 
 
-@needs_shared
-def test_ifc2x3_walls_and_a_wall_face():
-    m = load_model(SHARED_IFC / "Duplex_A_20110907.ifc", classes=["IfcWall"], processes=2)
-    assert m.schema == "IFC2X3" and len(m.elements) == m.counts["IfcWall"]["by_type"] == 57
-    gid = m.elements[0].info.global_id
-    face = wall_face(m, gid)
-    assert 50 < face.thickness_mm < 600 and face.length_mm > 100 and face.height_mm > 100
-    assert abs(face.frame.normal[2]) < 1e-9  # a vertical wall: horizontal normal, y up
-    np.testing.assert_allclose(face.frame.y_axis, [0, 0, 1], atol=1e-9)
-
-
-# --- the wall frame -------------------------------------------------------------------------
-
-
-def test_demo_wall_face(demo):
-    wall = demo.file.by_type("IfcWall")[0]
-    face = wall_face(demo, wall.GlobalId)
-    assert face.side == "-y"  # the services are at +y, so the room is at -y
-    np.testing.assert_allclose(face.frame.origin_m, [0, 0, 0], atol=1e-12)
-    np.testing.assert_allclose(face.frame.x_axis, [1, 0, 0], atol=1e-12)
-    np.testing.assert_allclose(face.frame.normal, [0, -1, 0], atol=1e-12)
-    assert (face.thickness_mm, face.length_mm, face.height_mm) == pytest.approx((150.0, 4000.0, 2700.0))
-    # the other side: the frame flips, origin at the other end's bottom corner of the back face
-    back = wall_face(demo, wall.GlobalId, side="+y")
-    np.testing.assert_allclose(back.frame.origin_m, [4.0, 0.15, 0.0], atol=1e-9)
-    np.testing.assert_allclose(back.frame.normal, [0, 1, 0], atol=1e-12)
-    assert wall_face(demo, "W-01 demo wall").global_id == wall.GlobalId  # by name too
-
-
-def test_wall_errors(demo):
-    with pytest.raises(IfcError, match="not found"):
-        wall_face(demo, "0000000000000000000000")
-    pipe = _by_name(demo, "P-CW-1").info.global_id
-    with pytest.raises(IfcError, match="not an IfcWall"):
-        wall_face(demo, pipe)
-    with pytest.raises(IfcError, match="side"):
-        wall_face(demo, "W-01 demo wall", side="left")
-
-
-def test_auto_wall_frame(demo):
-    frame, window = auto_wall_frame(demo)
-    wall_mm = frame.to_wall_mm(np.vstack([e.vertices_m for e in demo.elements]))
-    assert wall_mm[:, 2].max() == pytest.approx(0.0, abs=1e-9)  # touches the model, all behind
-    assert wall_mm[:, 0].min() == pytest.approx(0.0, abs=1e-9) and wall_mm[:, 0].max() == pytest.approx(
-        window[2]
-    )
-
-
 # --- bad input ------------------------------------------------------------------------------
 
 
@@ -334,122 +277,3 @@ def test_copy_of_real_file_not_in_repository():
     # the real models are read from ../shared/ifc; none may be copied into the repository
     names = {p.name for p in REPO.rglob("*.ifc") if ".venv" not in p.parts}
     assert not names & set(REAL_FILES)
-
-
-def test_a_crashing_worker_is_retried(monkeypatch):
-    import mpar_addon.bim.model as ifc_model
-
-    monkeypatch.setattr(ifc_model, "_TEST_CRASH_KERNEL", "cgal-simple")
-    # a slow progress callback keeps this process busy, so the worker surely gets chunks too
-    m = load_model(
-        DEMO, processes=2, kernel="cgal-simple", min_parallel=1, progress=lambda done, total: time.sleep(0.05)
-    )
-    assert len(m.elements) == 10 and not m.skipped  # what the dead worker left was redone
-    assert m.notes and "failed" in m.notes[0] and "retried with opencascade" in m.notes[0]
-
-
-def test_crashing_workers_without_this_process(monkeypatch):
-    import mpar_addon.bim.model as ifc_model
-
-    monkeypatch.setattr(ifc_model, "_TEST_CRASH_KERNEL", "cgal-simple")
-    f = open_ifc(DEMO)
-    elements, *_ = ifc_model.select_elements(f)
-    notes: list[str] = []
-    meshes, failures = ifc_model.extract_meshes(
-        DEMO, elements, processes=2, kernel="cgal-simple", min_parallel=1, notes=notes
-    )
-    assert len(meshes) == 10 and not failures  # both workers died; the retry did it all
-    assert notes and notes[0].count("failed") == 2 and "retried with opencascade" in notes[0]
-
-
-def test_unknown_kernel():
-    with pytest.raises(IfcError, match="geometry kernel 'nope' is not available"):
-        load_model(DEMO, kernel="nope")
-
-
-# --- the fast geometry passes (cull_openings) --------------------------------------------------
-
-
-def _surface_m2(e) -> float:
-    t = e.vertices_m[e.faces]
-    return float(0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1).sum())
-
-
-@pytest.fixture(scope="module")
-def duplex_fast_and_ordinary():
-    path = SHARED_IFC / "Duplex_A_20110907.ifc"
-    if not path.is_file():
-        pytest.skip(f"the shared real IFC models are not at {SHARED_IFC}")
-    fast = load_model(path, classes=["IfcElement"], processes=1)
-    ordinary = load_model(path, classes=["IfcElement"], processes=1, cull_openings=False)
-    return fast, ordinary
-
-
-def test_fast_passes_give_the_ordinary_solids_on_a_real_file(duplex_fast_and_ordinary):
-    fast, ordinary = duplex_fast_and_ordinary
-    assert [e.info.global_id for e in fast.elements] == [e.info.global_id for e in ordinary.elements]
-    assert [s.reason for s in fast.skipped] == [s.reason for s in ordinary.skipped]
-    assert fast.counts == ordinary.counts
-    for a, b in zip(fast.elements, ordinary.elements, strict=True):
-        np.testing.assert_allclose(a.vertices_m.min(axis=0), b.vertices_m.min(axis=0), atol=1e-6)
-        np.testing.assert_allclose(a.vertices_m.max(axis=0), b.vertices_m.max(axis=0), atol=1e-6)
-        assert _surface_m2(a) == pytest.approx(_surface_m2(b), rel=1e-6)
-    # every pass did some of the work: the walls' openings by manifold, the clipped walls the
-    # ordinary way, the cabinets whose opening misses them in the first pass
-    t = fast.timings_s
-    assert t["pass_first"] > 0 and t["pass_booleans"] > 0 and t["pass_ordinary"] > 0
-    assert "pass_first" not in ordinary.timings_s
-
-
-def test_straight_extrusions_and_plausible_subtractions():
-    import mpar_addon.bim.model as ifc_model
-
-    f = open_ifc(SHARED_IFC / "Duplex_A_20110907.ifc") if SHARED_IFC.is_dir() else None
-    if f is None:
-        pytest.skip("no shared models")
-    hosts = [e for e in f.by_type("IfcElement") if e.HasOpenings]
-    walls = [e for e in hosts if e.is_a("IfcWallStandardCase") and ifc_model._straight_extrusions(e)]
-    assert len(walls) >= 10  # rectangle and polyline profiles
-    sinks = [e for e in hosts if e.Name and "Sink Hole" in e.Name]
-    assert sinks and all(ifc_model._straight_extrusions(e) for e in sinks)  # mapped extrusions
-    arcs = [o for e in sinks for o in ifc_model._openings_of(e)]
-    assert arcs and not any(ifc_model._straight_extrusions(o) for o in arcs)  # the sink: trimmed circles
-    assert not ifc_model._straight_extrusions(f.by_type("IfcRailing")[0])  # a surface model
-
-    def cube(lo, hi):
-        v = np.array([[x, y, z] for x in (lo, hi) for y in (lo, hi) for z in (lo, hi)], np.float64)
-        faces = [
-            [0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-            [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3],
-        ]  # fmt: skip
-        return v.tobytes(), np.array(faces, np.int32).tobytes()
-
-    whole = cube(0.0, 1.0)
-    assert ifc_model._subtraction_plausible(whole, cube(0.2, 0.8))
-    assert not ifc_model._subtraction_plausible(whole, cube(-0.5, 1.0))  # outside the box
-    assert not ifc_model._subtraction_plausible(whole, (b"", b""))  # nothing came out
-    assert ifc_model._volume_m3(*whole) == pytest.approx(1.0)
-
-
-def test_openings_of_follow_the_decomposition():
-    import mpar_addon.bim.model as ifc_model
-
-    f = ifcopenshell.file(schema="IFC4")
-    wall = f.createIfcWall(ifcopenshell.guid.new())
-    part = f.createIfcBuildingElementPart(ifcopenshell.guid.new())
-    hole = f.createIfcOpeningElement(ifcopenshell.guid.new())
-    f.createIfcRelVoidsElement(ifcopenshell.guid.new(), None, None, None, wall, hole)
-    f.createIfcRelAggregates(ifcopenshell.guid.new(), None, None, None, wall, [part])
-    assert ifc_model._openings_of(wall) == [hole]
-    assert ifc_model._openings_of(part) == [hole]  # ifcopenshell cuts the wall's openings from its parts
-    assert ifc_model._openings_of(hole) == []
-
-
-def test_parallel_equals_single_process_on_a_real_file(duplex_fast_and_ordinary):
-    fast, _ = duplex_fast_and_ordinary
-    two = load_model(SHARED_IFC / "Duplex_A_20110907.ifc", classes=["IfcElement"], processes=2)
-    assert two.processes == 2 and two.timings_s["workers"] > 0
-    assert [e.info.global_id for e in two.elements] == [e.info.global_id for e in fast.elements]
-    for a, b in zip(fast.elements, two.elements, strict=True):
-        np.testing.assert_array_equal(a.vertices_m, b.vertices_m)
-        np.testing.assert_array_equal(a.faces, b.faces)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mpar_addon.bim.model import load_model, wall_face
+from mpar_addon.bim.model import load_model
 from mpar_addon.bim.overlay import (
     BimOverlayProvider,
     BimStyle,
@@ -18,7 +18,9 @@ from mpar_addon.bim.overlay import (
     provider_from_scene,
     render_preview,
 )
-from mpar_addon.bim.silhouettes import WallScene, static_projector_from_wall
+from mpar_addon.bim.projection import static_projector_from_wall
+from mpar_addon.bim.wall_face import wall_face
+from mpar_addon.bim.wall_scene import WallScene
 from mpar_addon.errors import ConfigError
 from mpar_addon.geometry import apply_homography
 from mpar_addon.overlay import (

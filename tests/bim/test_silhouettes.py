@@ -7,23 +7,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mpar_addon.bim.model import ElementInfo, ElementMesh, load_model, wall_face
-from mpar_addon.bim.silhouettes import (
+from mpar_addon.bim.model import ElementInfo, ElementMesh, load_model
+from mpar_addon.bim.outline_renderer import OutlineRenderer
+from mpar_addon.bim.projection import (
     PAPER_FROM_WALL3D,
-    ElementOutline,
-    OutlineRenderer,
-    WallScene,
     central_project,
     central_project_world,
     mobile_projector_from_wall,
     observer_matrix,
     orthographic_matrix,
-    outline_distance_mm,
     paper_equation4,
     projector_from_wall3d,
-    silhouettes,
     static_projector_from_wall,
 )
+from mpar_addon.bim.silhouettes import ElementOutline, outline_distance_mm, silhouettes
+from mpar_addon.bim.wall_face import wall_face
+from mpar_addon.bim.wall_scene import WallScene
 from mpar_addon.errors import GeometryError
 from mpar_addon.geometry import apply_homography, compose
 from mpar_addon.rig import Intrinsics, invert_rigid, look_at, plane_homography
@@ -431,7 +430,7 @@ SHARED_IFC = REPO.parent / "shared" / "ifc"
 
 @pytest.mark.skipif(not (SHARED_IFC / "Duplex_A_20110907.ifc").is_file(), reason="no shared models")
 def test_fast_geometry_outlines_agree_with_the_ordinary_pass_on_a_real_file():
-    from mpar_addon.bim.model import auto_wall_frame
+    from mpar_addon.bim.wall_face import auto_wall_frame
 
     path = SHARED_IFC / "Duplex_A_20110907.ifc"
     fast = load_model(path, classes=["IfcElement"], processes=1)

@@ -11,7 +11,8 @@ import ifcopenshell.validate
 import numpy as np
 import pytest
 
-from mpar_addon.bim.model import load_model, wall_face
+from mpar_addon.bim.model import load_model
+from mpar_addon.bim.wall_face import wall_face
 from mpar_addon.bim.writeback import (
     DETECTION_PSET,
     Detection,
