@@ -757,7 +757,7 @@ def run_scan(
     from mpar_addon.errors import ConfigError
     from mpar_addon.rf import live as rf_live
     from mpar_addon.rf import pipeline as rf_pipeline
-    from mpar_addon.rf import sources as rf_sources
+    from mpar_addon.rf import recording as rf_recording
 
     if frames is not None and frames <= 0:
         raise ConfigError(f"--frames must be positive, got {frames}")
@@ -813,7 +813,7 @@ def run_scan(
                 + f"; session step {float(np.median(loop.session_ms)):.2f}"
             )
     else:
-        pipeline = rf_pipeline.replay(rf_sources.load_recording(spec))
+        pipeline = rf_pipeline.replay(rf_recording.load_recording(spec))
     pipeline.save(out / "scan.rfmap.npz")
     image = pipeline.save_map_image(out / "fused_map.png")
     pipeline.write_log(out / "detections.json", map_image=str(image))

@@ -5,7 +5,7 @@ A simulated sweep on the simulated rig: the projector moves throughout (the lead
 estimates are simulated from noisy measurements (wall-tag corners -> the pose-constrained
 ``registration.estimate_camera_from_wall``; projected-marker corners -> ``camera_from_projector``
 by DLT); the scanner's back tag is rendered into a 1280 x 720 camera frame at its true pose and
-found with aruco; the RF frames come from ``rf_sources.SimulatedScanner`` over three hidden pipes
+found with aruco; the RF frames come from ``mpar_addon.rf.sim_scanner.SimulatedScanner`` over three hidden pipes
 at different depths (and one point target).
 
 Printed:
@@ -42,19 +42,21 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from mpar_addon.fileio import atomic_write_image  # noqa: E402
 from mpar_addon.geometry import apply_homography, normalize_homography  # noqa: E402
 from mpar_addon.overlay import draw_overlay  # noqa: E402
-from mpar_addon.rf.detect import DesignedElement, compare_with_design, polyline_distance, sample_segment  # noqa: E402
+from mpar_addon.rf.design import DesignedElement, compare_with_design  # noqa: E402
+from mpar_addon.rf.detections import polyline_distance, sample_segment  # noqa: E402
 from mpar_addon.rf.fusion import MapGeometry, TwoFrameFusion, WallMap  # noqa: E402
 from mpar_addon.rf.live import make_simulated  # noqa: E402
 from mpar_addon.rf.pipeline import ScanPipeline  # noqa: E402
 from mpar_addon.rf.sensor import ScannerTagDetector, sensor_from_image  # noqa: E402
-from mpar_addon.rf.sources import DEFAULT_SWEEP_RECT, SimulatedScanner, SweepSimulator, default_design  # noqa: E402
+from mpar_addon.rf.sim_scanner import SimulatedScanner  # noqa: E402
+from mpar_addon.rf.sim_sweep import DEFAULT_SWEEP_RECT, SweepSimulator, default_design  # noqa: E402
 
 SWEEP_RECT = DEFAULT_SWEEP_RECT
 MAP_RECT = (1250.0, 550.0, 2350.0, 1450.0)
 
 
 def designed_model() -> list[DesignedElement]:
-    """The as-designed model of the wall (:func:`rf_sources.default_design`): the heating pipe was
+    """The as-designed model of the wall (:func:`mpar_addon.rf.sim_sweep.default_design`): the heating pipe was
     built 45 mm right of its design, the conduit not at all."""
     return default_design()
 
@@ -171,7 +173,7 @@ def main(argv=None) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
 
     load0 = os.getloadavg()
-    sim = SweepSimulator(n, args.seed, sweep_rect=SWEEP_RECT)
+    sim = SweepSimulator(n_frames=n, seed=args.seed, sweep_rect=SWEEP_RECT)
     layout, rig, spec, pipes, targets = sim.layout, sim.rig, sim.spec, sim.pipes, sim.targets
     designed = designed_model()
 

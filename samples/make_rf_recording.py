@@ -22,7 +22,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mpar_addon.errors import MparError  # noqa: E402
 from mpar_addon.rf.pipeline import replay  # noqa: E402
-from mpar_addon.rf.sources import load_recording, simulate_recording  # noqa: E402
+from mpar_addon.rf.recording import load_recording  # noqa: E402
+from mpar_addon.rf.sim_sweep import simulate_recording  # noqa: E402
 
 
 def main(argv=None) -> int:

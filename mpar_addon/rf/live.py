@@ -43,7 +43,7 @@ from ..overlay import Overlay, Polyline, Text
 from ..registration import Detections, refine_corners, verify_codes
 from ..rig import Intrinsics, pose_from_homography
 from ..tags import tag_image
-from .detect import DesignedElement
+from .design import DesignedElement
 from .pipeline import ScanPipeline, ScanResult
 from .sensor import (
     ScannerSpec,
@@ -490,18 +490,22 @@ def make_simulated(
 ) -> tuple[LiveScan, object]:
     """The live scan on the simulated rig: ``(live, source)``.
 
-    ``source`` is a :class:`mpar_addon.rf.sources.LiveSweepSource` (the scanner sweeping the
+    ``source`` is a :class:`mpar_addon.rf.sim_sweep.LiveSweepSource` (the scanner sweeping the
     default scene's hidden pipes, ``covered_frames``: frames where a hand covers its tag);
     ``live`` a :class:`LiveScan` of a real :class:`~mpar_addon.session.ProjectionSession` (the
     simulated camera's intrinsics) and a :class:`ScanPipeline` over the sweep (map: the sweep
     rectangle + 200 mm), compared with ``designed`` (default
-    :func:`mpar_addon.rf.sources.default_design`), the design drawn as the base content.
+    :func:`mpar_addon.rf.sim_sweep.default_design`), the design drawn as the base content.
     """
     from ..session import ProjectionSession
-    from .sources import LiveSweepSource, default_design
+    from .sim_sweep import LiveSweepSource, default_design
 
     source = LiveSweepSource(
-        n_frames, seed, sim_options=sim_options, covered_frames=covered_frames, **(source_kw or {})
+        n_frames=n_frames,
+        seed=seed,
+        sim_options=sim_options,
+        covered_frames=covered_frames,
+        **(source_kw or {}),
     )
     designed = default_design() if designed is None else list(designed)
     x0, y0, x1, y1 = source.sweep.sweep_rect

@@ -53,7 +53,9 @@ from ..overlay import Overlay, Polyline, Raster, Text
 from ..rig import Intrinsics
 from ..tags import TagLayout
 from ..wall import WallFrame
-from .detect import Comparison, DesignedElement, Detection, DetectParams, MapDetector, compare_with_design
+from .design import Comparison, DesignedElement, compare_with_design
+from .detect import MapDetector
+from .detections import Detection, DetectParams
 from .fusion import MapGeometry, TwoFrameFusion, WallMap, interframe_homography, sensor_window
 from .sensor import (
     ScanGeometry,
@@ -454,7 +456,7 @@ class ScanPipeline:
         return out
 
     def comparisons(self) -> list[Comparison]:
-        """Detections against the as-designed elements (see :func:`~mpar_addon.rf.detect.compare_with_design`)."""
+        """Detections against the as-designed elements (see :func:`~mpar_addon.rf.design.compare_with_design`)."""
         return compare_with_design(self.detections(), self.designed, self._scanned)
 
     def scan_time_utc(self) -> str | None:
@@ -825,7 +827,7 @@ def _add_simple_pset(f, element, name: str, values: dict) -> None:
 
 
 def replay(recording, pipeline: ScanPipeline | None = None, **pipeline_kw) -> ScanPipeline:
-    """Feed a :class:`~mpar_addon.rf.sources.Recording` through a pipeline (made from the
+    """Feed a :class:`~mpar_addon.rf.recording.Recording` through a pipeline (made from the
     recording's camera and scanner when not given) and return it.
 
     Uses each camera frame's recorded tag corners and registration; a frame with only an image
@@ -865,14 +867,14 @@ def replay(recording, pipeline: ScanPipeline | None = None, **pipeline_kw) -> Sc
 
 
 def run_simulated_scan(n_frames: int = 300, seed: int = 0, **pipeline_kw) -> tuple[ScanPipeline, object]:
-    """The simulated sweep of :class:`mpar_addon.rf.sources.SweepSimulator` through a pipeline.
+    """The simulated sweep of :class:`mpar_addon.rf.sim_sweep.SweepSimulator` through a pipeline.
 
     The scanner's tag is found in each rendered camera frame by the pipeline itself.  Returns
     ``(pipeline, simulator)`` (the simulator holds the truth: ``pipes``, ``targets``).
     """
-    from .sources import SweepSimulator
+    from .sim_sweep import SweepSimulator
 
-    sim = SweepSimulator(n_frames, seed)
+    sim = SweepSimulator(n_frames=n_frames, seed=seed)
     pipeline_kw.setdefault("started_utc", "2024-01-01T00:00:00Z")
     p = ScanPipeline(sim.rig.camera, sim.spec, sim.layout, **pipeline_kw)
     for f in sim.frames(render=True):

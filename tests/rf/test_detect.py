@@ -1,4 +1,4 @@
-"""Tests of mpar_addon.rf.detect: lines and points in fused maps, and scan-versus-design."""
+"""Tests of mpar_addon.rf.detect: lines and points in fused maps, full and incremental."""
 
 from __future__ import annotations
 
@@ -8,20 +8,11 @@ import numpy as np
 import pytest
 
 from mpar_addon.errors import GeometryError
-from mpar_addon.rf.detect import (
-    Comparison,
-    DesignedElement,
-    Detection,
-    MapDetector,
-    compare_with_design,
-    detect,
-    detect_map,
-    polyline_distance,
-    sample_segment,
-)
+from mpar_addon.rf.detect import MapDetector, detect, detect_map
+from mpar_addon.rf.detections import polyline_distance, sample_segment
 from mpar_addon.rf.fusion import MapGeometry, WallMap, sensor_window
 from mpar_addon.rf.sensor import ScannerSpec, sensor_from_image
-from mpar_addon.rf.sources import HiddenPipe, HiddenTarget, SimulatedScanner, raster_sweep
+from mpar_addon.rf.sim_scanner import HiddenPipe, HiddenTarget, SimulatedScanner, raster_sweep
 
 GEOM = MapGeometry((0.0, 0.0, 600.0, 400.0), 4.0)
 
@@ -171,54 +162,3 @@ def test_incremental_detector_matches_full_pass():
     det2 = MapDetector()
     det2.detect(m2, (0, 0, 10, 10))
     assert det2.last_pass == "full"
-
-
-def test_detection_dict_round_trip():
-    d = Detection("line", np.array([[0.0, 0.0], [100.0, 10.0]]), 42.5, 0.8, 9.0, 20.0, "sensor", "L1", 8.0)
-    back = Detection.from_dict(d.to_dict())
-    np.testing.assert_allclose(back.points_mm, d.points_mm)
-    assert (back.depth_mm, back.confidence, back.id, back.radius_mm) == (42.5, 0.8, "L1", 8.0)
-    p = Detection("point", np.array([[5.0, 6.0]]), float("nan"), 0.5, 7.0, 15.0, "none", "P1")
-    assert p.to_dict()["depth_mm"] is None and math.isnan(Detection.from_dict(p.to_dict()).depth_mm)
-    assert p.length_mm == 0.0 and np.all(p.direction == 0)
-
-
-def test_compare_with_design():
-    det_ok = Detection("line", np.array([[0.0, 100.0], [400.0, 102.0]]), 30.0, 0.9, 10, 20)
-    det_off = Detection("line", np.array([[200.0, 0.0], [200.0, 300.0]]), 50.0, 0.9, 10, 20)
-    det_new = Detection("line", np.array([[0.0, 300.0], [300.0, 0.0]]), 40.0, 0.9, 10, 20)
-    design = [
-        DesignedElement("water", np.array([[-50.0, 100.0, -28.0], [500.0, 101.0, -28.0]]), guid="g1"),
-        DesignedElement("heating", np.array([[240.0, -50.0], [240.0, 350.0]])),
-        DesignedElement("gone", np.array([[0.0, 200.0], [400.0, 200.0]])),
-        DesignedElement("elsewhere", np.array([[5000.0, 0.0], [5400.0, 0.0]])),
-    ]
-    scanned = lambda p: (p[:, 0] >= 0) & (p[:, 0] <= 400) & (p[:, 1] >= 0) & (p[:, 1] <= 300)  # noqa: E731
-    out = {
-        (c.detection.id if c.detection else None, c.element.name if c.element else None): c
-        for c in compare_with_design([det_ok, det_off, det_new], design, scanned)
-    }
-    statuses = sorted((c.status, c.element.name if c.element else "-") for c in out.values())
-    assert statuses == [
-        ("agrees", "water"),
-        ("missing", "gone"),
-        ("not_scanned", "elsewhere"),
-        ("offset", "heating"),
-        ("unexpected", "-"),
-    ]
-    agree = next(c for c in out.values() if c.status == "agrees")
-    assert agree.offset_mm < 3 and agree.depth_diff_mm == pytest.approx(2.0)
-    offset = next(c for c in out.values() if c.status == "offset")
-    assert offset.offset_mm == pytest.approx(40.0, abs=0.5) and math.isnan(offset.depth_diff_mm)
-    assert isinstance(agree, Comparison) and agree.to_dict()["element_guid"] == "g1"
-
-
-def test_geometry_helpers():
-    s = sample_segment(np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]]), 2.0)
-    assert len(s) == 11 and np.allclose(s[-1], [10, 10])
-    d = polyline_distance(
-        np.array([[5.0, 3.0], [-4.0, 0.0], [12.0, 5.0]]), np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
-    )
-    np.testing.assert_allclose(d, [3.0, 4.0, 2.0])
-    with pytest.raises(GeometryError):
-        DesignedElement("x", np.zeros((0, 2)))

@@ -14,10 +14,11 @@ from mpar_addon.errors import ConfigError
 from mpar_addon.geometry import apply_homography
 from mpar_addon.overlay import Raster
 from mpar_addon.registration import Detections
-from mpar_addon.rf.detect import polyline_distance, sample_segment
+from mpar_addon.rf.detections import polyline_distance, sample_segment
 from mpar_addon.rf.live import ScannerTagTracker, _extrapolate, make_simulated, run_simulated
 from mpar_addon.rf.sensor import ScannerSpec, tag_corners_on_wall
-from mpar_addon.rf.sources import LiveSweepSource, render_scanner_on_rig, wall3d_from_sensor3d_rigid
+from mpar_addon.rf.sim_scanner import wall3d_from_sensor3d_rigid
+from mpar_addon.rf.sim_sweep import LiveSweepSource, render_scanner_on_rig
 from mpar_addon.rig import invert_rigid, plane_homography, rigid
 
 RECT = (1550.0, 950.0, 1850.0, 1200.0)  # over the water and the heating pipe
@@ -157,7 +158,9 @@ def test_extrapolate_constant_velocity():
 
 
 def _one_frame(source_kw=None, covered=False):
-    src = LiveSweepSource(4, 1, sim_options={"supersample": 2, "noise_sigma": 1.0}, **(source_kw or {}))
+    src = LiveSweepSource(
+        n_frames=4, seed=1, sim_options={"supersample": 2, "noise_sigma": 1.0}, **(source_kw or {})
+    )
     pose = src.poses[0]
     truth = src.sim.truth(pose)
     img = src.sim.render(pose)
@@ -233,7 +236,7 @@ def test_live_scan_refuses_bad_setups():
     with pytest.raises(ConfigError, match="Intrinsics"):
         ScannerTagTracker(ScannerSpec(), None)
     with pytest.raises(ConfigError):
-        LiveSweepSource(1)
+        LiveSweepSource(n_frames=1)
 
 
 def test_run_projection_scan_sim_through_a_sink(tmp_path, monkeypatch, capsys, root):
@@ -253,7 +256,7 @@ def test_run_projection_scan_sim_through_a_sink(tmp_path, monkeypatch, capsys, r
 
 def test_run_projection_scan_recording(tmp_path, monkeypatch, capsys):
     import run_projection
-    from mpar_addon.rf.sources import simulate_recording
+    from mpar_addon.rf.sim_sweep import simulate_recording
 
     rec = simulate_recording(tmp_path / "rec", n_frames=12, seed=2, sweep_rect=RECT)
     monkeypatch.chdir(tmp_path)

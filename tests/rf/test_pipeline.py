@@ -9,10 +9,12 @@ import pytest
 
 from mpar_addon.errors import ConfigError, IfcError, ScanError
 from mpar_addon.overlay import Overlay, Polyline, Raster, Text, draw_overlay
-from mpar_addon.rf.detect import DesignedElement, polyline_distance, sample_segment
+from mpar_addon.rf.design import DesignedElement
+from mpar_addon.rf.detections import polyline_distance, sample_segment
 from mpar_addon.rf.pipeline import ScanPipeline, detections_to_records, replay
+from mpar_addon.rf.recording import RecordingWriter, load_recording
 from mpar_addon.rf.sensor import ScannerSpec, ScannerTagDetector, SensorFrame
-from mpar_addon.rf.sources import RecordingWriter, SweepSimulator, load_recording
+from mpar_addon.rf.sim_sweep import SweepSimulator
 from mpar_addon.wall import WallFrame
 
 RECT = (1550.0, 950.0, 1850.0, 1200.0)
@@ -337,7 +339,8 @@ def test_bim_save_failure_leaves_the_model_alone(sweep, tmp_path, monkeypatch):
 
 
 def test_records_without_scan_time():
-    from mpar_addon.rf.detect import Comparison, Detection
+    from mpar_addon.rf.design import Comparison
+    from mpar_addon.rf.detections import Detection
 
     d = Detection("point", np.array([[100.0, 200.0]]), float("nan"), 0.5, 7.0, 15.0, "none", "P1")
     (rec,) = detections_to_records(

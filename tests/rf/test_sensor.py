@@ -21,7 +21,7 @@ from mpar_addon.rf.sensor import (
     tag_object_points,
     validate_sensor_image,
 )
-from mpar_addon.rf.sources import render_scanner_view, wall3d_from_sensor3d_rigid
+from mpar_addon.rf.sim_scanner import render_scanner_view, wall3d_from_sensor3d_rigid
 from mpar_addon.rig import Intrinsics, invert_rigid, look_at, plane_homography, rigid, rotation_xyz
 
 CAM = Intrinsics.from_hfov(1280, 720, 75.0)
