@@ -111,6 +111,35 @@ class TagLayout:
             return np.zeros((0, 2))
         return np.vstack([t.corners_mm() for t in self.tags])
 
+    def bounds_mm(self) -> np.ndarray:
+        """``(2, 2)`` float64 ``[[x0, y0], [x1, y1]]`` wall mm: the box around every tag's corners.
+
+        Raises ``ConfigError`` for a layout without tags (it has no extent).
+        """
+        if not self.tags:
+            raise ConfigError("the tag layout has no tags, so it has no extent")
+        corners = self.all_corners_mm()
+        return np.array([corners.min(axis=0), corners.max(axis=0)])
+
+    @property
+    def center_mm(self) -> np.ndarray:
+        """``(2,)`` float64 wall mm: the centre of :meth:`bounds_mm` (where a rig is aimed)."""
+        lo, hi = self.bounds_mm()
+        return (lo + hi) / 2.0
+
+    def wall_extent_mm(self, margin_sizes: float = 2.0) -> np.ndarray:
+        """``(2, 2)`` float64 ``[[x0, y0], [x1, y1]]`` wall mm: a wall that holds the tags.
+
+        :meth:`bounds_mm` grown on every side by ``margin_sizes`` times the largest tag's
+        ``size_mm`` (the default leaves room for the tags' white quiet zones and some wall
+        around them for the camera to see).
+        """
+        if not (math.isfinite(margin_sizes) and margin_sizes >= 0):
+            raise ConfigError(f"margin_sizes must be a finite number >= 0, got {margin_sizes}")
+        margin = max(t.size_mm for t in self.tags) * margin_sizes if self.tags else 0.0
+        lo, hi = self.bounds_mm()
+        return np.array([lo - margin, hi + margin])
+
     def to_dict(self) -> dict:
         return {"family": self.family, "tags": [t.to_dict() for t in self.tags]}
 

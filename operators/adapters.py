@@ -15,7 +15,7 @@ import numpy as np
 from . import _core as core
 from . import blender_tools as tools
 from . import conventions as cv
-from . import optics
+from ._core import blender_optics as optics
 
 
 def the_wall(scene):

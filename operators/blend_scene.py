@@ -1,10 +1,11 @@
 """The projection scene read from Blender: what :mod:`mpar_addon.scene` stores in its JSON file.
 
-:func:`scene_dict` reads the open file's wall, tags, rig, observers and silhouette curves;
+:func:`scene_of` reads the open file's wall, tags, rig, observers and silhouette curves into a
+``mpar_addon.scene.Scene``, :func:`scene_dict` gives its scene file dict (``Scene.to_dict``);
 :func:`scene_from_blend` opens a .blend first (the worker's ``python run_projection.py
 scene.blend``) or reads the one Blender already has open (``blender -b scene.blend --python
 run_projection.py``).  Both return a plain dict in the scene file's layout, which
-``mpar_addon.scene`` turns into a ``Scene`` (``Scene.from_dict`` / ``load_scene``).
+``mpar_addon.scene`` turns into a ``Scene`` (``scene_from_dict`` / ``load_scene``).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import os
 from pathlib import Path
 
 import bpy
+import numpy as np
 
 from . import _core as core
 from . import adapters
@@ -20,12 +22,13 @@ from . import blender_tools as tools
 from . import conventions as cv
 
 
-def scene_dict(scene=None) -> dict:
-    """The scene file dict (``mpar_addon.scene`` format 1) of ``scene`` (default: the context's).
+def scene_of(scene=None):
+    """The ``mpar_addon.scene.Scene`` of ``scene`` (default: the context's).
 
     The rig object's pose is not part of it (the worker measures the pose; the simulator's
     ``sim`` options are ``SimRig`` keyword arguments).  Raises ``ConfigError``.
     """
+    scene_mod = core.scene()
     scene = scene or bpy.context.scene
     wall_obj = adapters.the_wall(scene)
     wall = adapters.wall_frame(wall_obj)
@@ -33,24 +36,29 @@ def scene_dict(scene=None) -> dict:
     rigs = tools.objects_with_role(scene, cv.ROLE_RIG)
     model = adapters.rig_model(adapters.the_rig(scene)) if rigs else core.rig.RigModel.default()
     overlay = adapters.overlay_from_curves(scene, wall, kinds=("orthographic",))
-    w, h = model.projector.size
-    data = {
-        "mpar_scene": 1,
-        "name": Path(bpy.data.filepath).stem if bpy.data.filepath else scene.name,
-        "layout": layout.to_dict(),
-        "projector": {"width": w, "height": h},
-        "camera": {"intrinsics": model.camera.to_dict(), "gamma": 2.2},
-        "rig": model.to_dict(),
-        "wall": wall.to_dict(),
-        "overlay": core.overlay.overlay_to_dict(overlay),
-        "observers": adapters.observers(scene, wall),
-    }
+    observers = [
+        scene_mod.Observer(o["name"], np.asarray(o["eye_mm"])) for o in adapters.observers(scene, wall)
+    ]
     if rigs:
         adapters.rig_pose(rigs[0], wall)  # a rig behind the wall or turned away is an error here too
     ifc_path = _ifc_path(scene)
-    if ifc_path:
-        data["ifc"] = {"path": ifc_path}
-    return data
+    return scene_mod.Scene(
+        layout=layout,
+        projector_size=model.projector.size,
+        camera_intrinsics=model.camera,
+        camera_gamma=2.2,
+        rig=model,
+        wall=wall,
+        overlay=overlay,
+        ifc={"path": ifc_path} if ifc_path else None,
+        observers=observers,
+        name=Path(bpy.data.filepath).stem if bpy.data.filepath else scene.name,
+    )
+
+
+def scene_dict(scene=None) -> dict:
+    """The scene file dict (``mpar_addon.scene`` format, ``Scene.to_dict``) of :func:`scene_of`."""
+    return scene_of(scene).to_dict()
 
 
 def _ifc_path(scene) -> str:
@@ -86,6 +94,6 @@ def scene_from_blend(path: str | os.PathLike | None = None, scene_name: str | No
 
 def save_scene_file(data: dict, path: str | os.PathLike) -> Path:
     """Validate ``data`` through ``mpar_addon.scene`` and write it there atomically."""
-    scene_mod = core.require("scene", "the scene file module")
+    scene_mod = core.scene()
     path = Path(path)
     return scene_mod.save_scene(scene_mod.scene_from_dict(data, path.parent, where=str(path)), path)

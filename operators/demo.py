@@ -31,8 +31,8 @@ ROOT = Path(__file__).resolve().parent.parent
 def _drawn_overlay(scene, wall) -> None:
     """Without the demo IFC: a pipe run and a box drawn as orthographic overlay curves."""
     layout = adapters.tag_layout(scene, wall)
-    lo, hi = layout.all_corners_mm().min(axis=0), layout.all_corners_mm().max(axis=0)
-    mid = (lo + hi) / 2.0
+    lo, hi = layout.bounds_mm()
+    mid = layout.center_mm
     pipe = np.array(
         [
             [lo[0] + 200, mid[1] + 60],
@@ -85,7 +85,7 @@ def build(out: Path) -> dict:
     bpy.ops.mpar.add_rig(
         distance_m=3.0
     )  # a 2.5 m wide picture: the pipes above and right of the tags are in it
-    centre = adapters.tag_layout(scene, wall).all_corners_mm().mean(axis=0)
+    centre = adapters.tag_layout(scene, wall).center_mm
     observers = []
     for dx in (-1200.0, 1200.0):  # two people, left and right of the picture, 2.5 m from the wall
         scene.cursor.location = tuple(wall.to_world_m(np.array([[centre[0] + dx, 0.0, 2500.0]]))[0])

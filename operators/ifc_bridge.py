@@ -36,8 +36,7 @@ def load_elements(path: str) -> list:
     The geometry runs in this process: a worker process would re-run the ``__main__`` that
     imported bpy (a script, or Blender itself), where bpy cannot start.
     """
-    ifc_model = core.require("bim.model", "the IFC core")
-    return ifc_model.load_model(bonsai_ifc_path() or path, processes=1).elements
+    return core.bim_model().load_model(bonsai_ifc_path() or path, processes=1).elements
 
 
 def add_element_objects(scene, elements) -> list:
@@ -56,8 +55,8 @@ def add_element_objects(scene, elements) -> list:
 
 
 def element_meshes(scene) -> list:
-    """Every IFC element object as an ``ifc_model.ElementMesh`` (current mesh, world metres)."""
-    ifc_model = core.require("bim.model", "the IFC core")
+    """Every IFC element object as an ``mpar_addon.bim.model.ElementMesh`` (current mesh, world metres)."""
+    ifc_model = core.bim_model()
     out = []
     for obj in tools.objects_with_role(scene, cv.ROLE_IFC):
         if obj.type != "MESH":
@@ -96,13 +95,12 @@ def silhouettes(scene, wall_obj, eye_mm: np.ndarray | None, max_depth_mm: float)
     """``[(meta, [(N, 2) wall-mm outline, ...]), ...]`` of the element objects behind the wall
     object's face (inside its extent): orthographic when ``eye_mm`` is None, else as seen from
     the eye through the wall (paper equation 4)."""
-    sil = core.require("bim.silhouettes", "the silhouette core")
     meshes = element_meshes(scene)
     if not meshes:
         raise core.ConfigError("no IFC elements in the scene (import an IFC first)")
     wall = adapters.wall_frame(wall_obj)
-    ws = sil.WallScene.build(meshes, wall, window_mm=wall_window_mm(wall_obj))
-    result = sil.silhouettes(ws, eye_mm=eye_mm, max_depth_mm=max_depth_mm)
+    ws = core.bim_wall_scene().WallScene.build(meshes, wall, window_mm=wall_window_mm(wall_obj))
+    result = core.bim_silhouettes().silhouettes(ws, eye_mm=eye_mm, max_depth_mm=max_depth_mm)
     return [
         (
             {"global_id": o.global_id, "ifc_class": o.info.ifc_class, "name": o.info.name or o.global_id},
@@ -113,12 +111,11 @@ def silhouettes(scene, wall_obj, eye_mm: np.ndarray | None, max_depth_mm: float)
 
 
 def wall_face(path: str, global_id: str = ""):
-    """``ifc_model.WallFace`` of the file's ``IfcWall`` ``global_id`` (or its only wall)."""
-    ifc_model = core.require("bim.model", "the IFC core")
-    f = ifc_model.open_ifc(path)
+    """``mpar_addon.bim.wall_face.WallFace`` of the file's ``IfcWall`` ``global_id`` (or its only wall)."""
+    f = core.bim_model().open_ifc(path)
     if not global_id:
         walls = f.by_type("IfcWall")
         if len(walls) != 1:
             raise core.IfcError(f"{path} has {len(walls)} IfcWall elements; give the wall's GlobalId")
         global_id = walls[0].GlobalId
-    return ifc_model.wall_face_from_file(f, global_id)
+    return core.bim_wall_face().wall_face_from_file(f, global_id)

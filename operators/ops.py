@@ -15,9 +15,11 @@ import numpy as np
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, StringProperty
 
 from . import _core as core
-from . import adapters, blend_scene, ifc_bridge, optics, rig_sim, tag_sheet
+from . import adapters, blend_scene, ifc_bridge, rig_sim
 from . import blender_tools as tools
 from . import conventions as cv
+from ._core import blender_optics as optics
+from ._core import tag_sheet
 
 SIL_COLORS = {"orthographic": "#00e0ff", "observer": "#ffb000"}
 
@@ -197,9 +199,7 @@ class MPAR_OT_load_layout(MparOperatorMixin, bpy.types.Operator):
             data = json.loads(path.read_text())
             raw = (data.get("wall_frame") or data.get("wall")) if isinstance(data, dict) else None
             frame = core.wall.WallFrame.from_dict(raw) if isinstance(raw, dict) and "normal" in raw else None
-            corners = layout.all_corners_mm()
-            margin = max(t.size_mm for t in layout.tags) * 2.0
-            lo, hi = corners.min(axis=0) - margin, corners.max(axis=0) + margin
+            lo, hi = layout.wall_extent_mm()
             size = (hi - lo) / 1000.0
             obj = tools.make_wall(scene, float(size[0]), float(size[1]), tuple(scene.cursor.location), 0.0)
             tools.offset_wall_mesh(obj, lo / 1000.0)  # the mesh covers the tags; the origin stays wall (0, 0)
@@ -320,11 +320,10 @@ class MPAR_OT_add_rig(MparOperatorMixin, bpy.types.Operator):
     def run(self, context):
         scene = context.scene
         wall = adapters.wall_frame(adapters.the_wall(scene))
-        sim = core.load("sim.rig")
+        sim = core.sim_rig()
         model = core.rig.RigModel.default()
         if adapters.tags_of(scene):
-            corners = adapters.tag_layout(scene, wall).all_corners_mm()
-            target = (corners.min(axis=0) + corners.max(axis=0)) / 2.0
+            target = adapters.tag_layout(scene, wall).center_mm
         else:
             target = np.array([scene.mpar.wall_width_m, scene.mpar.wall_height_m]) * 500.0
         pose = sim.pose_facing_wall([target[0], target[1], self.distance_m * 1000.0])
@@ -531,8 +530,10 @@ class MPAR_OT_preview_observer(MparOperatorMixin, bpy.types.Operator):
         )
         bounds = overlay.bounds_mm()
         if bounds is None:
-            bounds = adapters.tag_layout(scene, wall).all_corners_mm()
-        target = np.append((np.min(bounds, axis=0) + np.max(bounds, axis=0)) / 2.0, 0.0)
+            centre = adapters.tag_layout(scene, wall).center_mm
+        else:
+            centre = (np.min(bounds, axis=0) + np.max(bounds, axis=0)) / 2.0
+        target = np.append(centre, 0.0)
         size = (1280 * p.preview_percent // 100, 720 * p.preview_percent // 100)
         eye_intr = core.rig.Intrinsics.from_hfov(size[0], size[1], 70.0)
         cam_local = optics.local_from_device(core.rig.look_at(eye, target), wall)

@@ -2,7 +2,8 @@
 Blender camera, both children of the rig object, rendered headless on the CPU.
 
 The optics (which light ray lands on which projector pixel, the camera's lens and shift) are
-plain numbers from :mod:`.optics`; this module only wires them into nodes and objects.  The spot
+plain numbers from :mod:`mpar_addon.sim.blender_optics`; this module only wires them into nodes
+and objects.  The spot
 light's node tree computes, for the ray direction ``d`` in light-local axes (Texture Coordinate >
 Normal), the slopes ``a = d.x / -d.z``, ``b = d.y / -d.z`` and samples the projector image at
 ``(su a + ou, sv b + ov)`` with closest-pixel lookup and clipping (black outside the picture).
@@ -26,9 +27,10 @@ import cv2
 import numpy as np
 
 from . import _core as core
-from . import adapters, optics
+from . import adapters
 from . import blender_tools as tools
 from . import conventions as cv
+from ._core import blender_optics as optics
 
 LIGHT_NAME = "MPAR Projector Light"
 CAMERA_NAME = "MPAR Rig Camera"
@@ -282,7 +284,7 @@ class BlenderRigSource:
 
     def truth(self):
         """``SimTruth``-like ground truth (homographies) of the rig object's current pose."""
-        sim = core.load("sim.rig")
+        sim = core.sim_rig()
         return sim.SimRig(self.layout, self.model).truth(
             self._pose if self._pose is not None else self.pose()
         )
@@ -373,7 +375,7 @@ def run_session(
     ``projector_from_wall``) and the ground truth ``true_projector_from_wall`` of the rendered pose;
     ``source.projector_frame`` is the last projector frame.
     """
-    session_mod = core.load("session")
+    session_mod = core.session()
     source = BlenderRigSource(scene, n_frames, poses=poses, samples=samples, save_dir=save_dir)
     model = source.model
     session = session_mod.ProjectionSession(

@@ -37,6 +37,28 @@ def test_layout_file_errors(tmp_path):
         load_layout(bad)
 
 
+def test_layout_bounds_centre_and_wall_extent():
+    layout = TagLayout(
+        [Tag(0, 100.0, (0.0, 0.0)), Tag(1, 60.0, (1000.0, 400.0)), Tag(2, 100.0, (200.0, 900.0))]
+    )
+    np.testing.assert_allclose(layout.bounds_mm(), [[-50.0, -50.0], [1030.0, 950.0]])
+    np.testing.assert_allclose(layout.center_mm, [490.0, 450.0])  # the box's centre, not the corners' mean
+    assert layout.center_mm.shape == (2,) and layout.bounds_mm().dtype == np.float64
+    # grown by twice the largest tag on every side; no margin gives the bounds
+    np.testing.assert_allclose(layout.wall_extent_mm(), [[-250.0, -250.0], [1230.0, 1150.0]])
+    np.testing.assert_allclose(layout.wall_extent_mm(0.0), layout.bounds_mm())
+    # a rotated tag's corners reach farther than its size
+    turned = TagLayout([Tag(0, 100.0, (0.0, 0.0), 45.0)])
+    np.testing.assert_allclose(turned.bounds_mm(), [[-50 * 2**0.5] * 2, [50 * 2**0.5] * 2])
+    np.testing.assert_allclose(turned.center_mm, [0.0, 0.0], atol=1e-12)
+    with pytest.raises(ConfigError, match="no tags, so it has no extent"):
+        _ = TagLayout([]).center_mm
+    with pytest.raises(ConfigError, match="no tags, so it has no extent"):
+        TagLayout([]).wall_extent_mm()
+    with pytest.raises(ConfigError, match="margin_sizes must be a finite number >= 0, got nan"):
+        layout.wall_extent_mm(float("nan"))
+
+
 def test_corner_order_matches_opencv_on_a_printed_tag():
     # A tag printed upright (image y down = wall y up): OpenCV's corner 0 is the image's top-left.
     img = tag_image(7, cell_px=20, quiet_cells=2)

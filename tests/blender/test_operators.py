@@ -1,6 +1,6 @@
 """The Blender layer inside bpy (from the repository, not the built zip): scene building, the
 checks that refuse bad input without changing the scene, tag sheets at true scale, the scene
-export, and the optics that make Blender's camera and spot light MPAR's pinhole devices."""
+export, and Blender's camera against the pinhole model (:mod:`mpar_addon.sim.blender_optics`)."""
 
 from __future__ import annotations
 
@@ -16,8 +16,10 @@ bpy = pytest.importorskip("bpy")
 
 import operators  # noqa: E402
 from mpar_addon import rig as rigm  # noqa: E402
+from mpar_addon import tag_sheet  # noqa: E402
+from mpar_addon.sim import blender_optics as optics  # noqa: E402
 from mpar_addon.sim import rig as sim  # noqa: E402
-from operators import adapters, blend_scene, optics, tag_sheet  # noqa: E402
+from operators import adapters, blend_scene  # noqa: E402
 from operators import blender_tools as tools  # noqa: E402
 from operators import conventions as cv  # noqa: E402
 
@@ -152,6 +154,7 @@ def test_export_scene_round_trip(scene, tmp_path):
     assert data["observers"][0]["eye_mm"] == pytest.approx([1000.0, 1600.0, 2000.0], abs=1e-3)
     assert data["projector"] == {"width": 1920, "height": 1080}
     assert "sim" not in data  # SimRig options only; the pose is the worker's to measure
+    assert blend_scene.scene_dict(scene) == blend_scene.scene_of(scene).to_dict() == loaded.to_dict()
     pose = adapters.rig_pose(adapters.the_rig(scene), adapters.wall_frame(adapters.the_wall(scene)))
     assert pose[2, 3] == pytest.approx(2000.0, abs=1e-3)  # 2 m in front, facing the wall
     assert pose[2, 2] == pytest.approx(-1.0)
@@ -183,15 +186,6 @@ def test_print_tag_sheet_true_scale(scene, tmp_path):
     assert bar / px_per_mm == pytest.approx(100.0, abs=0.3)
 
 
-def test_pdf_page_is_true_size():
-    layout = sim.TagLayout.grid(1, 1, 100.0, 80.0)
-    pdf = tag_sheet.pdf_bytes(tag_sheet.compose_pages(layout, "A4", 150), 150)
-    box = pdf[pdf.index(b"/MediaBox") :].split(b"]")[0]
-    w_pt, h_pt = (float(v) for v in box.split(b"[")[1].split()[2:])
-    assert w_pt / 72 * 25.4 == pytest.approx(210.0, abs=0.2)
-    assert h_pt / 72 * 25.4 == pytest.approx(297.0, abs=0.2)
-
-
 # -- optics: Blender's camera / light against the pinhole model ----------------------------------
 
 
@@ -218,21 +212,6 @@ def test_blender_camera_matches_intrinsics(scene):
         u_bl, v_bl = ndc.x * 1280 - 0.5, (1.0 - ndc.y) * 720 - 0.5
         uv = intr.K @ p_cv
         assert (u_bl, v_bl) == pytest.approx((uv[0] / uv[2], uv[1] / uv[2]), abs=1e-3)  # float32 matrices
-
-
-def test_spot_texture_mapping_hits_pixel_centres():
-    intr = rigm.RigModel.default().projector
-    m = optics.spot_texture_mapping(intr)
-    w, h = intr.size
-    px = np.array([[0.0, 0.0], [w - 1.0, h - 1.0], [intr.cx, intr.cy], [100.0, 900.0]])
-    rays_cv = np.column_stack(
-        [(px[:, 0] - intr.cx) / intr.fx, (px[:, 1] - intr.cy) / intr.fy, np.ones(len(px))]
-    )
-    tex = optics.texture_coords(m, rays_cv @ optics.CV_FROM_BLENDER.T)
-    assert np.allclose(tex[:, 0], (px[:, 0] + 0.5) / w)
-    assert np.allclose(tex[:, 1], 1.0 - (px[:, 1] + 0.5) / h)
-    corner_ray = np.array([(-0.5 - intr.cx) / intr.fx, (-0.5 - intr.cy) / intr.fy])
-    assert m.half_angle_rad >= math.atan(np.linalg.norm(corner_ray)) - 1e-12
 
 
 def test_rig_pose_round_trip(scene):

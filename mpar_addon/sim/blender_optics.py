@@ -1,6 +1,7 @@
 """Plain numbers that make Blender's camera and spot light behave like MPAR's pinhole devices.
 
-bpy-free (numpy only), so it is tested without Blender.  Conventions:
+Used by the Blender layer's rig simulation (``operators/rig_sim.py``); numpy only, so it is
+tested without Blender.  Conventions:
 
 * A device frame in MPAR is OpenCV's (x right, y down, z forward, millimetres); a Blender camera
   or light looks down its local -Z with +Y up (metres).  ``CV_FROM_BLENDER`` flips y and z.
@@ -15,7 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _core as core
+from ..errors import ConfigError
+from ..rig import Intrinsics
 
 CV_FROM_BLENDER = np.diag([1.0, -1.0, -1.0])
 
@@ -35,7 +37,7 @@ class SpotTextureMapping:
     half_angle_rad: float  # the smallest spot cone half-angle that holds the whole picture
 
 
-def spot_texture_mapping(projector: core.rig.Intrinsics) -> SpotTextureMapping:
+def spot_texture_mapping(projector: Intrinsics) -> SpotTextureMapping:
     """For a ray with OpenCV slopes ``(a, -b)``: pixel ``u = fx a + cx``, ``v = -fy b + cy``.
 
     ``tex_u = (u + 0.5) / W`` and, the texture's rows counting from the bottom,
@@ -72,11 +74,11 @@ class BlenderCamera:
     resolution: tuple[int, int]
 
 
-def blender_camera(intr: core.rig.Intrinsics, sensor_width_mm: float = 36.0) -> BlenderCamera:
+def blender_camera(intr: Intrinsics, sensor_width_mm: float = 36.0) -> BlenderCamera:
     """Blender shifts are fractions of the larger image side; +shift_y moves the picture up,
     so the principal point moves down the (y down) image, and +shift_x moves it left."""
     if abs(intr.fx - intr.fy) > 1e-9 * intr.fx:
-        raise core.ConfigError(f"Blender cameras have square pixels; fx={intr.fx} and fy={intr.fy} differ")
+        raise ConfigError(f"Blender cameras have square pixels; fx={intr.fx} and fy={intr.fy} differ")
     w, h = intr.size
     big = max(w, h)
     lens = intr.fx * sensor_width_mm / w if w >= h else intr.fx * sensor_width_mm / h

@@ -1,6 +1,6 @@
 """Printable tag sheets at true scale: PNG pages that carry their DPI, and one PDF of them all.
 
-bpy-free.  Each tag is drawn with its 1-cell white quiet zone, its id and size written under it,
+Each tag is drawn with its 1-cell white quiet zone, its id and size written under it,
 and every page has a 100 mm scale bar to check the printer did not scale.  Print at 100 %
 ("actual size"); measure the bar.  Pixel size = 25.4 / dpi mm, so a tag's black square spans
 ``size_mm * dpi / 25.4`` pixels (cell edges rounded to whole pixels).
@@ -15,7 +15,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import _core as core
+from .errors import ConfigError, MparError
+from .fileio import atomic_write_bytes
+from .tags import CELLS_BLACK, TagLayout, tag_cells
 
 PAGES_MM = {"A4": (210.0, 297.0), "A3": (297.0, 420.0), "LETTER": (215.9, 279.4)}
 MARGIN_MM = 12.0
@@ -29,13 +31,13 @@ def _px(mm: float, dpi: int) -> int:
 
 def _draw_tag(page: np.ndarray, tag_id: int, size_mm: float, x0_mm: float, y0_mm: float, dpi: int) -> None:
     """Tag with its quiet zone, top-left corner of the quiet zone at (x0, y0) mm from the page's."""
-    cells = core.tags.tag_cells(tag_id)  # 8 x 8, 0 = ink
-    cell_mm = size_mm / core.tags.CELLS_BLACK
+    cells = tag_cells(tag_id)  # 8 x 8, 0 = ink
+    cell_mm = size_mm / CELLS_BLACK
     ox, oy = x0_mm + cell_mm, y0_mm + cell_mm  # black square's top-left
-    edges_x = [_px(ox + i * cell_mm, dpi) for i in range(core.tags.CELLS_BLACK + 1)]
-    edges_y = [_px(oy + i * cell_mm, dpi) for i in range(core.tags.CELLS_BLACK + 1)]
-    for r in range(core.tags.CELLS_BLACK):
-        for c in range(core.tags.CELLS_BLACK):
+    edges_x = [_px(ox + i * cell_mm, dpi) for i in range(CELLS_BLACK + 1)]
+    edges_y = [_px(oy + i * cell_mm, dpi) for i in range(CELLS_BLACK + 1)]
+    for r in range(CELLS_BLACK):
+        for c in range(CELLS_BLACK):
             if cells[r, c] < 128:
                 page[edges_y[r] : edges_y[r + 1], edges_x[c] : edges_x[c + 1]] = 0
     outer = _px(x0_mm, dpi), _px(y0_mm, dpi), _px(x0_mm + 10 * cell_mm, dpi), _px(y0_mm + 10 * cell_mm, dpi)
@@ -67,20 +69,20 @@ def _scale_bar(page: np.ndarray, dpi: int, page_h_mm: float) -> None:
     _text(page, f"{SCALE_BAR_MM:g} mm  (print at 100 %, {dpi} dpi)", (xb + _px(3, dpi), yp), dpi, 3.0)
 
 
-def compose_pages(layout: core.tags.TagLayout, page: str = "A4", dpi: int = 300) -> list[np.ndarray]:
+def compose_pages(layout: TagLayout, page: str = "A4", dpi: int = 300) -> list[np.ndarray]:
     """Grey uint8 pages (white paper), tags packed in rows in id order."""
     if page not in PAGES_MM:
-        raise core.ConfigError(f"page {page!r} is not one of {sorted(PAGES_MM)}")
+        raise ConfigError(f"page {page!r} is not one of {sorted(PAGES_MM)}")
     if not layout.tags:
-        raise core.ConfigError("no tags to print")
+        raise ConfigError("no tags to print")
     pw, ph = PAGES_MM[page]
     usable_w, usable_h = pw - 2 * MARGIN_MM, ph - 2 * MARGIN_MM - 8.0  # room for the scale bar
     pages, x, y, row_h, cur = [], MARGIN_MM, MARGIN_MM, 0.0, None
     for tag in sorted(layout.tags, key=lambda t: t.id):
-        box_w = tag.size_mm * (core.tags.CELLS_BLACK + 2) / core.tags.CELLS_BLACK
+        box_w = tag.size_mm * (CELLS_BLACK + 2) / CELLS_BLACK
         box_h = box_w + LABEL_MM
         if box_w > usable_w or box_h > usable_h:
-            raise core.ConfigError(
+            raise ConfigError(
                 f"tag {tag.id} ({tag.size_mm:g} mm) does not fit on a {page} page; choose a larger page"
             )
         if cur is not None and x + box_w > MARGIN_MM + usable_w:
@@ -100,7 +102,7 @@ def png_with_dpi(image: np.ndarray, dpi: int) -> bytes:
     """PNG bytes with a pHYs chunk (pixels per metre), so viewers and printers know the scale."""
     ok, buf = cv2.imencode(".png", image)
     if not ok:
-        raise core.MparError("cannot encode the tag sheet as PNG")
+        raise MparError("cannot encode the tag sheet as PNG")
     data = buf.tobytes()
     ppm = int(round(dpi / 0.0254))
     body = b"pHYs" + struct.pack(">IIB", ppm, ppm, 1)
@@ -158,16 +160,14 @@ def pdf_bytes(pages: list[np.ndarray], dpi: int) -> bytes:
 
 
 def write_sheets(
-    layout: core.tags.TagLayout, out_dir: str | Path, page: str = "A4", dpi: int = 300, pdf: bool = True
+    layout: TagLayout, out_dir: str | Path, page: str = "A4", dpi: int = 300, pdf: bool = True
 ) -> list[Path]:
     """Write ``tags_page_NN.png`` (and ``tags.pdf``) into ``out_dir``; returns the paths written."""
     pages = compose_pages(layout, page, dpi)
     out_dir = Path(out_dir)
     paths = []
     for i, img in enumerate(pages, start=1):
-        paths.append(
-            core.fileio.atomic_write_bytes(out_dir / f"tags_page_{i:02d}.png", png_with_dpi(img, dpi))
-        )
+        paths.append(atomic_write_bytes(out_dir / f"tags_page_{i:02d}.png", png_with_dpi(img, dpi)))
     if pdf:
-        paths.append(core.fileio.atomic_write_bytes(out_dir / "tags.pdf", pdf_bytes(pages, dpi)))
+        paths.append(atomic_write_bytes(out_dir / "tags.pdf", pdf_bytes(pages, dpi)))
     return paths
