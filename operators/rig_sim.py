@@ -3,10 +3,10 @@ Blender camera, both children of the rig object, rendered headless on the CPU.
 
 The optics (which light ray lands on which projector pixel, the camera's lens and shift) are
 plain numbers from :mod:`mpar_addon.sim.blender_optics`; this module only wires them into nodes
-and objects.  The spot
-light's node tree computes, for the ray direction ``d`` in light-local axes (Texture Coordinate >
-Normal), the slopes ``a = d.x / -d.z``, ``b = d.y / -d.z`` and samples the projector image at
-``(su a + ou, sv b + ov)`` with closest-pixel lookup and clipping (black outside the picture).
+and objects.  The spot light's node tree computes, for the ray direction ``d`` in light-local
+axes (Texture Coordinate > Normal), the slopes ``a = d.x / -d.z``, ``b = d.y / -d.z`` and
+samples the projector image at ``(su a + ou, sv b + ov)`` with closest-pixel lookup and clipping
+(black outside the picture).
 
 :class:`BlenderRigSource` is a frame source for :class:`mpar_addon.session.ProjectionSession`:
 it yields Cycles-rendered camera frames and takes the projector frame the session produced

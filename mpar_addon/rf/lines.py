@@ -1,6 +1,6 @@
 """The RF detector's line stage: ridge pixels -> straight runs (pipes, conduits), with their depth.
 
-Step 4 and 6 of :mod:`mpar_addon.rf.detect`: each connected set of ridge pixels becomes a
+Steps 4 and 6 of :mod:`mpar_addon.rf.detect`: each connected set of ridge pixels becomes a
 straight piece (one weighted total-least-squares fit per component, from moments; seed growing
 only for components that are not straight), compact blobs are dropped, and collinear pieces are
 merged across crossings and gaps; the depth comes from the depth channel (response-weighted

@@ -6,7 +6,7 @@ the sensed image's column ``i`` is sensor x, row 0 is sensor y max; hidden eleme
 the wall's 3D frame (mm, z out of the wall, so hidden things have z < 0 and ``depth = -z``).
 
 :class:`SimulatedScanner` computes RF images from hidden pipes (3D centreline polylines with a
-radius -- from a list, or from the IFC loader's meshes) and point targets: response falling off
+radius, e.g. from a list with :func:`pipes_from_list`) and point targets: response falling off
 with depth, a beam that widens with depth, blur, per-frame noise and gain jitter, impulse spikes
 and a static low-frequency wall clutter.  :func:`raster_sweep` moves it over a rectangle like a
 person sweeping a wall; :func:`render_scanner_view` draws the camera's view of the scanner's back
