@@ -38,7 +38,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tools" / "browser"))
 
 from mpar_addon.io.http import HttpSink  # noqa: E402
-from mpar_addon.io.sinks import ThreadedSink  # noqa: E402
+from mpar_addon.io.sink_base import ThreadedSink  # noqa: E402
 
 W, H = 1920, 1080
 

@@ -31,6 +31,9 @@ LIMIT_BYTES = 150 * 1000 * 1000
 BLENDER_RANGE = {"cp311": ("4.2.0", "5.1.0"), "cp313": ("5.1.0", None)}
 #: what goes into the extension (the rest of the repository is development material)
 SHIPPED = ["__init__.py", "mpar_addon", "operators", "run_projection.py", "LICENSE"]
+#: files inside SHIPPED that are not Python but read at run time (the http sink's page): a stage
+#: without one of them is refused rather than built into an extension that fails on site
+DATA_FILES = ["mpar_addon/io/http_page.html", "mpar_addon/io/http_page.js"]
 
 
 def blender_ext_cli() -> Path:
@@ -116,6 +119,9 @@ def stage(py: str, platforms: list[str], wheels: list[Path], build_dir: Path) ->
             shutil.copytree(src, d / name, ignore=ignore)
         elif src.is_file():
             shutil.copy2(src, d / name)
+    missing = [f for f in DATA_FILES if not (d / f).is_file()]
+    if missing:
+        raise SystemExit(f"build_extension: the stage lacks {', '.join(missing)}")
     for w in wheels:
         try:
             os.link(w, d / "wheels" / w.name)  # no 100 MB copies when the filesystem allows

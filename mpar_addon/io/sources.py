@@ -18,7 +18,8 @@ Conventions:
 * Video files and image folders are read synchronously: every frame, in order (offline runs
   are reproducible).
 * Sources are iterable (``for frame, t in source``; stops at the end, skips timeouts) and are
-  context managers.  A source may implement ``observe_output(frame)`` (the simulator does).
+  context managers.  A source may also see the projector output (:class:`OutputObserver`) and
+  be simulated (:class:`SimulatedSource`: its own clock, ground truth), as the simulator is.
 * A source that cannot be opened, or opens but gives no frame, raises
   :class:`mpar_addon.errors.SourceError` with one line naming the problem.
 
@@ -28,13 +29,12 @@ Conventions:
 from __future__ import annotations
 
 import contextlib
-import inspect
 import logging
 import os
 import re
 import threading
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
@@ -43,6 +43,7 @@ import numpy as np
 
 from ..errors import SourceError
 from ..frames import Frame  # (image, timestamp_s), shared with the simulator
+from .options import filter_kwargs
 
 __all__ = [
     "Frame",
@@ -50,8 +51,9 @@ __all__ = [
     "BaseSource",
     "CaptureSource",
     "FolderSource",
+    "OutputObserver",
+    "SimulatedSource",
     "open_source",
-    "filter_kwargs",
     "IMAGE_EXTENSIONS",
 ]
 
@@ -80,6 +82,27 @@ class Source(Protocol):
 
     def close(self) -> None:
         """Release the device or file; further reads return ``None``."""
+        ...
+
+
+@runtime_checkable
+class OutputObserver(Protocol):
+    """A source that sees what is projected (the simulator renders the wall lit by it)."""
+
+    def observe_output(self, projector_frame: np.ndarray) -> None:
+        """The projector frame just output, BGR ``(H, W, 3)`` uint8 (the source may keep it)."""
+        ...
+
+
+@runtime_checkable
+class SimulatedSource(Protocol):
+    """A source that renders its frames: its timestamps are on its own clock (``virtual_clock``),
+    and it knows the true pose of the frame it gave last (``truth()``, for the registration error)."""
+
+    virtual_clock: bool
+
+    def truth(self) -> Any:
+        """The ground truth of the last frame read (``projector_from_wall``...), or ``None``."""
         ...
 
 
@@ -565,18 +588,6 @@ class FolderSource(BaseSource):
             "files": len(self.files),
             "ended": self.ended,
         }
-
-
-def filter_kwargs(factory: Callable[..., Any], opts: Mapping[str, Any]) -> dict[str, Any]:
-    """The subset of ``opts`` that ``factory`` takes as keywords (the worker passes one set of
-    options to whichever source or sink the spec names; the others are ignored)."""
-    params = inspect.signature(factory).parameters
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
-        return dict(opts)
-    ignored = sorted(set(opts) - set(params))
-    if ignored:
-        log.debug("%s ignores options %s", getattr(factory, "__name__", factory), ", ".join(ignored))
-    return {k: v for k, v in opts.items() if k in params}
 
 
 def open_source(spec: str, **opts: Any) -> Source:

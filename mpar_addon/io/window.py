@@ -11,7 +11,7 @@ Conventions:
 
 * One window per process (SDL's display module is global); a second ``WindowSink`` raises.
 * Everything SDL runs on the sink's own thread (init, window, events, flips); ``push`` only
-  hands the frame over (newest frame only, see :mod:`mpar_addon.io.sinks`).  This works with SDL's
+  hands the frame over (newest frame only, see :mod:`mpar_addon.io.sink_base`).  This works with SDL's
   X11, Wayland, KMS/DRM, Windows and dummy drivers; macOS only allows windows on the main thread.
 * Frames whose size differs from the window are resized (once-only warning); the projector frame
   should be rendered at the projector's resolution.
@@ -40,7 +40,8 @@ import cv2
 import numpy as np
 
 from ..errors import SinkError
-from .sinks import ThreadedSink
+from .options import WINDOW_OPTIONS
+from .sink_base import ThreadedSink
 
 __all__ = ["WindowSink", "DisplayInfo", "list_displays", "resolve_display"]
 
@@ -197,6 +198,9 @@ class WindowSink(ThreadedSink):
         hold_s: float | None = 2.0,
     ) -> None:
         global _ACTIVE
+        why = WINDOW_OPTIONS.problem({"vsync": vsync, "hold_s": hold_s, "driver": driver})
+        if why is not None:
+            raise SinkError(f"window sink: {why}")
         super().__init__(copy=copy, drop=True)
         with _ACTIVE_LOCK:
             if _ACTIVE is not None:

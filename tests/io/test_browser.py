@@ -21,6 +21,7 @@ from mpar_addon.io.http import HttpSink
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tools" / "browser"))
 from client import Browser, missing  # noqa: E402
+
 from tests.io.test_http import (
     Pusher,  # noqa: E402  (tests/ is on sys.path under pytest)
     simple_display,  # noqa: E402
@@ -139,7 +140,7 @@ def test_page_reconnects_after_server_restart(browser: Browser, tmp_path: Path, 
 
 
 def test_token_page_in_browser(browser: Browser, tmp_path: Path) -> None:
-    sink = HttpSink(port=0, token="tok-123")
+    sink = HttpSink(port=0, token="tok-1234567890abcdef")
     pusher = Pusher(sink, quadrants(), fps=30.0)
     try:
         assert browser.call("goto", url=sink.url.split("?")[0]) == 403

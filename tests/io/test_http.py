@@ -284,11 +284,11 @@ def test_remote_mode_requires_random_token(monkeypatch: pytest.MonkeyPatch) -> N
 
 
 def test_token_can_be_required_on_loopback_too() -> None:
-    s = HttpSink(port=0, token="secret-token")
+    s = HttpSink(port=0, token="secret-token-0123456789")
     try:
         assert status_of(raw_request(s.port, b"GET / HTTP/1.0\r\n\r\n")) == 403
-        assert status_of(raw_request(s.port, b"GET /?token=secret-token HTTP/1.0\r\n\r\n")) == 200
-        assert s.stream_url.endswith("/stream?token=secret-token")
+        assert status_of(raw_request(s.port, b"GET /?token=secret-token-0123456789 HTTP/1.0\r\n\r\n")) == 200
+        assert s.stream_url.endswith("/stream?token=secret-token-0123456789")
     finally:
         s.close()
 
@@ -484,6 +484,13 @@ def test_bad_options() -> None:
         HttpSink(port=0, max_fps=-1)
     with pytest.raises(SinkError, match="max_fps"):
         HttpSink(port=0, max_fps=float("nan"))
+    # the same ranges as a site file's [http] table (mpar_addon.io.options declares them once)
+    with pytest.raises(SinkError, match=r"http sink: max_clients must be 1\.\.64, got 65"):
+        HttpSink(port=0, max_clients=65)
+    with pytest.raises(SinkError, match="token must be at least 16 characters"):
+        HttpSink(port=0, token="short")
+    with pytest.raises(SinkError, match="port must be 0..65535"):
+        HttpSink(port=70000)
 
 
 # -- the vector stream -------------------------------------------------------------------------
@@ -676,3 +683,31 @@ def test_mjpeg_encoder_is_capped_at_max_fps() -> None:
         assert sink.stats()["skipped_rate_cap"] + sink.stats()["dropped"] >= n - enc["n"] - 1
     finally:
         sink.close()
+
+
+# -- the page's files --------------------------------------------------------------------------
+def test_the_page_is_read_from_the_files_beside_the_module() -> None:
+    from pathlib import Path
+
+    here = Path(http_sink_mod.__file__).parent
+    script = (here / "http_page.js").read_text(encoding="utf-8")
+    for mode in http_sink_mod.MODES:
+        page = http_sink_mod.page_html(mode)
+        assert f'data-mode="{mode}"' in page and f"<script>{script}</script>" in page
+        assert "__MPAR_" not in page  # every placeholder filled
+
+
+def test_the_extension_stage_ships_the_page(tmp_path) -> None:
+    import sys
+    from pathlib import Path
+
+    scripts = Path(__file__).resolve().parents[2] / "scripts"
+    sys.path.insert(0, str(scripts))
+    try:
+        import build_extension
+    finally:
+        sys.path.remove(str(scripts))
+    stage = build_extension.stage("cp311", ["linux-x64"], [], tmp_path)
+    for name in ("http_page.js", "http_page.html"):
+        shipped = stage / "mpar_addon" / "io" / name
+        assert shipped.read_bytes() == (Path(http_sink_mod.__file__).parent / name).read_bytes()
