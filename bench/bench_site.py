@@ -6,7 +6,7 @@
 The simulated rig's camera (1280x720) runs live at up to ``--fps`` (default 60) from pre-rendered
 wall views plus the projector frame the worker pushed last (``bench/soak_site.py``'s
 :class:`LiveRig`, cache in ``out/soak/``), through the real worker loop
-(``run_projection.run_loop``: boundary checks, ``ProjectionSession.step``, push) into each sink at
+(``mpar_addon.worker.loop.run_loop``: boundary checks, ``ProjectionSession.step``, push) into each sink at
 1920x1080.  "Capture" is the moment the camera frame was ready, so rendering is not counted but
 everything the worker does is.
 
@@ -51,9 +51,9 @@ for p in (REPO, REPO / "bench", REPO / "tools" / "browser"):
 from bench_io import Drain, xvfb_display  # noqa: E402
 from soak_site import SCENE, LiveRig, prerender_wall_views  # noqa: E402
 
-import run_projection  # noqa: E402
 from mpar_addon.scene import load_scene  # noqa: E402
 from mpar_addon.session import ProjectionSession  # noqa: E402
+from mpar_addon.worker.loop import run_loop  # noqa: E402
 
 W, H = 1920, 1080
 
@@ -90,7 +90,7 @@ def run_for(sink: Any, frames: Any, fps: float, seconds: float, warmup_s: float 
 
     timer = threading.Thread(target=reset_after_warmup, daemon=True)
     timer.start()
-    res = run_projection.run_loop(camera, sink, session, status_interval_s=0, stop=stop, handle_signals=False)
+    res = run_loop(camera, sink, session, status_interval_s=0, stop=stop, handle_signals=False)
     timer.join()
     time.sleep(0.7)  # the last paint reports
     n_steps = len(res.step_ms)

@@ -13,7 +13,7 @@ What it does:
 * wraps it in :class:`FaultyCamera`, which injects one fault every ``--fault-every`` seconds, in
   turn: camera gone for 5 s, all tags occluded for 4 s, half of the picture occluded for 4 s, a
   sudden jump of the rig; and the browser page is sent away for 4 s and back (client gone);
-* runs the real worker loop (``run_projection.run_loop``) in this process with the http sink,
+* runs the real worker loop (``mpar_addon.worker.loop.run_loop``) in this process with the http sink,
   one headless Chromium showing the page (``tools/browser``);
 * checks every pushed frame: a frame drawn with content (state ``fresh``/``held``) must rest on a
   pose no older than ``hold_s``; no ``fresh`` frame while every tag is occluded;
@@ -47,10 +47,10 @@ for p in (REPO, REPO / "tools" / "browser"):
     if str(p) not in sys.path:
         sys.path.insert(0, str(p))
 
-import run_projection  # noqa: E402
 from mpar_addon.frames import Frame  # noqa: E402
 from mpar_addon.scene import load_scene  # noqa: E402
 from mpar_addon.session import ProjectionSession  # noqa: E402
+from mpar_addon.worker.loop import run_loop  # noqa: E402
 
 OUT = REPO / "out" / "soak"
 SCENE = REPO / "samples" / "pipes_scene.json"
@@ -495,7 +495,7 @@ def main() -> int:
     )
     loop_error = None
     try:
-        res = run_projection.run_loop(
+        res = run_loop(
             faulty,
             sink,
             session,

@@ -18,13 +18,15 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import run_projection
 from mpar_addon.errors import MparError
 from mpar_addon.frames import Frame
 from mpar_addon.io.sinks import NullSink
 from mpar_addon.rig import RigModel
 from mpar_addon.scene import load_scene, scene_from_dict
 from mpar_addon.session import ProjectionSession
+from mpar_addon.tags import MAX_WALL_MM
+from mpar_addon.worker.loop import check_camera_frame, run_loop
+from mpar_addon.worker.runner import check_scene, parse_eye
 from mpar_addon.worker.site_config import load_site_config, site_config_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -144,12 +146,12 @@ def test_mutated_scene_loads_or_fails_clearly(scene_dict, data) -> None:
         return
     # what the worker accepts must be usable: finite, sane tag geometry, a session can be built
     try:
-        run_projection.check_scene(scene)
+        check_scene(scene)
     except MparError as e:
         assert "\n" not in str(e)
         return
     corners = scene.layout.all_corners_mm()
-    assert np.all(np.isfinite(corners)) and np.abs(corners).max() <= run_projection.MAX_WALL_MM
+    assert np.all(np.isfinite(corners)) and np.all(np.abs(corners) <= MAX_WALL_MM)
     try:
         ProjectionSession(scene.layout, scene.projector_size, scene.camera_intrinsics, scene.overlay)
     except MparError:
@@ -202,7 +204,7 @@ def new_session(session_parts) -> ProjectionSession:
 
 def run_frames(session, items):
     diags = []
-    res = run_projection.run_loop(
+    res = run_loop(
         ListSource(items), NullSink(), session, observer=lambda d, m: diags.append(d), status_interval_s=0
     )
     return res, diags
@@ -259,7 +261,7 @@ def test_bad_frames_never_crash_the_loop(session_parts, items) -> None:
 
 def test_bad_frames_are_refused_with_a_reason() -> None:
     ok = np.zeros((720, 1280, 3), np.uint8)
-    check = run_projection.check_camera_frame
+    check = check_camera_frame
     assert check(ok, 1.0, (1280, 720)) is None
     assert check(ok[..., 0], 1.0, (1280, 720)) is None
     assert "dtype float32" in check(ok.astype(np.float32), 1.0, None)
@@ -299,9 +301,7 @@ def test_nan_pose_from_the_session_is_never_projected(session_parts) -> None:
             pushed.append((frame.copy(), dict(meta or {})))
             return super().push(frame, meta)
 
-    res = run_projection.run_loop(
-        ListSource([np.zeros((720, 1280, 3), np.uint8)] * 2), Keep(), session, status_interval_s=0
-    )
+    res = run_loop(ListSource([np.zeros((720, 1280, 3), np.uint8)] * 2), Keep(), session, status_interval_s=0)
     assert res.frames == 2
     for frame, meta in pushed:
         assert meta["state"] == "blank"
@@ -313,7 +313,7 @@ def test_nan_pose_from_the_session_is_never_projected(session_parts) -> None:
 def test_eye_values(values) -> None:
     text = ",".join(repr(v) for v in values)
     try:
-        eye = run_projection._parse_eye(text)
+        eye = parse_eye(text)
     except MparError:
         return
     assert eye.shape == (3,) and np.all(np.isfinite(eye))

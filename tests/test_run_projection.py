@@ -97,3 +97,41 @@ def test_folder_source_of_recorded_frames(root, tmp_path):
     r = run(root, "samples/pipes_scene.json", "--source", str(cams), "--sink", "null", "--no-progress")
     assert r.returncode == 0, r.stderr
     assert "frames: 4" in r.stdout
+
+
+def test_every_option_reaches_the_settings(tmp_path):
+    """The parser's option names are the keys the core's resolve_settings reads."""
+    from mpar_addon.worker.site_config import resolve_settings
+
+    site = tmp_path / "site.json"
+    site.write_text('{"http": {"mode": "mjpeg"}}')
+    args = run_projection.build_parser().parse_args(
+        ["x.json", "--config", str(site), "--source", "3", "--sink", "null", "--frames", "7"]
+        + ["--seed", "5", "--eye", "1,2,3", "--observer", "eye", "--http-mode", "vector", "--allow-remote"]
+        + ["--hold-s", "0.5", "--status-interval", "2", "--summary-json", "s.json", "--log-level", "INFO"]
+    )
+    s = resolve_settings(args)
+    assert (s.scene, s.source, s.sink, s.frames, s.seed, s.eye, s.observer) == (
+        "x.json",
+        "3",
+        "null",
+        7,
+        5,
+        "1,2,3",
+        "eye",
+    )
+    assert (s.hold_s, s.status_interval_s, s.summary_json, s.log_level) == (0.5, 2.0, "s.json", "INFO")
+    assert s.sink_options == {"mode": "vector", "allow_remote": True}  # the command line wins
+    assert (
+        resolve_settings(run_projection.build_parser().parse_args(["--no-progress"])).status_interval_s == 0
+    )
+
+
+def test_http_mode_choices_are_the_sinks_modes():
+    from mpar_addon.io.http import MODES
+
+    parser = run_projection.build_parser()
+    (action,) = [a for a in parser._actions if a.dest == "http_mode"]
+    assert tuple(action.choices) == tuple(MODES) == ("vector", "mjpeg")
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--http-mode", "h264"])

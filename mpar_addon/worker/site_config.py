@@ -46,53 +46,48 @@ from __future__ import annotations
 import json
 import math
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 from ..errors import ConfigError
+from ..io.options import CAMERA_OPTIONS, HTTP_OPTIONS, NUMBER, WINDOW_OPTIONS, Option, OptionSet
 
-__all__ = ["SiteConfig", "load_site_config", "site_config_from_dict", "LOG_LEVELS"]
+__all__ = [
+    "SiteConfig",
+    "load_site_config",
+    "site_config_from_dict",
+    "LOG_LEVELS",
+    "Settings",
+    "resolve_settings",
+    "DEFAULT_SOURCE",
+    "DEFAULT_SINK",
+    "DEFAULT_STATUS_INTERVAL_S",
+]
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+DEFAULT_SOURCE = "sim"
+DEFAULT_SINK = "out/projector_frames"
+DEFAULT_STATUS_INTERVAL_S = 1.0
 
-# key -> (python types accepted, check) for each section; bool is not an int here.
-_NUM = (int, float)
-_CAMERA = {
-    "width": (int,),
-    "height": (int,),
-    "fps": _NUM,
-    "fourcc": (str,),
-    "lock_focus": (bool,),
-    "focus": _NUM,
-    "lock_exposure": (bool,),
-    "exposure": _NUM,
-    "realtime": (bool,),
-}
-_HTTP = {
-    "host": (str,),
-    "port": (int,),
-    "allow_remote": (bool,),
-    "token": (str,),
-    "max_clients": (int,),
-    "jpeg_quality": (int,),
-    "mode": (str,),
-    "max_fps": _NUM,
-}
-_WINDOW = {"vsync": (bool,), "hold_s": _NUM, "driver": (str,)}
-_TOP = {
-    "scene": (str,),
-    "source": (str, int),
-    "sink": (str,),
-    "hold_s": _NUM,
-    "status_interval_s": _NUM,
-    "log_level": (str,),
-    "observer": (str,),
-    "eye": (list,),
-    "frames": (int,),
-    "seed": (int,),
-}
-_SECTIONS = {"camera": _CAMERA, "http": _HTTP, "window": _WINDOW}
+# The top level of a site file; the tables are the sources' and sinks' own declarations.
+_TOP = OptionSet(
+    "site",
+    {
+        "scene": Option((str,)),
+        "source": Option((str, int)),
+        "sink": Option((str,)),
+        "hold_s": Option(NUMBER, 0),
+        "status_interval_s": Option(NUMBER, 0),
+        "log_level": Option((str,), choices=LOG_LEVELS),
+        "observer": Option((str,)),
+        "eye": Option((list,)),
+        "frames": Option((int,), 0, note="(0 = until stopped)"),
+        "seed": Option((int,)),
+    },
+)
+_SECTIONS: dict[str, OptionSet] = {"camera": CAMERA_OPTIONS, "http": HTTP_OPTIONS, "window": WINDOW_OPTIONS}
 
 
 @dataclass
@@ -100,8 +95,8 @@ class SiteConfig:
     """The settings a site file gives (``None``: not given, the worker's default applies).
 
     ``camera``, ``http`` and ``window`` hold the options of the source and the sinks by name
-    (see :class:`mpar_addon.io.sources.CaptureSource`, :class:`mpar_addon.io.http.HttpSink`,
-    :class:`mpar_addon.io.window.WindowSink`).
+    (declared in :mod:`mpar_addon.io.options`; see :class:`mpar_addon.io.sources.CaptureSource`,
+    :class:`mpar_addon.io.http.HttpSink`, :class:`mpar_addon.io.window.WindowSink`).
     """
 
     scene: str | None = None
@@ -124,38 +119,19 @@ class SiteConfig:
         return {**self.window, **self.http}
 
 
-def _type_ok(value: Any, types: tuple[type, ...]) -> bool:
-    if isinstance(value, bool) and bool not in types:
-        return False
-    return isinstance(value, types)
-
-
-def _type_names(types: tuple[type, ...]) -> str:
-    names = {int: "an integer", float: "a number", str: "a string", bool: "true/false", list: "a list"}
-    if types == _NUM:
-        return "a number"
-    return " or ".join(names[t] for t in types)
-
-
-def _check_section(data: Any, spec: dict[str, tuple[type, ...]], where: str) -> dict[str, Any]:
+def _check_section(data: Any, spec: OptionSet, where: str, prefix: str) -> dict[str, Any]:
+    """``data`` checked against ``spec``; a refusal reads ``{where}: {prefix}{key} ...``."""
+    at = f"{where}: {prefix.rstrip('.')}" if prefix else where
     if not isinstance(data, dict):
-        raise ConfigError(f"{where}: must be a table/object, got {type(data).__name__}")
-    out: dict[str, Any] = {}
+        raise ConfigError(f"{at}: must be a table/object, got {type(data).__name__}")
     for key, value in data.items():
-        if key not in spec:
-            raise ConfigError(f"{where}: unknown key {key!r} (known: {', '.join(sorted(spec))})")
-        types = spec[key]
-        if not _type_ok(value, types):
-            raise ConfigError(f"{where}.{key}: expected {_type_names(types)}, got {value!r}")
-        if isinstance(value, float) and not math.isfinite(value):
-            raise ConfigError(f"{where}.{key}: must be finite, got {value}")
-        out[key] = value
-    return out
-
-
-def _positive(d: dict[str, Any], key: str, where: str, lo: float = 0.0, hi: float = math.inf) -> None:
-    if key in d and not (lo < d[key] <= hi):
-        raise ConfigError(f"{where}.{key}: must be in ({lo:g}, {hi:g}], got {d[key]}")
+        opt = spec.get(key)
+        if opt is None:
+            raise ConfigError(f"{at}: unknown key {key!r} (known: {', '.join(sorted(spec))})")
+        why = opt.problem(key, value)
+        if why is not None:
+            raise ConfigError(f"{where}: {prefix}{why}")
+    return dict(data)
 
 
 def site_config_from_dict(data: Any, base_dir: Path | None = None, where: str = "site config") -> SiteConfig:
@@ -163,59 +139,26 @@ def site_config_from_dict(data: Any, base_dir: Path | None = None, where: str = 
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: must be a table/object at the top, got {type(data).__name__}")
     top = {k: v for k, v in data.items() if k not in _SECTIONS}
-    cfg = SiteConfig(**_check_section(top, _TOP, where))
+    if isinstance(top.get("log_level"), str):
+        top["log_level"] = top["log_level"].upper()
+    cfg = SiteConfig(**_check_section(top, _TOP, where, ""))
     for name, spec in _SECTIONS.items():
         if name in data:
-            setattr(cfg, name, _check_section(data[name], spec, f"{where}: [{name}]"))
+            setattr(cfg, name, _check_section(data[name], spec, where, f"[{name}]."))
     if cfg.source is not None:
         cfg.source = str(cfg.source)
-    if cfg.hold_s is not None and cfg.hold_s < 0:
-        raise ConfigError(f"{where}: hold_s must be >= 0, got {cfg.hold_s}")
-    if cfg.status_interval_s is not None and cfg.status_interval_s < 0:
-        raise ConfigError(f"{where}: status_interval_s must be >= 0, got {cfg.status_interval_s}")
-    if cfg.log_level is not None:
-        cfg.log_level = cfg.log_level.upper()
-        if cfg.log_level not in LOG_LEVELS:
-            raise ConfigError(
-                f"{where}: log_level must be one of {', '.join(LOG_LEVELS)}, got {cfg.log_level!r}"
-            )
-    if cfg.frames is not None and cfg.frames < 0:
-        raise ConfigError(f"{where}: frames must be >= 0 (0 = until stopped), got {cfg.frames}")
     if cfg.eye is not None:
         eye = cfg.eye
-        if len(eye) != 3 or not all(_type_ok(v, _NUM) and math.isfinite(v) for v in eye):
+        if len(eye) != 3 or not all(Option(NUMBER).type_ok(v) and math.isfinite(v) for v in eye):
             raise ConfigError(f"{where}: eye must be three finite numbers [x, y, z] (wall mm), got {eye!r}")
         cfg.eye = [float(v) for v in eye]
-    for sink in ("sink", "scene"):
-        value = getattr(cfg, sink)
+    for key in ("sink", "scene"):
+        value = getattr(cfg, key)
         if value is not None and not value.strip():
-            raise ConfigError(f"{where}: {sink} must not be empty")
+            raise ConfigError(f"{where}: {key} must not be empty")
     if cfg.scene is not None and base_dir is not None:
         p = Path(cfg.scene).expanduser()
         cfg.scene = str(p if p.is_absolute() else base_dir / p)
-    cam, http, win = cfg.camera, cfg.http, cfg.window
-    _positive(cam, "width", f"{where}: [camera]", 0, 16384)
-    _positive(cam, "height", f"{where}: [camera]", 0, 16384)
-    _positive(cam, "fps", f"{where}: [camera]", 0, 1000)
-    if "fourcc" in cam and len(cam["fourcc"]) != 4:
-        raise ConfigError(
-            f'{where}: [camera].fourcc must be 4 characters (e.g. "MJPG"), got {cam["fourcc"]!r}'
-        )
-    if "port" in http and not 0 <= http["port"] <= 65535:
-        raise ConfigError(f"{where}: [http].port must be 0..65535, got {http['port']}")
-    _positive(http, "max_clients", f"{where}: [http]", 0, 64)
-    if "jpeg_quality" in http and not 1 <= http["jpeg_quality"] <= 100:
-        raise ConfigError(f"{where}: [http].jpeg_quality must be 1..100, got {http['jpeg_quality']}")
-    if "mode" in http and http["mode"] not in ("vector", "mjpeg"):
-        raise ConfigError(f'{where}: [http].mode must be "vector" or "mjpeg", got {http["mode"]!r}')
-    if "max_fps" in http and not (math.isfinite(http["max_fps"]) and 0 <= http["max_fps"] <= 1000):
-        raise ConfigError(f"{where}: [http].max_fps must be 0..1000 (0: no cap), got {http['max_fps']}")
-    if "token" in http and len(http["token"]) < 16:
-        raise ConfigError(
-            f"{where}: [http].token must be at least 16 characters (or leave it out for a random one)"
-        )
-    if "hold_s" in win and win["hold_s"] < 0:
-        raise ConfigError(f"{where}: [window].hold_s must be >= 0, got {win['hold_s']}")
     return cfg
 
 
@@ -263,3 +206,81 @@ def known_keys() -> dict[str, list[str]]:
     out = {"": sorted(f.name for f in fields(SiteConfig) if f.name not in ("path", *_SECTIONS))}
     out.update({name: sorted(spec) for name, spec in _SECTIONS.items()})
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Settings: command line over site file over defaults
+
+
+@dataclass
+class Settings:
+    """Everything the worker runs with, after merging the site file and the command line.
+
+    ``frames``: ``None`` the source's default (300 for the simulated rig), 0 until stopped.
+    """
+
+    scene: str | None = None
+    source: str = DEFAULT_SOURCE
+    sink: str = DEFAULT_SINK
+    frames: int | None = None
+    seed: int = 0
+    eye: str | list[float] | None = None
+    observer: str | None = None
+    hold_s: float | None = None
+    status_interval_s: float = DEFAULT_STATUS_INTERVAL_S
+    log_level: str = "WARNING"
+    summary_json: str | None = None
+    source_options: dict[str, Any] = field(default_factory=dict)
+    sink_options: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        # The site file's rules, for settings made in code as well.
+        if self.frames is not None:
+            why = _TOP["frames"].problem("frames", self.frames)
+            if why is not None:
+                raise ConfigError(why)
+        if self.hold_s is not None:
+            why = _TOP["hold_s"].problem("hold_s", self.hold_s)
+            if why is not None:
+                raise ConfigError(f"--{why.replace('_', '-', 1)}")
+
+
+def resolve_settings(cli: Mapping[str, Any] | Any) -> Settings:
+    """Merge: a value given on the command line wins over the site file, which wins over defaults.
+
+    ``cli``: the command line's values by option name (``argparse.Namespace`` or a mapping:
+    ``config``, ``scene``, ``source``, ``sink``, ``frames``, ``seed``, ``eye``, ``observer``,
+    ``hold_s``, ``status_interval``, ``no_progress``, ``log_level``, ``summary_json``,
+    ``allow_remote``, ``http_mode``); an option absent or ``None`` was not given.
+    """
+    args = dict(cli) if isinstance(cli, Mapping) else vars(cli)
+    arg = args.get
+    cfg = load_site_config(arg("config")) if arg("config") else SiteConfig()
+
+    def pick(name: str, conf: Any, default: Any) -> Any:
+        given = arg(name)
+        return given if given is not None else (conf if conf is not None else default)
+
+    if arg("frames") is not None and arg("frames") <= 0:  # 0 (site file only): until stopped
+        raise ConfigError(f"--frames must be positive, got {arg('frames')}")
+    sink_options = cfg.sink_options()
+    sink_options["allow_remote"] = bool(pick("allow_remote", cfg.http.get("allow_remote"), False))
+    mode = pick("http_mode", cfg.http.get("mode"), None)
+    if mode is not None:
+        sink_options["mode"] = mode
+    interval = pick("status_interval", cfg.status_interval_s, DEFAULT_STATUS_INTERVAL_S)
+    return Settings(
+        scene=pick("scene", cfg.scene, None),
+        source=str(pick("source", cfg.source, DEFAULT_SOURCE)),
+        sink=pick("sink", cfg.sink, DEFAULT_SINK),
+        frames=pick("frames", cfg.frames, None),
+        seed=int(pick("seed", cfg.seed, 0)),
+        eye=pick("eye", cfg.eye, None),
+        observer=pick("observer", cfg.observer, None),
+        hold_s=pick("hold_s", cfg.hold_s, None),
+        status_interval_s=0.0 if arg("no_progress") else float(interval),
+        log_level=pick("log_level", cfg.log_level, "WARNING"),
+        summary_json=arg("summary_json"),
+        source_options=dict(cfg.camera),
+        sink_options=sink_options,
+    )

@@ -17,18 +17,8 @@ import numpy as np
 import pytest
 
 from mpar_addon.errors import SinkError
-from mpar_addon.io.sinks import (
-    FolderSink,
-    LatencyStats,
-    LatestSlot,
-    NullSink,
-    Sink,
-    TeeSink,
-    ThreadedSink,
-    check_frame,
-    format_stats,
-    open_sink,
-)
+from mpar_addon.io.sink_base import LatencyStats, LatestSlot, Sink, ThreadedSink, check_frame
+from mpar_addon.io.sinks import FolderSink, NullSink, TeeSink, format_stats, open_sink
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -357,9 +347,8 @@ def test_signal_handler_style_close_from_main_thread() -> None:
 def test_http_mode_from_the_site_file_and_the_command_line(tmp_path: Path) -> None:
     import json
 
-    import run_projection
     from mpar_addon.errors import ConfigError
-    from mpar_addon.worker.site_config import site_config_from_dict
+    from mpar_addon.worker.site_config import resolve_settings, site_config_from_dict
 
     cfg = site_config_from_dict({"http": {"mode": "mjpeg", "max_fps": 30}})
     http = open_sink("http:0", **cfg.sink_options())
@@ -376,14 +365,11 @@ def test_http_mode_from_the_site_file_and_the_command_line(tmp_path: Path) -> No
             site_config_from_dict({"http": bad})
     site = tmp_path / "site.json"
     site.write_text(json.dumps({"http": {"mode": "mjpeg"}}))
-    parser = run_projection.build_parser()
-    s = run_projection.resolve_settings(parser.parse_args(["--config", str(site)]))
+    s = resolve_settings({"config": str(site)})
     assert s.sink_options["mode"] == "mjpeg"
-    s = run_projection.resolve_settings(parser.parse_args(["--config", str(site), "--http-mode", "vector"]))
+    s = resolve_settings({"config": str(site), "http_mode": "vector"})
     assert s.sink_options["mode"] == "vector"  # the command line wins
-    assert "mode" not in run_projection.resolve_settings(parser.parse_args([])).sink_options
-    with pytest.raises(SystemExit):
-        parser.parse_args(["--http-mode", "h264"])
+    assert "mode" not in resolve_settings({}).sink_options
 
 
 @pytest.mark.parametrize("spec", ["htpp", "widow:1", "bogus:thing", "nul", "https"])

@@ -1,4 +1,4 @@
-"""Faults the worker survives, each through ``run_projection.run_loop`` (the worker's own loop).
+"""Faults the worker survives, each through :func:`mpar_addon.worker.loop.run_loop` (the worker's own loop).
 
 Camera frames are rendered once by the simulator (in lockstep with a session, so they show the
 projected markers) and replayed by scripted sources with live (monotonic) timestamps.
@@ -20,13 +20,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import run_projection
 from mpar_addon.frames import Frame
 from mpar_addon.io.sinks import NullSink
 from mpar_addon.rig import RigModel
 from mpar_addon.scene import load_scene
 from mpar_addon.session import ProjectionSession
 from mpar_addon.sim.rig import SimSource, trajectory
+from mpar_addon.worker.loop import LoopResult, run_loop
 
 ROOT = Path(__file__).resolve().parents[2]
 HOLD_S = 0.3
@@ -124,11 +124,11 @@ class Recorder:
         self.diags.append(diag)
 
 
-def loop(scene, script, sink=None, **kw) -> tuple[run_projection.LoopResult, Recorder, ScriptedSource]:
+def loop(scene, script, sink=None, **kw) -> tuple[LoopResult, Recorder, ScriptedSource]:
     rec = Recorder()
     src = ScriptedSource(script)
     sink = sink or NullSink()
-    res = run_projection.run_loop(
+    res = run_loop(
         src, sink, make_session(scene), observer=rec, status_interval_s=0, read_timeout_s=0.05, **kw
     )
     return res, rec, src
@@ -203,7 +203,7 @@ def test_half_the_tags_occluded_stays_fresh(scene):
     pose = trajectory(400, scene.layout, seed=3)[0]
     sim = SimSource(layout=scene.layout, rig=rig, poses=[pose] * 9, seed=2, sim_options=scene.sim)
     rec = Recorder()
-    run_projection.run_loop(
+    run_loop(
         HalfOccluded(sim, 4),
         NullSink(),
         make_session(scene, adaptive=True),
@@ -248,7 +248,7 @@ def test_stage_exception_on_one_frame_is_logged_and_skipped(scene, frames, caplo
     rec = Recorder()
     src = ScriptedSource([("frame", f) for f in frames["a"] * 2])
     with caplog.at_level(logging.WARNING, logger="mpar.worker"):
-        res = run_projection.run_loop(src, NullSink(), session, observer=rec, status_interval_s=0)
+        res = run_loop(src, NullSink(), session, observer=rec, status_interval_s=0)
     assert res.frames == 6 and res.frames_skipped == 1
     assert rec.states == ["fresh", "fresh", "held", "fresh", "fresh", "fresh"], rec.states
     assert any("frame 2 skipped: RuntimeError: detector blew up" in r.getMessage() for r in caplog.records)
@@ -297,6 +297,8 @@ def test_output_client_gone_and_back(scene, frames):
 
 def test_quit_requested_by_the_output_stops_the_loop(scene, frames):
     class QuittingSink(NullSink):
+        quit_requested = False  # a QuitSink (mpar_addon.io.sink_base): its output can ask to stop
+
         def push(self, frame, meta=None):
             ok = super().push(frame, meta)
             self.quit_requested = self._pushed >= 2
@@ -311,7 +313,7 @@ def test_status_line_and_camera_warnings(scene, frames):
     stream = io.StringIO()
     script = [("warn", "autofocus could not be turned off")] + [("frame", f) for f in frames["a"] * 3]
     rec = Recorder()
-    res = run_projection.run_loop(
+    res = run_loop(
         ScriptedSource(script), NullSink(), make_session(scene), observer=rec, status_interval_s=0.01,
         status_stream=stream,
     )  # fmt: skip

@@ -9,9 +9,14 @@ from pathlib import Path
 
 import pytest
 
-import run_projection
 from mpar_addon.errors import ConfigError
-from mpar_addon.worker.site_config import known_keys, load_site_config, site_config_from_dict
+from mpar_addon.worker.site_config import (
+    DEFAULT_SINK,
+    known_keys,
+    load_site_config,
+    resolve_settings,
+    site_config_from_dict,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -79,12 +84,15 @@ def test_json_site_file_and_integer_source(tmp_path: Path) -> None:
         ({"camera": {"widht": 10}}, "unknown key 'widht'"),
         ({"camera": {"width": "1280"}}, "[camera].width: expected an integer"),
         ({"camera": {"width": True}}, "[camera].width: expected an integer"),
-        ({"camera": {"width": -5}}, "[camera].width: must be in"),
+        ({"camera": {"width": -5}}, "[camera].width must be in (0, 16384]"),
         ({"camera": {"fourcc": "MJPEG"}}, "fourcc must be 4 characters"),
         ({"camera": 5}, "[camera]: must be a table"),
         ({"http": {"port": 70000}}, "[http].port must be 0..65535"),
         ({"http": {"token": "short"}}, "at least 16 characters"),
         ({"http": {"jpeg_quality": 0}}, "jpeg_quality must be 1..100"),
+        ({"http": {"max_clients": 65}}, "[http].max_clients must be 1..64, got 65"),
+        ({"http": {"mode": "h264"}}, "[http].mode must be one of vector, mjpeg, got 'h264'"),
+        ({"window": {"hold_s": -1}}, "[window].hold_s must be >= 0"),
         ({"hold_s": -1}, "hold_s must be >= 0"),
         ({"hold_s": "soon"}, "hold_s: expected a number"),
         ({"log_level": "LOUD"}, "log_level must be one of"),
@@ -128,8 +136,7 @@ def test_missing_and_folder(tmp_path: Path) -> None:
 def test_command_line_overrides_the_site_file(tmp_path: Path) -> None:
     p = tmp_path / "site.toml"
     p.write_text(SITE_TOML)
-    parser = run_projection.build_parser()
-    s = run_projection.resolve_settings(parser.parse_args(["--config", str(p)]))
+    s = resolve_settings({"config": str(p)})
     assert (s.source, s.sink, s.hold_s, s.status_interval_s, s.log_level) == (
         "0",
         "window:1+http",
@@ -138,28 +145,15 @@ def test_command_line_overrides_the_site_file(tmp_path: Path) -> None:
         "INFO",
     )
     assert s.source_options["fps"] == 60 and s.sink_options["allow_remote"] is True
-    s = run_projection.resolve_settings(
-        parser.parse_args(
-            [
-                "x.json",
-                "--config",
-                str(p),
-                "--source",
-                "sim",
-                "--sink",
-                "null",
-                "--hold-s",
-                "1",
-                "--log-level",
-                "ERROR",
-            ]
-        )
+    s = resolve_settings(
+        {"scene": "x.json", "config": str(p), "source": "sim", "sink": "null", "hold_s": 1.0}
+        | {"log_level": "ERROR", "frames": None}  # None: not given
     )
     assert (s.scene, s.source, s.sink, s.hold_s, s.log_level) == ("x.json", "sim", "null", 1.0, "ERROR")
-    s = run_projection.resolve_settings(parser.parse_args(["--no-progress", "--config", str(p)]))
+    s = resolve_settings({"no_progress": True, "config": str(p)})
     assert s.status_interval_s == 0
-    defaults = run_projection.resolve_settings(parser.parse_args([]))
-    assert defaults.source == "sim" and defaults.sink == run_projection.DEFAULT_SINK
+    defaults = resolve_settings({})
+    assert defaults.source == "sim" and defaults.sink == DEFAULT_SINK
     assert defaults.sink_options == {"allow_remote": False}
 
 

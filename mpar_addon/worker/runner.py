@@ -1,0 +1,307 @@
+"""The worker's runner: a session assembled from a scene and the settings, the loop run, a summary.
+
+``run_projection.py`` parses the command line and calls :func:`run_cli`; benches and tests call
+:func:`run` (or :func:`~mpar_addon.worker.loop.run_loop` with their own parts).  With no scene,
+the built-in demo (``samples/demo_scene.json``) runs on the simulated rig and the summary gives
+the registration error on the wall against the simulator's ground truth, the frame rate and the
+per-stage milliseconds.  Every problem with the inputs is an :class:`~mpar_addon.errors.MparError`
+with a one-line message; :func:`run_cli` prints it and returns exit status 2.
+
+Summary times are milliseconds (medians over the last
+:data:`~mpar_addon.worker.loop.TIMING_WINDOW` frames), wall-clock seconds where named ``_s``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import sys
+from collections import deque
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import ConfigError, MparError, SourceError
+from ..io.sink_base import Sink
+from ..io.sinks import open_sink
+from ..io.sources import SimulatedSource, open_source
+from ..rig import RigModel
+from ..scene import load_scene, scene_from_dict
+from ..session import ProjectionSession
+from ..tags import MAX_WALL_MM
+from .loop import LoopResult, print_page_url, run_loop
+from .site_config import Settings, resolve_settings
+
+__all__ = [
+    "DEFAULT_SCENE",
+    "PROG",
+    "load_any_scene",
+    "check_scene",
+    "make_overlay",
+    "parse_eye",
+    "build_session",
+    "run",
+    "summarize_loop",
+    "print_summary",
+    "run_cli",
+]
+
+ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_SCENE = ROOT / "samples" / "demo_scene.json"
+PROG = "run_projection"  # the name the worker's own lines on stderr start with
+
+
+def parse_eye(value: str | list[float]) -> np.ndarray:
+    """``"x,y,z"`` (or ``"x y z"``, or three numbers) in wall mm -> float64 ``(3,)``; ConfigError otherwise."""
+    text = value if isinstance(value, str) else ",".join(str(v) for v in value)
+    try:
+        eye = np.array([float(v) for v in text.replace(",", " ").split()])
+    except ValueError:
+        raise ConfigError(f"--eye {text!r}: expected three numbers 'x,y,z' (wall mm)") from None
+    if eye.shape != (3,) or not np.all(np.isfinite(eye)):
+        raise ConfigError(f"--eye {text!r}: expected three finite numbers 'x,y,z' (wall mm)")
+    return eye
+
+
+def load_any_scene(path: str | None):
+    """The scene of a scene file (.json) or a Blender file (.blend, read with the bpy module);
+    ``None``: the built-in demo."""
+    if path is None:
+        return load_scene(DEFAULT_SCENE)
+    p = Path(path)
+    if p.suffix.lower() == ".blend":
+        if not p.is_file():
+            raise ConfigError(f"Blender file not found: {p}")
+        try:
+            from operators.blend_scene import scene_from_blend
+        except ImportError as e:
+            raise ConfigError(f"reading {p} needs Blender's Python module bpy ({e})") from None
+        return scene_from_dict(scene_from_blend(str(p)), p.parent, where=str(p))
+    return load_scene(p)
+
+
+def check_scene(scene) -> None:
+    """Refuse a scene the loader accepted but no wall can have: non-finite or absurd tag geometry.
+
+    Raises :class:`~mpar_addon.errors.ConfigError` naming the tag.
+    """
+    for t in scene.layout.tags:
+        c = np.asarray(t.corners_mm(), dtype=np.float64)
+        size = float(t.size_mm)
+        if not (np.all(np.isfinite(c)) and math.isfinite(size)):
+            raise ConfigError(f"tag {t.id}: position or size is not finite")
+        if np.abs(c).max() > MAX_WALL_MM or not (0.0 < size <= MAX_WALL_MM):
+            raise ConfigError(f"tag {t.id}: position or size beyond {MAX_WALL_MM:g} mm (unit mistake?)")
+
+
+def make_overlay(scene):
+    """The scene's overlay, plus its BIM content when it names an IFC model."""
+    if scene.ifc:
+        from ..bim.overlay import provider_from_scene
+
+        return provider_from_scene(scene)
+    return scene.overlay
+
+
+def build_session(scene, st: Settings) -> tuple[ProjectionSession, dict[str, Any], int | None, bool]:
+    """The session for ``scene`` with the settings' hold, observer and eye, and how to open the
+    source: ``(session, source options, frames (None: until stopped), simulated)``."""
+    cfg = scene.session_config()
+    if st.hold_s is not None:
+        cfg.hold_s = st.hold_s
+    is_sim = st.source == "sim" or st.source.startswith("sim:")
+    frames = (300 if is_sim else None) if st.frames is None else (st.frames or None)
+    if frames is None and is_sim:
+        raise ConfigError("the simulated rig needs a frame count (frames > 0)")
+    src_opts = dict(st.source_options)
+    intrinsics = scene.camera_intrinsics
+    if is_sim:
+        rig = scene.rig or RigModel.default()
+        if rig.projector.size != tuple(scene.projector_size):
+            raise ConfigError(
+                f"scene projector size {scene.projector_size} differs from the rig's {rig.projector.size}"
+            )
+        sim_options = dict(scene.sim)
+        if scene.camera_distortion is not None:  # the simulated camera is the scene's camera
+            sim_options.setdefault("camera_distortion", scene.camera_distortion)
+        src_opts = {"layout": scene.layout, "rig": rig, "frames": frames, "seed": st.seed}
+        src_opts["sim_options"] = sim_options
+        intrinsics = scene.camera_intrinsics or rig.camera
+    session = ProjectionSession(
+        scene.layout,
+        scene.projector_size,
+        intrinsics,
+        make_overlay(scene),
+        cfg,
+        camera_distortion=scene.camera_distortion,
+    )
+    if st.observer:
+        match = [o for o in scene.observers if o.name == st.observer]
+        if not match:
+            raise ConfigError(
+                f"--observer {st.observer!r}: the scene has {[o.name for o in scene.observers] or 'no observers'}"
+            )
+        session.set_eye(match[0].eye_mm)
+    if st.eye is not None:
+        session.set_eye(parse_eye(st.eye))
+    return session, src_opts, frames, is_sim
+
+
+def _sink_stats(sink: Sink) -> dict[str, Any]:
+    try:
+        return sink.stats()
+    except Exception:  # noqa: BLE001 - the summary must not hide the loop's own outcome
+        return {}
+
+
+def run(st: Settings) -> dict[str, Any]:
+    """Build scene, source, sink and session from the settings, run the loop, return the summary."""
+    scene = load_any_scene(st.scene)
+    check_scene(scene)
+    session, src_opts, frames, is_sim = build_session(scene, st)
+    source = open_source(st.source, **src_opts)
+    try:
+        sink = open_sink(st.sink, **st.sink_options)
+    except BaseException:
+        source.close()
+        raise
+    try:
+        print_page_url(sink)
+        res = run_loop(
+            source,
+            sink,
+            session,
+            frames=frames,
+            virtual_clock=isinstance(source, SimulatedSource) and source.virtual_clock,
+            scene=scene if is_sim else None,
+            status_interval_s=st.status_interval_s,
+        )
+    finally:
+        sink_stats = _sink_stats(sink)
+        try:
+            sink.close()
+        finally:
+            source.close()
+    if not res.got_any and not (res.stopped_by_signal or res.quit_requested):
+        raise SourceError(f"source {st.source!r} opened but gave no frames")
+    return summarize_loop(res, sink_stats)
+
+
+def _median(values: deque[float] | list[float]) -> float:
+    return float(np.median(values)) if values else float("nan")
+
+
+def summarize_loop(res: LoopResult, sink_stats: dict[str, Any]) -> dict[str, Any]:
+    """The run's summary (JSON-ready) from the loop's result and the sink's last ``stats()``."""
+    from ..evaluate import summarize
+
+    med = _median(res.step_ms)
+    loop_med = _median(res.loop_ms)
+    summary: dict[str, Any] = {
+        "frames": res.frames,
+        "states": res.states,
+        "session_step_ms_median": med,
+        "session_fps_median": 1000.0 / med if med > 0 else float("nan"),
+        "loop_with_push_ms_median": loop_med,
+        "loop_with_push_fps_median": 1000.0 / loop_med if loop_med > 0 else float("nan"),
+        "stage_ms_median": {k: _median(v) for k, v in res.stage_ms.items()},
+        "wall_clock_s": res.wall_clock_s,
+        "sink": {k: v for k, v in sink_stats.items() if isinstance(v, int | float | str)},
+        "latency_ms": _latency_summary(sink_stats),
+        "frames_skipped": res.frames_skipped,
+        "frames_refused": res.frames_rejected,
+        "no_camera_pushes": res.no_camera_pushes,
+    }
+    if res.errors_mm:
+        summary["registration_error_mm"] = summarize(np.concatenate(res.errors_mm))
+    if res.stopped_by_signal:
+        summary["stopped_by_signal"] = True
+    if res.quit_requested:
+        summary["quit_requested"] = True
+    return summary
+
+
+def _latency_summary(stats: dict) -> dict[str, Any]:
+    """``{sink kind: {median_ms, p95_ms, n[, paint_median_ms, paint_p95_ms]}}`` from sink stats."""
+    out: dict[str, Any] = {}
+    for s in _leaves_stats(stats):
+        lat = s.get("latency") or {}
+        entry = {k: lat.get(k) for k in ("n", "median_ms", "p95_ms")}
+        paint = s.get("paint_latency") or {}
+        if paint.get("median_ms") is not None:
+            entry.update(paint_median_ms=paint["median_ms"], paint_p95_ms=paint["p95_ms"], paint_n=paint["n"])
+        out[str(s.get("kind", "?"))] = entry
+    return out
+
+
+def _leaves_stats(stats: dict) -> list[dict]:
+    if stats.get("kind") == "tee":
+        return [x for s in stats.get("sinks", []) for x in _leaves_stats(s)]
+    return [stats] if stats else []
+
+
+def print_summary(s: dict) -> None:
+    """The summary for the operator, on stdout."""
+    print(
+        f"frames: {s['frames']}  (fresh {s['states']['fresh']}, held {s['states']['held']}, blank {s['states']['blank']})"
+    )
+    if "registration_error_mm" in s:
+        e = s["registration_error_mm"]
+        print(
+            f"registration error on the wall vs ground truth: RMS {e['rms_mm']:.3f} mm, p95 {e['p95_mm']:.3f} mm, max {e['max_mm']:.3f} mm  ({e['n']} samples)"
+        )
+    print(
+        f"session step: {s['session_step_ms_median']:.2f} ms median = {s['session_fps_median']:.0f} frames/s;  with push to the sink: {s['loop_with_push_fps_median']:.0f} frames/s"
+    )
+    print(
+        "per stage (ms, median): "
+        + ", ".join(f"{k} {v:.2f}" for k, v in sorted(s["stage_ms_median"].items()))
+    )
+    for kind, lat in s.get("latency_ms", {}).items():
+        if lat.get("median_ms") is None:
+            continue
+        line = f"capture -> output ({kind}): median {lat['median_ms']:.1f} ms, p95 {lat['p95_ms']:.1f} ms ({lat['n']} frames)"
+        if lat.get("paint_median_ms") is not None:
+            line += f"; -> painted: median {lat['paint_median_ms']:.1f} ms, p95 {lat['paint_p95_ms']:.1f} ms"
+        print(line)
+    extra = [f"{k.replace('_', ' ')} {s[k]}" for k in ("frames_skipped", "frames_refused") if s.get(k)]
+    if s.get("stopped_by_signal"):
+        extra.append("stopped by a signal")
+    if s.get("quit_requested"):
+        extra.append("stopped by the output (window closed)")
+    if extra:
+        print("; ".join(extra))
+
+
+def run_cli(args: Any) -> int:
+    """The worker as a command: ``args`` are the command line's values (see
+    :func:`~mpar_addon.worker.site_config.resolve_settings`, plus ``scan``).  Runs the projection
+    (or, with ``scan``, the RF scanner job), prints the summary; returns the exit status: 0, 2 on
+    an :class:`~mpar_addon.errors.MparError` (one line on stderr), 130 when interrupted."""
+    values = dict(args) if isinstance(args, Mapping) else vars(args)
+    try:
+        settings = resolve_settings(values)
+        logging.basicConfig(
+            level=settings.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+        )
+        scan = values.get("scan")
+        if scan:
+            from .scan import run_scan
+
+            return run_scan(scan, settings)
+        summary = run(settings)
+    except MparError as e:
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    print_summary(summary)
+    if settings.summary_json:
+        from ..fileio import atomic_write_json
+
+        atomic_write_json(settings.summary_json, summary)
+    sys.stdout.flush()
+    return 0

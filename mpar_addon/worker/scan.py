@@ -1,0 +1,90 @@
+"""The worker's RF scanner job (``run_projection.py --scan``): the live scan through the projection
+loop on the simulated rig, or a recording replayed; the fused map, the detections and their
+picture saved.  Times printed are milliseconds (medians)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+from ..io.sinks import open_sink
+from .loop import print_page_url, run_loop
+from .site_config import DEFAULT_SINK, Settings
+
+__all__ = ["run_scan"]
+
+
+def run_scan(spec: str, settings: Settings | None = None, out_dir: str = "out/scan") -> int:
+    """The RF scanner job (paper section 4.2), fused and searched for pipes; prints the
+    detections and saves the map, the logs and its picture in ``out_dir``.
+
+    ``spec == "sim"``: the live path on the simulated rig -- the projection session registers
+    every camera frame (the scanner pressed on the wall in it, the wall lit by the previous
+    projector frame), the scan pipeline takes the session's registration and frame, and the
+    projector frames (the as-designed model, the fused map, the detections, the scanner kept
+    dark) go to the sink of ``settings`` (``--sink``; default ``<out_dir>/projector_frames``);
+    ``settings.frames`` squeezes the 300-frame sweep into that many frames, ``settings.seed``
+    seeds it.  Otherwise ``spec`` is a recording folder, replayed with its recorded registration.
+    """
+    from ..rf import live as rf_live
+    from ..rf import pipeline as rf_pipeline
+    from ..rf import sources as rf_sources
+
+    st = settings or Settings()
+    out = Path(out_dir)
+    if spec == "sim":
+        sink_spec = st.sink if st.sink != DEFAULT_SINK else str(out / "projector_frames")
+        live, source = rf_live.make_simulated(st.frames or 300, st.seed)
+        loop = rf_live.LoopScan(live, source.sensor_frame)
+        sink = open_sink(sink_spec, **st.sink_options)
+        try:
+            print_page_url(sink)
+            res = run_loop(
+                source,
+                sink,
+                loop,
+                frames=len(source),
+                virtual_clock=True,
+                scene=SimpleNamespace(layout=source.layout, projector_size=source.rig.projector.size),
+                status_interval_s=st.status_interval_s,
+            )
+        finally:
+            try:
+                sink.close()
+            finally:
+                source.close()
+        pipeline = live.pipeline
+        print(
+            f"frames: {res.frames}  (fresh {res.states['fresh']}, held {res.states['held']}, blank {res.states['blank']}); "
+            f"projector frames to {sink_spec}"
+        )
+        if res.errors_mm:
+            from ..evaluate import summarize
+
+            e = summarize(np.concatenate(res.errors_mm))
+            print(
+                f"registration error on the wall vs ground truth: RMS {e['rms_mm']:.3f} mm, max {e['max_mm']:.3f} mm"
+            )
+        how = live.tracker.counts
+        print(
+            f"scanner tag: in the session's detection {how['detected']}, tracked {how['tracked']}, "
+            f"searched {how['searched']}, not found {how['lost']}"
+        )
+        fused = loop.fused_stage_ms
+        if fused.get("total"):
+            print(
+                "scan path per fused frame (ms, median): "
+                + ", ".join(f"{k} {float(np.median(v)):.2f}" for k, v in fused.items())
+                + f"; session step {float(np.median(loop.session_ms)):.2f}"
+            )
+    else:
+        pipeline = rf_pipeline.replay(rf_sources.load_recording(spec))
+    pipeline.save(out / "scan.rfmap.npz")
+    image = pipeline.save_map_image(out / "fused_map.png")
+    pipeline.write_log(out / "detections.json", map_image=str(image))
+    pipeline.write_log(out / "detections.csv", map_image=str(image))
+    print("\n".join(pipeline.summary()))
+    print(f"fused map, logs and picture in {out}/")
+    return 0
