@@ -92,7 +92,7 @@ class Intrinsics:
             )
         except KeyError as e:
             raise ConfigError(f"intrinsics missing {e.args[0]!r}") from None
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):  # OverflowError: int(inf)
             raise ConfigError("intrinsics values must be numbers") from None
 
 

@@ -137,7 +137,7 @@ class TagLayout:
                 )
             except KeyError as e:
                 raise ConfigError(f"tag {i}: missing field {e.args[0]!r}") from None
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):  # OverflowError: int(inf)
                 raise ConfigError(f"tag {i}: id, size_mm and center_mm must be numbers") from None
         return cls(tags, str(data.get("family", FAMILY)))
 
