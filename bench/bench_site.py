@@ -97,6 +97,7 @@ def run_for(sink: Any, frames: Any, fps: float, seconds: float, warmup_s: float 
     return {
         "res": res,
         "step_s": np.array(list(res.step_ms)[n_steps // 5 :]) / 1e3,
+        "wait_s": np.array(list(res.wait_ms)[n_steps // 5 :]) / 1e3,
         "latency": sink.latency.values_s(),
         "fps_out": sink.stats()["latency"]["fps"],
         "loop_fps": res.frames / res.wall_clock_s,
@@ -134,6 +135,72 @@ def bench_http(frames: Any, fps: float, seconds: float, mode: str = "mjpeg") -> 
         drain.close()
         sink.close()
     return r
+
+
+class _RigCapture:
+    """The live rig behind a ``cv2.VideoCapture``'s interface: ``grab`` waits for the next frame
+    (at the rig's rate) and renders it, so :class:`~mpar_addon.io.sources.CaptureSource` runs its
+    real capture thread (newest frame only, stale ones dropped and counted) on it."""
+
+    def __init__(self, rig: LiveRig) -> None:
+        self.rig = rig
+        self._image: np.ndarray | None = None
+
+    def isOpened(self) -> bool:  # noqa: N802 - OpenCV's names
+        return True
+
+    def grab(self) -> bool:
+        f = self.rig.read(None)
+        self._image = None if f is None else f.image
+        return self._image is not None
+
+    def retrieve(self) -> tuple[bool, np.ndarray | None]:
+        return self._image is not None, self._image
+
+    def get(self, prop: int) -> float:
+        return self.rig.fps if prop == cv2.CAP_PROP_FPS else 0.0
+
+    def set(self, prop: int, value: float) -> bool:
+        return False
+
+    def release(self) -> None:
+        pass
+
+    def getBackendName(self) -> str:  # noqa: N802
+        return "simulated rig"
+
+
+def bench_capture_wait(frames: Any, fps: float, seconds: float) -> dict:
+    """The whole loop with the camera on its own capture thread (as a real camera is read): how
+    much capture -> push adds to the session step, and how many stale frames were dropped."""
+    from mpar_addon.io.sinks import NullSink
+    from mpar_addon.io.sources import CaptureSource
+
+    rig = LiveRig(frames, fps)
+
+    class RigCamera(CaptureSource):
+        def observe_output(self, projector_frame: np.ndarray) -> None:  # closed loop: the wall lit
+            rig.observe_output(projector_frame)
+
+    camera = RigCamera("rtsp://simulated-rig", capture_factory=lambda *_: _RigCapture(rig))
+    stop = threading.Event()
+    timer = threading.Timer(seconds, stop.set)
+    timer.start()
+    try:
+        res = run_loop(
+            camera, NullSink(), make_session(), status_interval_s=0, stop=stop, handle_signals=False
+        )
+    finally:
+        timer.cancel()
+        camera.close()
+    skip = len(res.wait_ms) // 5  # warm-up
+    return {
+        "wait_s": np.array(list(res.wait_ms)[skip:]) / 1e3,
+        "step_s": np.array(list(res.step_ms)[skip:]) / 1e3,
+        "dropped": res.camera_dropped,
+        "frames": res.frames,
+        "captured": rig.delivered,
+    }
 
 
 # (label, mode, page query) of the page variants
@@ -403,12 +470,33 @@ def main() -> None:
     ap.add_argument(
         "--quick", action="store_true", help="whole worker: the vector and the default MJPEG page only"
     )
+    ap.add_argument(
+        "--capture-wait",
+        action="store_true",
+        help="only: capture -> push minus the session step, camera on its own thread (newest frame only)",
+    )
     args = ap.parse_args()
 
     frames = prerender_wall_views(args.loop_frames)
     if args.screens:
         for line in screens(frames, Path(args.screens)):
             print(line)
+        return
+    if args.capture_wait:
+        r = bench_capture_wait(frames, args.fps, args.seconds)
+        print(
+            f"camera at {args.fps:g} fps on its own capture thread (newest frame only) -> session -> null sink:"
+        )
+        print("                                                  median / p95 [ms]")
+        print(f"{'  session step':<48}{ms(r['step_s'])}")
+        print(f"{'  capture -> push minus the session step':<48}{ms(r['wait_s'])}")
+        print(
+            f"  {r['frames']} frames through the session of {r['captured']} captured; "
+            f"stale frames dropped by the source: {r['dropped']}"
+        )
+        print(
+            f"reproduce: .venv/bin/python bench/bench_site.py --capture-wait --seconds {args.seconds:g} --fps {args.fps:g}"
+        )
         return
     if args.half_occlusion:
         r = half_occlusion(frames, args.half_occlusion)
@@ -451,6 +539,11 @@ def main() -> None:
             f"http {mode:<6} capture -> written to the socket",
             r["sent"],
             f"{'pack' if mode == 'vector' else 'encode'} {ms(r['encode']).strip()}",
+        )
+        row(
+            f"http {mode:<6} capture -> push minus the step",
+            r["wait_s"],
+            "(the loop's own wait, checks, push)",
         )
 
     if not args.no_window:

@@ -38,6 +38,8 @@ def test_sim_run_writes_frames_and_a_summary(root, tmp_path):
     s = json.loads(summary.read_text())
     assert s["frames"] == 6 and s["states"]["fresh"] >= 4
     assert s["registration_error_mm"]["rms_mm"] < 1.0
+    assert s["camera_frames_dropped"] == 0 and 0 <= s["capture_wait_ms_median"] < s["session_step_ms_median"]
+    assert "capture -> push: the session step + " in r.stdout
     assert len(list(out.glob("frame_*.png"))) == 6
     assert not list(out.glob(".*tmp*"))
 

@@ -53,6 +53,7 @@ __all__ = [
     "FolderSource",
     "OutputObserver",
     "SimulatedSource",
+    "CountingSource",
     "open_source",
     "IMAGE_EXTENSIONS",
 ]
@@ -104,6 +105,14 @@ class SimulatedSource(Protocol):
     def truth(self) -> Any:
         """The ground truth of the last frame read (``projector_from_wall``...), or ``None``."""
         ...
+
+
+@runtime_checkable
+class CountingSource(Protocol):
+    """A source that reports its counters: ``stats()["dropped"]`` is the number of frames that
+    were replaced by a newer one before anyone read them (a live camera keeps only the newest)."""
+
+    def stats(self) -> dict[str, Any]: ...
 
 
 class BaseSource:

@@ -30,7 +30,7 @@ import numpy as np
 
 from ..io.sink_base import PageSink, QuitSink, Sink
 from ..io.sinks import leaves
-from ..io.sources import OutputObserver, SimulatedSource, Source
+from ..io.sources import CountingSource, OutputObserver, SimulatedSource, Source
 from .status import StatusLine
 
 __all__ = [
@@ -167,6 +167,9 @@ class LoopResult:
     no_camera_pushes: int = 0
     step_ms: deque[float] = field(default_factory=lambda: deque(maxlen=TIMING_WINDOW))
     loop_ms: deque[float] = field(default_factory=lambda: deque(maxlen=TIMING_WINDOW))
+    # capture -> handed to the sink, minus the session step: what the loop adds (waiting, checks, push)
+    wait_ms: deque[float] = field(default_factory=lambda: deque(maxlen=TIMING_WINDOW))
+    camera_dropped: int = 0  # stale camera frames the source replaced by newer ones, never read
     stage_ms: dict[str, deque[float]] = field(default_factory=dict)
     errors_mm: list[Any] = field(default_factory=list)
     frames_skipped: int = 0
@@ -223,7 +226,14 @@ def run_loop(
     frames = frames or None
     outputs = leaves(sink)
     quitters = [s for s in outputs if isinstance(s, QuitSink)]
-    status = StatusLine(status_interval_s, status_stream, sink.stats, total=frames)
+    counted = source if isinstance(source, CountingSource) else None
+    status = StatusLine(
+        status_interval_s,
+        status_stream,
+        sink.stats,
+        total=frames,
+        source_dropped=None if counted is None else lambda: counted.stats().get("dropped", 0),
+    )
     warn = _Warnings([source, *outputs], status.message)
     throttle = _Throttle(log)
     intr = session.intrinsics
@@ -323,9 +333,11 @@ def run_loop(
             t1 = time.perf_counter()
             push(result, {"t_capture_s": t_capture, "seq": n})
             t2 = time.perf_counter()
+            t_pushed = time.monotonic()
             d = result.diag
             res.step_ms.append((t1 - t0) * 1e3)
             res.loop_ms.append((t2 - t0) * 1e3)
+            res.wait_ms.append(((t_pushed - t_capture) - (t1 - t0)) * 1e3)
             for k, v in d.stage_ms.items():
                 res.stage_ms.setdefault(k, deque(maxlen=TIMING_WINDOW)).append(v)
             res.stage_ms.setdefault("push", deque(maxlen=TIMING_WINDOW)).append((t2 - t1) * 1e3)
@@ -354,4 +366,9 @@ def run_loop(
         warn.poll()
         res.frames = n
         res.wall_clock_s = time.perf_counter() - t_start
+        if counted is not None:
+            try:
+                res.camera_dropped = int(counted.stats().get("dropped", 0))
+            except Exception:  # noqa: BLE001 - a counter must not hide the loop's own outcome
+                pass
     return res

@@ -206,6 +206,8 @@ def summarize_loop(res: LoopResult, sink_stats: dict[str, Any]) -> dict[str, Any
         "session_fps_median": 1000.0 / med if med > 0 else float("nan"),
         "loop_with_push_ms_median": loop_med,
         "loop_with_push_fps_median": 1000.0 / loop_med if loop_med > 0 else float("nan"),
+        "capture_wait_ms_median": _median(res.wait_ms),
+        "camera_frames_dropped": res.camera_dropped,
         "stage_ms_median": {k: _median(v) for k, v in res.stage_ms.items()},
         "wall_clock_s": res.wall_clock_s,
         "sink": {k: v for k, v in sink_stats.items() if isinstance(v, int | float | str)},
@@ -255,6 +257,11 @@ def print_summary(s: dict) -> None:
     print(
         f"session step: {s['session_step_ms_median']:.2f} ms median = {s['session_fps_median']:.0f} frames/s;  with push to the sink: {s['loop_with_push_fps_median']:.0f} frames/s"
     )
+    if math.isfinite(s.get("capture_wait_ms_median", math.nan)):
+        print(
+            f"capture -> push: the session step + {s['capture_wait_ms_median']:.2f} ms median "
+            f"(waiting, checks, push); stale camera frames dropped: {s.get('camera_frames_dropped', 0)}"
+        )
     print(
         "per stage (ms, median): "
         + ", ".join(f"{k} {v:.2f}" for k, v in sorted(s["stage_ms_median"].items()))

@@ -8,7 +8,8 @@ One line, refreshed at a steady rate (``interval_s``, default 1 s)::
 * frames per second the loop handled over the last interval,
 * registration quality: the median reprojection RMS of the wall tags' fit over the interval,
 * wall tags and projected markers the last pose rests on,
-* how many frames of the interval were held or blank,
+* how many frames of the interval were held or blank, and how many stale camera frames the
+  source dropped so far (a live camera keeps only the newest frame),
 * the sink's part (:func:`mpar_addon.io.sinks.format_stats`): output rate, capture -> output
   latency (median and p95), paint latency for the browser page, clients, dropped frames.
 
@@ -38,6 +39,8 @@ class StatusLine:
         stream: where to write (default ``sys.stderr``).
         sink_stats: a callable returning the sink's ``stats()`` dict (or ``None``).
         total: frames the run will take, when known (shown as ``n/total``).
+        source_dropped: a callable returning how many stale camera frames the source dropped
+            (shown as ``camera dropped N`` once there are any).
         clock: the time source (tests pass a fake one).
     """
 
@@ -48,11 +51,13 @@ class StatusLine:
         sink_stats: Callable[[], Mapping[str, Any] | None] | None = None,
         total: int | None = None,
         clock: Callable[[], float] = time.monotonic,
+        source_dropped: Callable[[], int] | None = None,
     ) -> None:
         self.interval_s = float(interval_s) if math.isfinite(interval_s) else 0.0
         self.stream = stream if stream is not None else sys.stderr
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self._sink_stats = sink_stats
+        self._source_dropped = source_dropped
         self.total = total
         self._clock = clock
         self._t_last = clock()
@@ -100,7 +105,16 @@ class StatusLine:
         else:
             parts.append("rms   -  ")
         parts.append(f"tags {self.tags} markers {self.markers}")
-        parts.append(f"held {self._held} blank {self._blank}")
+        held = f"held {self._held} blank {self._blank}"
+        if self._source_dropped is not None:
+            try:
+                dropped = int(self._source_dropped())
+            except Exception as exc:  # a status line must never stop the worker
+                held += f" (camera stats failed: {exc})"
+            else:
+                if dropped:
+                    held += f" camera dropped {dropped}"
+        parts.append(held)
         stats = None
         if self._sink_stats is not None:
             try:

@@ -325,6 +325,40 @@ def test_status_line_and_camera_warnings(scene, frames):
     assert len(text.splitlines()) >= 2
 
 
+def test_stale_frames_dropped_by_the_camera_are_counted_and_their_wait_measured(scene, frames):
+    """The loop reports what the source dropped (a live camera keeps only the newest frame) and how
+    long a frame waited before the session took it (capture -> push minus the session step)."""
+
+    class StaleCamera(ScriptedSource):
+        def __init__(self, script, age_s: float) -> None:
+            super().__init__(script)
+            self.age_s = age_s
+            self.reads = 0
+
+        def read(self, timeout_s=None):
+            f = super().read(timeout_s)
+            if f is None:
+                return None
+            self.reads += 1
+            return Frame(f.image, time.monotonic() - self.age_s)  # captured age_s ago
+
+        def stats(self) -> dict:
+            return {"dropped": 2 * self.reads}  # as if two newer frames replaced each one read
+
+    stream = io.StringIO()
+    src = StaleCamera([("frame", f) for f in frames["a"] * 2], age_s=0.2)
+    res = run_loop(src, NullSink(), make_session(scene), status_interval_s=0.01, status_stream=stream)
+    assert res.frames == 6 and res.camera_dropped == 12
+    assert "camera dropped 12" in res.last_status
+    wait = sorted(res.wait_ms)
+    assert len(wait) == 6 and 200.0 <= wait[3] < 400.0  # the frame's age, not the step
+    fresh = run_loop(
+        StaleCamera([("frame", f) for f in frames["a"]], age_s=0.0), NullSink(), make_session(scene),
+        status_interval_s=0,
+    )  # fmt: skip
+    assert 0.0 <= sorted(fresh.wait_ms)[1] < 100.0
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_signal_shuts_down_cleanly(tmp_path, sig):
     out = tmp_path / "frames"
