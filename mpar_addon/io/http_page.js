@@ -1,3 +1,5 @@
+// The http sink's projector page (mpar_addon/io/http.py serves it inside http_page.html; the
+// module docstring there describes the endpoints it reads and the messages of /vector).
 "use strict";
 (() => {
   const P = new URLSearchParams(location.search);
