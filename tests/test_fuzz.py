@@ -26,8 +26,8 @@ from mpar_addon.scene import load_scene, scene_from_dict
 from mpar_addon.session import ProjectionSession
 from mpar_addon.tags import MAX_WALL_MM
 from mpar_addon.worker.loop import check_camera_frame, run_loop
-from mpar_addon.worker.runner import check_scene, parse_eye
-from mpar_addon.worker.site_config import load_site_config, site_config_from_dict
+from mpar_addon.worker.runner import check_scene
+from mpar_addon.worker.site_config import load_site_config, parse_eye, site_config_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENE_PATH = ROOT / "samples" / "pipes_scene.json"
@@ -313,7 +313,7 @@ def test_nan_pose_from_the_session_is_never_projected(session_parts) -> None:
 def test_eye_values(values) -> None:
     text = ",".join(repr(v) for v in values)
     try:
-        eye = parse_eye(text)
+        eye = np.asarray(parse_eye(text))
     except MparError:
         return
     assert eye.shape == (3,) and np.all(np.isfinite(eye))

@@ -119,7 +119,7 @@ def test_every_option_reaches_the_settings(tmp_path):
         "null",
         7,
         5,
-        "1,2,3",
+        [1.0, 2.0, 3.0],
         "eye",
     )
     assert (s.hold_s, s.status_interval_s, s.summary_json, s.log_level) == (0.5, 2.0, "s.json", "INFO")

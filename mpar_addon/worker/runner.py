@@ -40,7 +40,6 @@ __all__ = [
     "load_any_scene",
     "check_scene",
     "make_overlay",
-    "parse_eye",
     "build_session",
     "run",
     "summarize_loop",
@@ -51,18 +50,6 @@ __all__ = [
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_SCENE = ROOT / "samples" / "demo_scene.json"
 PROG = "run_projection"  # the name the worker's own lines on stderr start with
-
-
-def parse_eye(value: str | list[float]) -> np.ndarray:
-    """``"x,y,z"`` (or ``"x y z"``, or three numbers) in wall mm -> float64 ``(3,)``; ConfigError otherwise."""
-    text = value if isinstance(value, str) else ",".join(str(v) for v in value)
-    try:
-        eye = np.array([float(v) for v in text.replace(",", " ").split()])
-    except ValueError:
-        raise ConfigError(f"--eye {text!r}: expected three numbers 'x,y,z' (wall mm)") from None
-    if eye.shape != (3,) or not np.all(np.isfinite(eye)):
-        raise ConfigError(f"--eye {text!r}: expected three finite numbers 'x,y,z' (wall mm)")
-    return eye
 
 
 def load_any_scene(path: str | None):
@@ -145,7 +132,7 @@ def build_session(scene, st: Settings) -> tuple[ProjectionSession, dict[str, Any
             )
         session.set_eye(match[0].eye_mm)
     if st.eye is not None:
-        session.set_eye(parse_eye(st.eye))
+        session.set_eye(np.asarray(st.eye, dtype=np.float64))  # checked by Settings
     return session, src_opts, frames, is_sim
 
 

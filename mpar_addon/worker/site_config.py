@@ -57,6 +57,7 @@ from ..io.options import CAMERA_OPTIONS, HTTP_OPTIONS, NUMBER, WINDOW_OPTIONS, O
 __all__ = [
     "SiteConfig",
     "load_site_config",
+    "parse_eye",
     "site_config_from_dict",
     "LOG_LEVELS",
     "Settings",
@@ -134,6 +135,22 @@ def _check_section(data: Any, spec: OptionSet, where: str, prefix: str) -> dict[
     return dict(data)
 
 
+def parse_eye(value: Any, label: str = "--eye") -> list[float]:
+    """An observer's eye ``[x, y, z]`` in wall mm from ``"x,y,z"`` (or ``"x y z"``) or a list of
+    three numbers; a :class:`ConfigError` naming ``label`` otherwise."""
+    eye: list[float] | None = None
+    if isinstance(value, str):
+        try:
+            eye = [float(v) for v in value.replace(",", " ").split()]
+        except ValueError:
+            eye = None
+    elif isinstance(value, list | tuple) and all(Option(NUMBER).type_ok(v) for v in value):
+        eye = [float(v) for v in value]
+    if eye is None or len(eye) != 3 or not all(math.isfinite(v) for v in eye):
+        raise ConfigError(f"{label} {value!r}: expected three finite numbers x, y, z (wall mm)")
+    return eye
+
+
 def site_config_from_dict(data: Any, base_dir: Path | None = None, where: str = "site config") -> SiteConfig:
     """Validate a parsed site file; relative ``scene`` paths resolve against ``base_dir``."""
     if not isinstance(data, dict):
@@ -148,10 +165,7 @@ def site_config_from_dict(data: Any, base_dir: Path | None = None, where: str = 
     if cfg.source is not None:
         cfg.source = str(cfg.source)
     if cfg.eye is not None:
-        eye = cfg.eye
-        if len(eye) != 3 or not all(Option(NUMBER).type_ok(v) and math.isfinite(v) for v in eye):
-            raise ConfigError(f"{where}: eye must be three finite numbers [x, y, z] (wall mm), got {eye!r}")
-        cfg.eye = [float(v) for v in eye]
+        cfg.eye = parse_eye(cfg.eye, f"{where}: eye")
     for key in ("sink", "scene"):
         value = getattr(cfg, key)
         if value is not None and not value.strip():
@@ -217,6 +231,7 @@ class Settings:
     """Everything the worker runs with, after merging the site file and the command line.
 
     ``frames``: ``None`` the source's default (300 for the simulated rig), 0 until stopped.
+    ``eye``: the observer's eye ``[x, y, z]`` in wall mm (``"x,y,z"`` is parsed).
     """
 
     scene: str | None = None
@@ -224,7 +239,7 @@ class Settings:
     sink: str = DEFAULT_SINK
     frames: int | None = None
     seed: int = 0
-    eye: str | list[float] | None = None
+    eye: list[float] | None = None
     observer: str | None = None
     hold_s: float | None = None
     status_interval_s: float = DEFAULT_STATUS_INTERVAL_S
@@ -239,6 +254,8 @@ class Settings:
             why = _TOP["frames"].problem("frames", self.frames)
             if why is not None:
                 raise ConfigError(why)
+        if self.eye is not None:
+            self.eye = parse_eye(self.eye)
         if self.hold_s is not None:
             why = _TOP["hold_s"].problem("hold_s", self.hold_s)
             if why is not None:
