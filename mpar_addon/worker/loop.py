@@ -252,7 +252,8 @@ def run_loop(
 
         old_handlers = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
 
-    def push(result: Any, meta: dict[str, Any]) -> None:
+    def push(result: Any, meta: dict[str, Any]) -> float:
+        """Push the session's result; return when the sink took it (:func:`time.monotonic`)."""
         d = result.diag
         frame = result.projector_frame
         display = result.display
@@ -267,10 +268,12 @@ def run_loop(
         if display is not None:
             meta["display"] = display  # the same frame as drawing operations (the vector page)
         sink.push(frame, meta)
+        t_pushed = time.monotonic()
         if observer is not None:
             observer(d, meta)
         if watcher is not None:
             watcher.observe_output(frame.copy())
+        return t_pushed
 
     last_t: float | None = None
     n = 0
@@ -331,9 +334,8 @@ def run_loop(
                 instead_of_frame(last_t, f"frame skipped: {e}", t_capture)
                 continue
             t1 = time.perf_counter()
-            push(result, {"t_capture_s": t_capture, "seq": n})
+            t_pushed = push(result, {"t_capture_s": t_capture, "seq": n})
             t2 = time.perf_counter()
-            t_pushed = time.monotonic()
             d = result.diag
             res.step_ms.append((t1 - t0) * 1e3)
             res.loop_ms.append((t2 - t0) * 1e3)
