@@ -36,7 +36,8 @@ bpy.ops.wm.read_factory_settings(use_empty=True)
 assert bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True) == {"FINISHED"}
 import bl_ext.user_default.mpar as ext
 from bl_ext.user_default.mpar.operators import adapters, rig_sim
-from bl_ext.user_default.mpar.mpar_addon import evaluate, sim
+from bl_ext.user_default.mpar.mpar_addon import evaluate
+from bl_ext.user_default.mpar.mpar_addon.sim import rig as sim
 
 sc = bpy.context.scene
 sc.mpar.output_dir = out_dir + "/"
