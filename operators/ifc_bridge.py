@@ -29,14 +29,31 @@ def bonsai_ifc_path() -> str | None:
         return None
 
 
-def load_elements(path: str) -> list:
-    """``mpar_addon.bim.model`` element meshes (world m) of Bonsai's open project, else of ``path``.
+def load_model(path: str):
+    """The ``mpar_addon.bim.model.IfcModel`` of Bonsai's open project, else of ``path``.
 
     Raises ``IfcError`` (missing, empty, truncated or unreadable file) before anything changes.
     The geometry runs in this process: a worker process would re-run the ``__main__`` that
     imported bpy (a script, or Blender itself), where bpy cannot start.
     """
-    return core.bim_model().load_model(bonsai_ifc_path() or path, processes=1).elements
+    return core.bim_model().load_model(bonsai_ifc_path() or path, processes=1)
+
+
+def nothing_loaded(model) -> str:
+    """Why ``model`` (an ``IfcModel`` without elements) gave nothing: one line for the report."""
+    name = model.path.name
+    classes = ", ".join(model.classes)
+    present = sum(c["by_type"] - c["never"] for c in model.counts.values())
+    if not present:
+        return (
+            f"{name} has no elements of the classes imported ({classes}): no building services in this model?"
+        )
+    if not model.skipped:
+        return f"{name} has no elements of {classes} in the chosen systems"
+    reasons = sorted({s.reason for s in model.skipped})
+    return (
+        f"{name}: none of its {len(model.skipped)} elements of {classes} has geometry ({'; '.join(reasons)})"
+    )
 
 
 def add_element_objects(scene, elements) -> list:

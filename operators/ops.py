@@ -25,21 +25,72 @@ SIL_COLORS = {"orthographic": "#00e0ff", "observer": "#ffb000"}
 
 
 class MparOperatorMixin:
-    """``execute`` runs ``self.run(context)``; an ``MparError`` (or an OS error writing a file)
-    becomes one ERROR report and CANCELLED.  ``run`` returns an INFO message or None."""
+    """``execute`` runs ``self.run(context)`` and turns every failure into one ERROR report and
+    CANCELLED, here and nowhere else: an ``MparError`` (bad input: its message), an ``OSError``
+    (a file that cannot be read or written: the path and the system's reason), and anything else
+    (a bug: one line naming the operator, the traceback printed to the system console only).
+    ``run`` returns an INFO message or None."""
 
     def execute(self, context):
         try:
             message = self.run(context)
         except core.MparError as e:
-            self.report({"ERROR"}, str(e))
-            return {"CANCELLED"}
+            return self._fail(str(e))
         except OSError as e:
-            self.report({"ERROR"}, f"{e.strerror or e}: {e.filename or ''}".strip(": "))
-            return {"CANCELLED"}
+            where = e.filename or ""
+            return self._fail(f"{where}: {e.strerror or e}" if where else str(e.strerror or e))
+        except Exception as e:  # a bug, not bad input: still a report, the details in the console
+            import traceback
+
+            traceback.print_exc()
+            return self._fail(
+                f"{self.bl_label} failed unexpectedly ({type(e).__name__}: {e}); see the system console"
+            )
         if message:
             self.report({"INFO"}, message)
         return {"FINISHED"}
+
+    def _fail(self, message: str) -> set[str]:
+        # One line: a report is shown in the status bar, where a second line is lost.
+        self.report({"ERROR"}, " ".join(message.split()) or f"{self.bl_label} failed")
+        return {"CANCELLED"}
+
+
+# -- paths: checked before anything changes, each refusal one line naming the path ---------------
+
+
+def _input_file(raw: str, what: str, error=core.ConfigError) -> Path:
+    """The existing file at ``raw`` (Blender's ``//`` resolved); ``error`` for a folder or nothing."""
+    if not raw:
+        raise error(f"choose the {what}")
+    path = Path(bpy.path.abspath(raw))
+    if path.is_dir():
+        raise error(f"{path} is a folder; choose the {what} inside it")
+    if not path.is_file():
+        raise error(f"{what} not found: {path}")
+    return path
+
+
+def _output_file(raw: str, what: str) -> Path:
+    """Where to write ``what``: not a folder, and its folder (made if missing) not a file."""
+    if raw.startswith("//") and not bpy.data.filepath:
+        raise core.ConfigError(f"save the .blend first, or give an absolute path for the {what}")
+    path = Path(bpy.path.abspath(raw))
+    if not path.name or path.is_dir():
+        raise core.ConfigError(f"{path} is a folder; give a file name for the {what}")
+    _output_dir(str(path.parent), f"folder of the {what}")
+    return path
+
+
+def _output_dir(raw: str, what: str) -> Path:
+    """The folder ``raw`` for ``what``; refused when it (or a parent) is a file."""
+    path = Path(bpy.path.abspath(raw))
+    for p in (path, *path.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise core.ConfigError(f"{p} is a file, not a folder (the {what})")
+            break
+    return path
 
 
 # -- poll helpers: cheap, read-only, they say why an operator is unavailable ---------------------
@@ -84,7 +135,7 @@ def _out_dir(context) -> Path:
         raise core.ConfigError(
             "save the .blend first, or set an absolute output folder (relative '//' paths need a saved file)"
         )
-    return Path(bpy.path.abspath(raw))
+    return _output_dir(raw, "output folder")
 
 
 def _active_observer(context):
@@ -127,13 +178,12 @@ class MPAR_OT_import_ifc(MparOperatorMixin, bpy.types.Operator):
     def run(self, context):
         path = self.filepath or context.scene.mpar.ifc_path
         bonsai = ifc_bridge.bonsai_ifc_path() is not None
-        if not path and not bonsai:
-            raise core.ConfigError("choose an IFC file to import")
-        if not bonsai and not Path(bpy.path.abspath(path)).is_file():
-            raise core.IfcError(f"IFC file not found: {bpy.path.abspath(path)}")
-        elements = ifc_bridge.load_elements(bpy.path.abspath(path))  # raises before anything changes
+        if not bonsai:
+            path = str(_input_file(path, "IFC file", core.IfcError))
+        model = ifc_bridge.load_model(bpy.path.abspath(path))  # raises before anything changes
+        elements = model.elements
         if not elements:
-            raise core.IfcError(f"{path} has no elements with geometry")
+            raise core.IfcError(ifc_bridge.nothing_loaded(model))
         tools.remove_objects(tools.objects_with_role(context.scene, cv.ROLE_IFC))
         ifc_bridge.add_element_objects(context.scene, elements)
         if path:
@@ -232,7 +282,8 @@ class MPAR_OT_add_wall_from_ifc(MparOperatorMixin, bpy.types.Operator):
 
     def run(self, context):
         scene = context.scene
-        face = ifc_bridge.wall_face(bpy.path.abspath(scene.mpar.ifc_path), self.global_id)
+        path = _input_file(scene.mpar.ifc_path, "IFC file", core.IfcError)
+        face = ifc_bridge.wall_face(str(path), self.global_id)
         obj = tools.make_wall(scene, face.length_mm / 1000.0, face.height_mm / 1000.0, (0.0, 0.0, 0.0), 0.0)
         obj.matrix_world = tools.to_blender_matrix(tools.wall_object_matrix(face.frame))
         obj["ifc_global_id"] = face.global_id
@@ -448,7 +499,7 @@ class MPAR_OT_print_tag_sheet(MparOperatorMixin, bpy.types.Operator):
     def run(self, context):
         p = context.scene.mpar
         layout = adapters.tag_layout(context.scene)
-        out = Path(bpy.path.abspath(self.directory)) if self.directory else _out_dir(context)
+        out = _output_dir(self.directory, "tag sheet folder") if self.directory else _out_dir(context)
         paths = tag_sheet.write_sheets(layout, out, p.sheet_page, p.sheet_dpi, p.sheet_pdf)
         return f"wrote {len(paths)} files to {out}"
 
@@ -468,11 +519,9 @@ class MPAR_OT_export_scene(MparOperatorMixin, bpy.types.Operator):
         return _poll_needs(cls, context, cv.ROLE_WALL, cv.ROLE_TAG)
 
     def run(self, context):
-        raw = self.filepath or context.scene.mpar.scene_path
-        if raw.startswith("//") and not bpy.data.filepath:
-            raise core.ConfigError("save the .blend first, or give an absolute scene file path")
+        path = _output_file(self.filepath or context.scene.mpar.scene_path, "scene file")
         data = blend_scene.scene_dict(context.scene)
-        path = blend_scene.save_scene_file(data, bpy.path.abspath(raw))
+        path = blend_scene.save_scene_file(data, path)
         return f"exported the scene to {path}"
 
 
@@ -524,7 +573,7 @@ class MPAR_OT_preview_observer(MparOperatorMixin, bpy.types.Operator):
         overlay = _observer_overlay(scene, wall_obj, wall, eye)
         frame, model = _ideal_projector_frame(scene, wall, overlay)
         out = (
-            Path(bpy.path.abspath(self.filepath))
+            _output_file(self.filepath, "preview image")
             if self.filepath
             else _out_dir(context) / f"preview_{bpy.path.clean_name(observer.name)}.png"
         )
@@ -579,9 +628,13 @@ class MPAR_OT_simulate_rig(MparOperatorMixin, bpy.types.Operator):
         scene = context.scene
         p = scene.mpar
         wall = adapters.wall_frame(adapters.the_wall(scene))
-        out = Path(bpy.path.abspath(self.directory)) if self.directory else _out_dir(context) / "rig"
+        out = (
+            _output_dir(self.directory, "camera frame folder")
+            if self.directory
+            else _out_dir(context) / "rig"
+        )
         if p.projector_image_path:
-            path = bpy.path.abspath(p.projector_image_path)
+            path = str(_input_file(p.projector_image_path, "projector frame image"))
             frame = cv2.imread(path, cv2.IMREAD_COLOR)
             if frame is None:
                 raise core.ConfigError(f"cannot read the projector frame image {path}")

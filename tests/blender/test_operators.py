@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import cv2
@@ -54,9 +55,22 @@ def snapshot(sc) -> dict:
     }
 
 
-def expect_error(op, match: str, **kw):
-    with pytest.raises(RuntimeError, match=match):
+#: An exception's class name in a report means a traceback or an unhandled error leaked into it.
+EXCEPTION_NAME = re.compile(r"\b[A-Z][A-Za-z]*(Error|Exception|Warning)\b|Traceback")
+
+
+def expect_error(op, match: str, **kw) -> str:
+    """``op(**kw)`` ends in exactly one ERROR report, one line matching ``match``, with no
+    traceback and no exception class name in it; returns the message."""
+    with pytest.raises(RuntimeError) as info:
         op(**kw)
+    text = str(info.value).strip()
+    assert len(text.splitlines()) == 1, text
+    assert text.startswith("Error: "), text
+    message = text[len("Error: ") :]
+    assert not EXCEPTION_NAME.search(message), text
+    assert re.search(match, message), text
+    return message
 
 
 def wall_with_grid(sc, cols=3, rows=2):
@@ -244,6 +258,159 @@ def test_ifc_that_fails_to_load_changes_nothing(scene, tmp_path):
     assert not bpy.ops.mpar.compute_silhouettes.poll()  # still no elements
 
 
+# -- the bad-input table: every case one ERROR report line, no traceback, the scene unchanged -----
+
+
+def _duplex(sc, shared):
+    sc.mpar.ifc_path = str(shared / "Duplex_A_20110907.ifc")
+
+
+def _grid(sc, _shared):
+    wall_with_grid(sc, 2, 1)
+
+
+def _grid_rig(sc, _shared):
+    wall_with_grid(sc, 2, 1)
+    bpy.ops.mpar.add_rig()
+
+
+BAD_INPUT = {
+    # name: (set-up, operator, keyword arguments (``{tmp}``: a scratch folder, ``{ifc}``: the shared IFC), message)
+    "import a missing file": (
+        None,
+        "import_ifc",
+        {"filepath": "{tmp}/missing.ifc"},
+        r"^IFC file not found: .*missing\.ifc$",
+    ),
+    "import a folder": (
+        None,
+        "import_ifc",
+        {"filepath": "{tmp}"},
+        r"is a folder; choose the IFC file inside it$",
+    ),
+    "import an empty file": (
+        None,
+        "import_ifc",
+        {"filepath": "{tmp}/empty.ifc"},
+        r"empty\.ifc: file is empty$",
+    ),
+    "import a text file": (
+        None,
+        "import_ifc",
+        {"filepath": "{tmp}/text.ifc"},
+        r"text\.ifc: not a readable IFC file",
+    ),
+    "import an architecture model": (
+        None,
+        "import_ifc",
+        {"filepath": "{ifc}/Duplex_A_20110907.ifc"},
+        r"^Duplex_A_20110907\.ifc has no elements of the classes imported \(IfcFlowSegment, .*no building services",
+    ),
+    "wall from a model with several walls": (
+        _duplex,
+        "add_wall_from_ifc",
+        {},
+        r"Duplex_A_20110907\.ifc has 57 IfcWall elements; ",
+    ),
+    "wall from an unknown GlobalId": (
+        _duplex,
+        "add_wall_from_ifc",
+        {"global_id": "nope"},
+        r"wall 'nope' not found",
+    ),
+    "layout from a missing file": (
+        None,
+        "load_layout",
+        {"filepath": "{tmp}/missing.json"},
+        r"not found: .*missing\.json$",
+    ),
+    "layout from a folder": (None, "load_layout", {"filepath": "{tmp}"}, r"is a folder"),
+    "layout that is not JSON": (None, "load_layout", {"filepath": "{tmp}/text.ifc"}, r"is not valid JSON"),
+    "tag sheet into a file": (
+        _grid,
+        "print_tag_sheet",
+        {"directory": "{tmp}/text.ifc"},
+        r"text\.ifc is a file, not a folder",
+    ),
+    "scene export to a folder": (
+        _grid,
+        "export_scene",
+        {"filepath": "{tmp}"},
+        r"is a folder; give a file name for the scene file$",
+    ),
+    "scene export under a file": (
+        _grid,
+        "export_scene",
+        {"filepath": "{tmp}/text.ifc/s.json"},
+        r"text\.ifc is a file, not a folder",
+    ),
+    "rig frames into a file": (
+        _grid_rig,
+        "simulate_rig",
+        {"directory": "{tmp}/text.ifc"},
+        r"is a file, not a folder",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_INPUT))
+def test_bad_input_is_one_report_line(scene, tmp_path, request, case):
+    setup, op, kw, match = BAD_INPUT[case]
+    shared = None
+    if "{ifc}" in str(kw) or setup is _duplex:
+        shared = request.getfixturevalue("shared_ifc")
+    (tmp_path / "empty.ifc").write_bytes(b"")
+    (tmp_path / "text.ifc").write_text("this is not STEP\n")
+    if setup is not None:
+        setup(scene, shared)
+    kw = {k: v.format(tmp=tmp_path, ifc=shared) for k, v in kw.items()}
+    before = snapshot(scene)
+    expect_error(getattr(bpy.ops.mpar, op), match, **kw)
+    assert snapshot(scene) == before
+
+
+class _RaisesBug(bpy.types.Operator):
+    """Not MPAR: an operator whose execute has a bug, to show the check sees a traceback."""
+
+    bl_idname = "mpar_test.raises_bug"
+    bl_label = "Raises"
+
+    def execute(self, context):
+        return {}["missing"]
+
+
+def test_the_check_sees_a_traceback(scene):
+    """A traceback whose quoted source line holds the expected words still fails the check."""
+    bpy.utils.register_class(_RaisesBug)
+    try:
+        with pytest.raises(AssertionError, match="Traceback"):
+            expect_error(bpy.ops.mpar_test.raises_bug, "missing")
+    finally:
+        bpy.utils.unregister_class(_RaisesBug)
+
+
+def test_a_bug_is_one_line_too(scene):
+    """An unexpected exception inside an MPAR operator: one line naming the operator (the
+    traceback goes to the console), CANCELLED."""
+
+    class Bug(operators.ops.MparOperatorMixin, bpy.types.Operator):
+        bl_idname = "mpar_test.bug"
+        bl_label = "Bug"
+
+        def run(self, context):
+            return {}["missing"]
+
+    bpy.utils.register_class(Bug)
+    try:
+        with pytest.raises(RuntimeError) as info:
+            bpy.ops.mpar_test.bug()
+        text = str(info.value).strip()
+        assert text.splitlines() == [text] and "Traceback" not in text
+        assert "Error: Bug failed unexpectedly (KeyError: 'missing'); see the system console" in text
+    finally:
+        bpy.utils.unregister_class(Bug)
+
+
 def test_import_ifc_keeps_metadata(scene):
     pytest.importorskip("mpar_addon.bim.model")
     ifc = ROOT_SHARED / "ifc" / "1269--Project_IfcDuctFitting.ifc"
@@ -262,7 +429,6 @@ def test_import_ifc_keeps_metadata(scene):
 def test_worker_reads_a_blend(scene, tmp_path):
     """``python run_projection.py scene.blend``: the worker reads wall, tags, rig and overlay from
     a .blend this test builds (the bpy module form), and a missing .blend is one line, exit 2."""
-    import re
     import subprocess
     import sys
 
