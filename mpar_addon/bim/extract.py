@@ -13,8 +13,11 @@ boxes reaches its own keeps that mesh (subtracting a disjoint solid changes noth
 openings of straight-edged extrusions (walls, slabs) are subtracted by ifcopenshell's
 ``manifold`` mesh-boolean kernel, checked for plausibility; everything else takes the
 ordinary pass.  On Duplex_A the meshes equal the ordinary pass's to 0.0001 mm in bounding
-box and 0.0001 % in area, in half the time.  An element whose geometry fails comes back with
-the reason.  A worker that crashes (a segfault in a geometry kernel) has its unfinished chunk
+box and 0.0001 % in area, in half the time.  No pass keeps a result that is not a mesh (empty,
+NaN, face indices beyond the vertices: :func:`_mesh_ok`); what the ordinary pass's kernel leaves
+that way gets a last pass with ifcopenshell's default kernel, :data:`DEFAULT_KERNEL` (cgal-simple
+gives walls with openings empty), so an element the default iterator shapes is never lost.  An
+element whose geometry still fails comes back with the default kernel's reason.  A worker that crashes (a segfault in a geometry kernel) has its unfinished chunk
 retried once with plain OpenCASCADE in a new worker, then reported as failed; a crash in the
 calling process's own share is not caught (as with ``processes=1``).
 
@@ -37,11 +40,20 @@ import numpy as np
 
 from ..errors import IfcError
 
-__all__ = ["MIN_PARALLEL", "ProgressCallback", "default_kernel", "check_kernel", "extract_meshes"]
+__all__ = [
+    "DEFAULT_KERNEL",
+    "MIN_PARALLEL",
+    "ProgressCallback",
+    "default_kernel",
+    "check_kernel",
+    "extract_meshes",
+]
 
 ProgressCallback = Callable[[int, int], None]
 #: Below this many elements, geometry runs in the calling process (see :func:`extract_meshes`).
 MIN_PARALLEL = 24
+#: ifcopenshell's own default geometry library: what its iterator shapes, the loader never loses.
+DEFAULT_KERNEL = "opencascade"
 
 
 def default_kernel() -> str:
@@ -155,9 +167,22 @@ def _volume_m3(verts: bytes, faces: bytes) -> float:
     return abs(float(np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2])).sum()) / 6.0)
 
 
+def _mesh_ok(verts: bytes, faces: bytes) -> bool:
+    """Is this a mesh at all: triangles, finite vertices, every face index a vertex?
+
+    A kernel that fails quietly gives an empty buffer (cgal-simple on a wall with openings),
+    one that goes wrong can give NaN; neither is kept, the next pass decides.
+    """
+    if not faces or not verts or len(verts) % 24 or len(faces) % 12:
+        return False
+    v = np.frombuffer(verts, dtype=np.float64)
+    fa = np.frombuffer(faces, dtype=np.int32)
+    return bool(np.all(np.isfinite(v)) and fa.min() >= 0 and fa.max() < len(v) // 3)
+
+
 def _subtraction_plausible(whole: tuple[bytes, bytes], cut: tuple[bytes, bytes]) -> bool:
-    """Can ``cut`` be ``whole`` minus something: inside its box, not larger, not empty?"""
-    if not cut[1] or not cut[0]:
+    """Can ``cut`` be ``whole`` minus something: a mesh, inside its box, not larger, not empty?"""
+    if not _mesh_ok(*cut):
         return False
     lo, hi = _box(whole[0])
     clo, chi = _box(cut[0])
@@ -267,8 +292,8 @@ def _extract_in_process(
         openings = {e.id(): ops for e in elements if (ops := _openings_of(e))}
         held: dict[int, tuple[bytes, bytes]] = {}
         for sid, vb, fb in _iterate(f, elements, plain, fast):
-            if not fb:
-                continue  # nothing from the first pass: the ordinary pass decides
+            if not _mesh_ok(vb, fb):
+                continue  # nothing usable from the first pass: the ordinary pass decides
             if sid in openings:
                 held[sid] = (vb, fb)
             else:
@@ -307,44 +332,40 @@ def _extract_in_process(
         times.update(first=t1 - t_open, openings=t2 - t1, booleans=time.perf_counter() - t2)
     t3 = time.perf_counter()
     for sid, vb, fb in _iterate(f, ordinary, settings, kernel):
-        out.add(sid, vb, fb)
+        if _mesh_ok(vb, fb):
+            out.add(sid, vb, fb)
     out.flush()
-    times["ordinary"] = time.perf_counter() - t3
-    for e in ordinary:
+    t4 = time.perf_counter()
+    times["ordinary"] = t4 - t3
+    rest = [e for e in ordinary if e.id() not in out.done]
+    if rest and kernel != DEFAULT_KERNEL:
+        # What another kernel left empty or failed on, ifcopenshell's default kernel may shape:
+        # the loader never loses an element the default iterator shapes.
+        for sid, vb, fb in _iterate(f, rest, settings, DEFAULT_KERNEL):
+            if _mesh_ok(vb, fb):
+                out.add(sid, vb, fb)
+        out.flush()
+        times["default_kernel"] = time.perf_counter() - t4
+    for e in rest:
         if e.id() in out.done:
             continue
-        shape, reason = _retry_or_reason(e, settings, kernel)
+        shape, reason = _shape_or_reason(e, settings)
         if shape is not None:
-            out.add(e.id(), bytes(shape.geometry.verts_buffer), bytes(shape.geometry.faces_buffer))
+            out.add(e.id(), *shape)
             out.flush()
         else:
             emit(("skip", e.id(), reason))
     return times
 
 
-def _retry_or_reason(element, settings, kernel: str):
-    """An element the iterator gave no shape for: ``(shape, None)`` if plain OpenCASCADE can
-    make one after all, else ``(None, reason)`` with the kernel's own error message."""
-    import ifcopenshell.geom
-
-    reason = _failure_reason(element, settings, kernel)
-    if kernel != "opencascade" and reason.startswith("geometry failed"):
-        try:
-            shape = ifcopenshell.geom.create_shape(settings, element, geometry_library="opencascade")
-            if shape is not None and len(shape.geometry.faces):
-                return shape, None
-        except Exception:
-            pass
-    return None, reason
-
-
-def _failure_reason(element, settings, kernel: str) -> str:
-    """Why the iterator gave no shape: ask ``create_shape`` for its error message."""
+def _shape_or_reason(element, settings) -> tuple[tuple[bytes, bytes] | None, str | None]:
+    """An element no iterator pass gave a mesh for: ``((verts, faces), None)`` if the default
+    kernel's ``create_shape`` makes one after all, else ``(None, reason)`` with its own error."""
     import ifcopenshell.geom
 
     rep = element.Representation
     if rep is None:
-        return "no representation"
+        return None, "no representation"
     reps = [r for r in rep.Representations or () if r.ContextOfItems is not None]
     if not any(
         getattr(r.ContextOfItems, "ContextType", None) in ("Model", None)
@@ -352,16 +373,19 @@ def _failure_reason(element, settings, kernel: str) -> str:
         not in ("Axis", "FootPrint", "Box", "Annotation", "Profile")
         for r in reps
     ):
-        return "no 3D body representation"
+        return None, "no 3D body representation"
     try:
-        shape = ifcopenshell.geom.create_shape(settings, element, geometry_library=kernel)
+        shape = ifcopenshell.geom.create_shape(settings, element, geometry_library=DEFAULT_KERNEL)
     except Exception as e:  # the kernel's message is the reason
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         msg = msg.split(" Product: ")[0].rstrip(".")  # the product is named by the caller anyway
-        return f"geometry failed: {msg}"
+        return None, f"geometry failed: {msg}"
     if shape is None or not len(shape.geometry.faces):
-        return "geometry is empty"
-    return "the iterator produced no shape"
+        return None, "geometry is empty"
+    mesh = bytes(shape.geometry.verts_buffer), bytes(shape.geometry.faces_buffer)
+    if not _mesh_ok(*mesh):
+        return None, "geometry has NaN or bad face indices"
+    return mesh, None
 
 
 #: Tests only: a worker running this kernel kills itself (SIGSEGV) after its first batch, as a

@@ -131,3 +131,101 @@ def test_parallel_equals_single_process_on_a_real_file(duplex_fast_and_ordinary)
     for a, b in zip(fast.elements, two.elements, strict=True):
         np.testing.assert_array_equal(a.vertices_m, b.vertices_m)
         np.testing.assert_array_equal(a.faces, b.faces)
+
+
+# -- no element lost: what ifcopenshell's default iterator shapes, the loader loads ----------------
+
+
+def default_iterator_shapes(f, elements) -> set[str]:
+    """GlobalIds of ``elements`` that ifcopenshell's iterator, with its default kernel, gives a
+    non-empty mesh for (world coordinates, openings subtracted): the reference."""
+    import ifcopenshell.geom
+
+    settings = ifcopenshell.geom.settings()
+    settings.set("use-world-coords", True)
+    shaped: set[str] = set()
+    it = ifcopenshell.geom.iterator(settings, f, 1, include=list(elements))
+    if it.initialize():
+        while True:
+            shape = it.get()
+            if len(shape.geometry.faces):
+                shaped.add(f.by_id(int(shape.id)).GlobalId)
+            if not it.next():
+                break
+    return shaped
+
+
+def walls_with_openings(path: Path) -> Path:
+    from tests.bim import ifc_builder as b
+
+    f, body, storey = b.new_model()
+    w = b.add_wall(f, body, storey, "W door window")
+    b.add_opening(f, body, w, 0.5, 0.0, 0.9, 2.1, filling="IfcDoor")
+    b.add_opening(f, body, w, 2.0, 1.0, 1.2, 1.0, filling="IfcWindow")
+    w = b.add_wall(f, body, storey, "W window", at_m=(0.0, 3.0, 0.0))
+    b.add_opening(f, body, w, 1.0, 1.0, 1.0, 1.0, filling="IfcWindow")
+    b.add_wall(f, body, storey, "W plain", at_m=(0.0, 6.0, 0.0))
+    f.write(str(path))
+    return path
+
+
+def test_an_empty_result_of_the_fast_kernel_goes_to_the_default_kernel(tmp_path):
+    """cgal-simple meshes a wall with openings as nothing (no error, an empty buffer); with it as
+    the kernel every pass but the last gives the walls empty, and the last, ifcopenshell's default
+    kernel, shapes them: the same elements and solids as the default iterator."""
+    import mpar_addon.bim.extract as extract
+
+    path = walls_with_openings(tmp_path / "walls.ifc")
+    f = open_ifc(path)
+    holed = [w for w in f.by_type("IfcWall") if w.HasOpenings]
+    settings = extract._geom_settings()
+    # the premise: the chosen kernel really gives these walls nothing
+    assert [fb for _, _, fb in extract._iterate(f, holed, settings, "cgal-simple")] == [b"", b""]
+    elements, *_ = select_elements(f, ["IfcElement"])
+    for kernel in ("cgal-simple", None):
+        m = load_model(path, classes=["IfcElement"], processes=1, kernel=kernel)
+        assert {e.info.global_id for e in m.elements} == default_iterator_shapes(f, elements)
+        assert sorted(e.info.name for e in m.elements) == ["W door window", "W plain", "W window"]
+        assert sorted((s.name, s.reason) for s in m.skipped) == [
+            ("W door window door", "no representation"),
+            ("W door window window", "no representation"),
+            ("W window window", "no representation"),
+        ]
+        door_window = next(e for e in m.elements if e.info.name == "W door window")
+        # the openings are cut: 4 m x 3 m x 0.2 m less the door (0.9 x 2.1) and window (1.2 x 1.0)
+        vol = extract._volume_m3(
+            door_window.vertices_m.tobytes(), door_window.faces.astype(np.int32).tobytes()
+        )
+        assert vol == pytest.approx((12.0 - 0.9 * 2.1 - 1.2 * 1.0) * 0.2, rel=1e-6)
+    assert (
+        "pass_default_kernel"
+        in load_model(path, classes=["IfcWall"], processes=1, kernel="cgal-simple").timings_s
+    )
+
+
+def test_mesh_ok_refuses_what_is_not_a_mesh():
+    import mpar_addon.bim.extract as extract
+
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float64)
+    tri = np.array([[0, 1, 2]], np.int32)
+    assert extract._mesh_ok(v.tobytes(), tri.tobytes())
+    assert not extract._mesh_ok(b"", b"")
+    assert not extract._mesh_ok(v.tobytes(), b"")
+    assert not extract._mesh_ok(np.where(v == 1, np.nan, v).tobytes(), tri.tobytes())  # NaN
+    assert not extract._mesh_ok(v.tobytes(), np.array([[0, 1, 3]], np.int32).tobytes())  # index 3 of 3
+    assert not extract._mesh_ok(v.tobytes(), np.array([[0, -1, 2]], np.int32).tobytes())
+
+
+def test_every_shared_model_loads_what_the_default_iterator_shapes(shared_ifc):
+    """On every shared model, every element (``IfcElement``): loaded == shaped by ifcopenshell's
+    default iterator, and every other selected element is skipped with a reason."""
+    files = sorted(shared_ifc.glob("*.ifc"))
+    assert files
+    for path in files:
+        m = load_model(path, classes=["IfcElement"], processes=1)
+        elements, *_ = select_elements(m.file, ["IfcElement"])
+        loaded = {e.info.global_id for e in m.elements}
+        assert loaded == default_iterator_shapes(m.file, elements), path.name
+        skipped = {s.global_id: s.reason for s in m.skipped}
+        assert set(skipped) == {e.GlobalId for e in elements} - loaded, path.name
+        assert all(skipped.values()), path.name
