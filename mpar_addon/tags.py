@@ -211,6 +211,77 @@ def validate_layout(layout: TagLayout) -> None:
             )
 
 
+#: How far (mm) a tag may stand off the wall: its centre from the wall plane, and its corners
+#: beyond the wall's edges.  A few millimetres cover a tag drawn on a plane object or printed
+#: on paper a little larger than the wall mesh; a tag further off is a placement mistake.
+ON_WALL_TOLERANCE_MM = 5.0
+
+
+def quiet_zone_mm(tag: Tag) -> float:
+    """The white margin a detector needs around ``tag``'s black square: one cell, mm."""
+    return tag.size_mm / CELLS_BLACK
+
+
+def _grown(tag: Tag, margin_mm: float) -> np.ndarray:
+    return Tag(tag.id, tag.size_mm + 2.0 * margin_mm, tag.center_mm, tag.rotation_deg).corners_mm()
+
+
+def overlapping_pairs(layout: TagLayout) -> list[tuple[int, int]]:
+    """``[(id_a, id_b), ...]`` (``id_a < id_b``) of tags where one's black square reaches into
+    the other's square or quiet zone (:func:`quiet_zone_mm`) with a positive area: printed
+    that way, neither is detected reliably.  Quiet zones may share the same white paper."""
+    tags = sorted(layout.tags, key=lambda t: t.id)
+    if not tags:
+        return []
+    # Cheap reject first: centres further apart than both tags' outer radii cannot touch.
+    centres = np.array([t.center_mm for t in tags], np.float64)
+    radii = np.array([(t.size_mm / 2.0 + quiet_zone_mm(t)) * math.sqrt(2.0) for t in tags])
+    out = []
+    for i, a in enumerate(tags):
+        d = np.linalg.norm(centres[i + 1 :] - centres[i], axis=1)
+        for k in np.nonzero(d < radii[i] + radii[i + 1 :])[0]:
+            b = tags[i + 1 + int(k)]
+            for black, zone in ((a, b), (b, a)):
+                p = black.corners_mm().astype(np.float32)
+                q = _grown(zone, quiet_zone_mm(zone)).astype(np.float32)
+                area, _ = cv2.intersectConvexConvex(p, q)
+                if area > 1e-6 * black.size_mm**2:
+                    out.append((a.id, b.id))
+                    break
+    return out
+
+
+def check_tags_on_wall(
+    layout: TagLayout,
+    wall_window_mm: tuple[float, float, float, float] | None = None,
+    tolerance_mm: float = ON_WALL_TOLERANCE_MM,
+) -> None:
+    """Raise ``ConfigError`` naming the first problem of ``layout`` as tags placed on one wall:
+    two tags overlapping (:func:`overlapping_pairs`), or, with ``wall_window_mm`` = the wall's
+    face ``(x0, y0, x1, y1)`` in wall mm, a tag whose corners lie more than ``tolerance_mm``
+    beyond it.  (Duplicate and reserved ids are refused by :class:`TagLayout` itself.)"""
+    if not (math.isfinite(tolerance_mm) and tolerance_mm >= 0):
+        raise ConfigError(f"tolerance_mm must be a finite number >= 0, got {tolerance_mm}")
+    if wall_window_mm is not None:
+        x0, y0, x1, y1 = (float(v) for v in wall_window_mm)
+        if not (x1 > x0 and y1 > y0):
+            raise ConfigError(f"the wall's face {wall_window_mm} mm has no area")
+        for t in sorted(layout.tags, key=lambda t: t.id):
+            c = t.corners_mm()
+            lo, hi = c.min(axis=0), c.max(axis=0)
+            beyond = max(x0 - lo[0], y0 - lo[1], hi[0] - x1, hi[1] - y1)
+            if beyond > tolerance_mm:
+                raise ConfigError(
+                    f"tag {t.id} at ({t.center_mm[0]:.0f}, {t.center_mm[1]:.0f}) mm is {beyond:.0f} mm off the wall "
+                    f"(the wall's face is {x0:.0f}..{x1:.0f} x {y0:.0f}..{y1:.0f} mm; tolerance {tolerance_mm:g} mm)"
+                )
+    pairs = overlapping_pairs(layout)
+    if pairs:
+        a, b = pairs[0]
+        more = f" (and {len(pairs) - 1} more pairs)" if len(pairs) > 1 else ""
+        raise ConfigError(f"tags {a} and {b} overlap (a tag needs a one-cell white margin){more}")
+
+
 def load_layout(path: str | Path) -> TagLayout:
     data = read_json(path, "tag layout file")
     if isinstance(data, dict) and "layout" in data and "tags" not in data:

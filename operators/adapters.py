@@ -35,6 +35,21 @@ def wall_frame(wall_obj) -> core.wall.WallFrame:
     return core.wall.WallFrame(m[:3, 3], m[:3, 0], m[:3, 2])
 
 
+def wall_window_mm(wall_obj, wall: core.wall.WallFrame | None = None) -> tuple[float, float, float, float]:
+    """The wall mesh's extent on its face, wall mm ``(x0, y0, x1, y1)`` (from its world
+    vertices, so a scaled wall object counts at its size)."""
+    wall = wall or wall_frame(wall_obj)
+    n = len(wall_obj.data.vertices)
+    if n == 0:
+        raise core.ConfigError(f"the wall {wall_obj.name!r} has no vertices")
+    co = np.empty(n * 3)
+    wall_obj.data.vertices.foreach_get("co", co)
+    m = tools.matrix(wall_obj.matrix_world)
+    xy = wall.to_wall_mm(co.reshape(n, 3) @ m[:3, :3].T + m[:3, 3])[:, :2]
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+
+
 def tags_of(scene) -> list:
     return tools.objects_with_role(scene, cv.ROLE_TAG)
 
@@ -47,16 +62,22 @@ def tag_from_object(obj, wall: core.wall.WallFrame) -> core.tags.Tag:
         raise core.ConfigError(f"tag object {obj.name!r} lacks {cv.TAG_ID} / {cv.TAG_SIZE_MM}") from None
     m = tools.matrix(obj.matrix_world)
     centre = wall.to_wall_mm(m[:3, 3][None])[0]
-    if abs(centre[2]) > 5.0:
-        raise core.ConfigError(f"tag {tag_id} ({obj.name!r}) is {centre[2]:.0f} mm off the wall face")
+    if abs(centre[2]) > core.tags.ON_WALL_TOLERANCE_MM:
+        raise core.ConfigError(
+            f"tag {tag_id} ({obj.name!r}) is {centre[2]:.0f} mm off the wall plane "
+            f"(tolerance {core.tags.ON_WALL_TOLERANCE_MM:g} mm)"
+        )
     x_wall = wall.wall_from_world[:3, :3] @ m[:3, 0]
     rotation = math.degrees(math.atan2(x_wall[1], x_wall[0]))
     return core.tags.Tag(tag_id, size, (float(centre[0]), float(centre[1])), round(rotation, 9))
 
 
 def tag_layout(scene, wall: core.wall.WallFrame | None = None) -> core.tags.TagLayout:
-    """The layout of every tag anchor; a wall without tags or a duplicated id is an error."""
-    wall = wall or wall_frame(the_wall(scene))
+    """The layout of every tag anchor.  Errors: a wall without tags, a duplicated id, a tag off
+    the wall (its plane or its face, beyond ``mpar_addon.tags.ON_WALL_TOLERANCE_MM``), two tags
+    overlapping (:func:`mpar_addon.tags.check_tags_on_wall`)."""
+    wall_obj = the_wall(scene)
+    wall = wall or wall_frame(wall_obj)
     objs = tags_of(scene)
     if not objs:
         raise core.ConfigError("the wall has no tags (add a tag grid with MPAR > Tag Grid)")
@@ -70,7 +91,9 @@ def tag_layout(scene, wall: core.wall.WallFrame | None = None) -> core.tags.TagL
             raise core.ConfigError(f"tag id {i} is used twice ({ids[i]!r} and {o.name!r})")
         ids[i] = o.name
     tags = sorted((tag_from_object(o, wall) for o in objs), key=lambda t: t.id)
-    return core.tags.TagLayout(tags, families.pop())
+    layout = core.tags.TagLayout(tags, families.pop())
+    core.tags.check_tags_on_wall(layout, wall_window_mm(wall_obj, wall))
+    return layout
 
 
 def the_rig(scene):

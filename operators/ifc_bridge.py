@@ -98,16 +98,6 @@ def element_meshes(scene) -> list:
     return out
 
 
-def wall_window_mm(wall_obj) -> tuple[float, float, float, float]:
-    """The wall mesh's extent on its face, wall mm ``(x0, y0, x1, y1)`` (its local frame x 1000)."""
-    n = len(wall_obj.data.vertices)
-    co = np.empty(n * 3)
-    wall_obj.data.vertices.foreach_get("co", co)
-    xy = co.reshape(n, 3)[:, :2] * 1000.0
-    lo, hi = xy.min(axis=0), xy.max(axis=0)
-    return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
-
-
 def silhouettes(scene, wall_obj, eye_mm: np.ndarray | None, max_depth_mm: float):
     """``[(meta, [(N, 2) wall-mm outline, ...]), ...]`` of the element objects behind the wall
     object's face (inside its extent): orthographic when ``eye_mm`` is None, else as seen from
@@ -116,7 +106,9 @@ def silhouettes(scene, wall_obj, eye_mm: np.ndarray | None, max_depth_mm: float)
     if not meshes:
         raise core.ConfigError("no IFC elements in the scene (import an IFC first)")
     wall = adapters.wall_frame(wall_obj)
-    ws = core.bim_wall_scene().WallScene.build(meshes, wall, window_mm=wall_window_mm(wall_obj))
+    ws = core.bim_wall_scene().WallScene.build(
+        meshes, wall, window_mm=adapters.wall_window_mm(wall_obj, wall)
+    )
     result = core.bim_silhouettes().silhouettes(ws, eye_mm=eye_mm, max_depth_mm=max_depth_mm)
     return [
         (

@@ -243,9 +243,9 @@ class MPAR_OT_load_layout(MparOperatorMixin, bpy.types.Operator):
             raise core.ConfigError(f"{path} has no tags")
         scene = context.scene
         if _has(context, cv.ROLE_WALL):
-            existing = adapters.tag_layout(scene).tags if adapters.tags_of(scene) else []
-            core.tags.TagLayout(existing + layout.tags)  # a clash with the wall's tags: refused here
+            _check_tags(scene, layout.tags)  # a clash with the wall's tags, or off it: refused here
         else:
+            core.tags.check_tags_on_wall(layout)  # overlaps in the file: refused before the wall
             data = json.loads(path.read_text())
             raw = (data.get("wall_frame") or data.get("wall")) if isinstance(data, dict) else None
             frame = core.wall.WallFrame.from_dict(raw) if isinstance(raw, dict) and "normal" in raw else None
@@ -290,10 +290,9 @@ class MPAR_OT_add_wall_from_ifc(MparOperatorMixin, bpy.types.Operator):
         return f"added the wall at the room face of {face.name or face.global_id}"
 
 
-def _add_tags(context, new_tags: list) -> list:
-    """Validate the wall's layout with ``new_tags`` added (duplicate ids, reserved ids, sizes),
-    then create them.  Nothing is created when the check fails."""
-    scene = context.scene
+def _check_tags(scene, new_tags: list) -> None:
+    """Refuse ``new_tags`` on the wall (``ConfigError``): an id the wall has, reserved or out of
+    range, a bad size, a tag off the wall's face or overlapping another (mpar_addon.tags)."""
     wall_obj = adapters.the_wall(scene)
     wall = adapters.wall_frame(wall_obj)
     existing = adapters.tag_layout(scene, wall).tags if adapters.tags_of(scene) else []
@@ -301,8 +300,16 @@ def _add_tags(context, new_tags: list) -> list:
         clash = next((e for e in existing if e.id == t.id), None)
         if clash is not None:
             raise core.ConfigError(f"tag id {t.id} is used twice: the wall already has it")
-    core.tags.TagLayout(existing + new_tags)  # ids in range, not reserved, unique, sizes valid
-    return [tools.make_tag(scene, wall_obj, t, core.tags.FAMILY) for t in new_tags]
+    layout = core.tags.TagLayout(existing + new_tags)  # ids in range, not reserved, unique, sizes valid
+    core.tags.check_tags_on_wall(layout, adapters.wall_window_mm(wall_obj, wall))
+
+
+def _add_tags(context, new_tags: list) -> list:
+    """Check the wall's layout with ``new_tags`` added (:func:`_check_tags`), then create them.
+    Nothing is created when the check fails."""
+    _check_tags(context.scene, new_tags)
+    wall_obj = adapters.the_wall(context.scene)
+    return [tools.make_tag(context.scene, wall_obj, t, core.tags.FAMILY) for t in new_tags]
 
 
 class MPAR_OT_add_tag(MparOperatorMixin, bpy.types.Operator):

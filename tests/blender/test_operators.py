@@ -120,6 +120,43 @@ def test_duplicate_tag_id_is_refused_and_changes_nothing(scene):
     expect_error(bpy.ops.mpar.export_scene, "tag id 1 is used twice", filepath="/tmp/never.json")
 
 
+def test_tags_on_tags_or_off_the_wall_are_refused(scene, tmp_path):
+    wall_with_grid(scene)  # ids 0..5 at 300..1100 x 300..700 mm
+    before = snapshot(scene)
+    scene.mpar.tag_id = 6  # a second grid with fresh ids, on the same places
+    expect_error(
+        bpy.ops.mpar.add_tag_grid,
+        r"^tags 0 and 6 overlap \(a tag needs a one-cell white margin\) \(and 5 more pairs\)$",
+    )
+    scene.cursor.location = (0.35, 0.0, 0.35)  # 50 mm from tag 0: on its quiet zone
+    expect_error(bpy.ops.mpar.add_tag, r"^tags 0 and 6 overlap")
+    scene.cursor.location = (50.0, 0.0, 1.0)  # 50 m along the wall, beyond its 4.4 m
+    expect_error(
+        bpy.ops.mpar.add_tag, r"^tag 6 at \(50000, 1000\) mm is 45660 mm off the wall \(.*tolerance 5 mm\)$"
+    )
+    assert snapshot(scene) == before
+    scene.cursor.location = (2.0, 0.0, 1.5)
+    assert bpy.ops.mpar.add_tag() == {"FINISHED"}
+    # moved off the wall or onto another tag by hand: the export refuses, naming the tag
+    tag = next(o for o in scene.objects if o.get(cv.TAG_ID) == 6)
+    tag.location.x = 30.0  # 30 m along the wall
+    bpy.context.view_layer.update()
+    expect_error(bpy.ops.mpar.export_scene, r"^tag 6 at .* off the wall", filepath=str(tmp_path / "s.json"))
+    tag.location = (
+        2.0,
+        1.5,
+        0.3,
+    )  # wall-local metres (the tags are the wall's children): 300 mm into the room
+    bpy.context.view_layer.update()
+    expect_error(
+        bpy.ops.mpar.export_scene, r"^tag 6 .* 300 mm off the wall plane", filepath=str(tmp_path / "s.json")
+    )
+    tag.location = (0.32, 0.3, cv.TAG_LIFT_M)  # 20 mm beside tag 0
+    bpy.context.view_layer.update()
+    expect_error(bpy.ops.mpar.export_scene, r"^tags 0 and 6 overlap", filepath=str(tmp_path / "s.json"))
+    assert not (tmp_path / "s.json").exists()
+
+
 def test_reserved_tag_ids_are_refused(scene):
     bpy.ops.mpar.add_wall()
     scene.mpar.tag_id = 540
