@@ -29,14 +29,85 @@ def bonsai_ifc_path() -> str | None:
         return None
 
 
-def load_model(path: str):
-    """The ``mpar_addon.bim.model.IfcModel`` of Bonsai's open project, else of ``path``.
+def load_model(path: str, classes=None, systems=None):
+    """The ``mpar_addon.bim.model.IfcModel`` of Bonsai's open project, else of ``path``:
+    ``classes`` (None: the core's defaults) and ``systems`` (None: every system) as in
+    ``mpar_addon.bim.model.load_model``.
 
-    Raises ``IfcError`` (missing, empty, truncated or unreadable file) before anything changes.
-    The geometry runs in this process: a worker process would re-run the ``__main__`` that
-    imported bpy (a script, or Blender itself), where bpy cannot start.
+    Raises ``IfcError`` (missing, empty, truncated or unreadable file, an unknown class or
+    system) before anything changes.  The geometry runs in this process: a worker process would
+    re-run the ``__main__`` that imported bpy (a script, or Blender itself), where bpy cannot start.
     """
-    return core.bim_model().load_model(bonsai_ifc_path() or path, processes=1)
+    return core.bim_model().load_model(bonsai_ifc_path() or path, classes, systems, processes=1)
+
+
+def list_contents(props, f, path: str) -> None:
+    """Fill ``props.ifc_classes`` / ``ifc_systems`` (``scene.mpar``) with what the open file
+    ``f`` holds, with counts.  For the file already listed, the choices are kept; for another,
+    the core's default classes are ticked and no system (no system ticked: every system)."""
+    contents = core.bim_model().file_contents(f)
+    same = props.ifc_contents_path == path
+    kept = {c.name: c.use for c in props.ifc_classes} if same else {}
+    kept_sys = {c.name: c.use for c in props.ifc_systems} if same else {}
+    props.ifc_classes.clear()
+    for cls, count, default in contents.classes:
+        item = props.ifc_classes.add()
+        item.name, item.label, item.count = cls, cls, count
+        item.use = kept.get(cls, default and not same)
+    props.ifc_systems.clear()
+    for gid, label, count in contents.systems:
+        item = props.ifc_systems.add()
+        item.name, item.label, item.count = gid, label, count
+        item.use = kept_sys.get(gid, False)
+    props.ifc_contents_path = path
+
+
+def chosen_classes(props, path: str) -> list[str] | None:
+    """The classes ticked in the list of ``path`` (``None``: that file is not listed).  A listed
+    file with no class ticked is a ``ConfigError``."""
+    if props.ifc_contents_path != path or not len(props.ifc_classes):
+        return None
+    classes = [c.name for c in props.ifc_classes if c.use]
+    if not classes:
+        raise core.ConfigError("no IFC class is ticked to import (IFC Model panel, Classes)")
+    return classes
+
+
+def chosen_systems(props, path: str) -> list[str] | None:
+    """The GlobalIds of the systems ticked in the list of ``path`` (``None``: every system)."""
+    if props.ifc_contents_path != path:
+        return None
+    return [c.name for c in props.ifc_systems if c.use] or None
+
+
+_WALLS: dict = {}  # (path, mtime, size) -> enum items; Blender needs the strings kept alive
+
+
+def wall_items(path: str) -> list[tuple[str, str, str]]:
+    """Enum items ``(GlobalId, name, description)`` of the file's ``IfcWall`` elements, by name,
+    after a first ``("NONE", ...)`` item; ``[]``-like (only NONE) for a file that cannot be read."""
+    import os
+
+    none = ("NONE", "Choose a wall", "The wall whose room-side face becomes the projection wall")
+    try:
+        st = os.stat(path)
+        key = (path, st.st_mtime_ns, st.st_size)
+    except OSError:
+        return [none]
+    if key not in _WALLS:
+        try:
+            f = core.bim_model().open_ifc(path)
+        except core.MparError:
+            return [none]
+        walls = sorted(f.by_type("IfcWall"), key=lambda w: ((w.Name or "").lower(), w.GlobalId))
+        names = [w.Name or "(unnamed)" for w in walls]
+        items = [none]
+        for w, name in zip(walls, names, strict=True):
+            label = f"{name} [{w.GlobalId[:8]}]" if names.count(name) > 1 else name
+            items.append((w.GlobalId, label, f"{w.is_a()} {w.GlobalId}"))
+        _WALLS.clear()
+        _WALLS[key] = items
+    return _WALLS[key]
 
 
 def nothing_loaded(model) -> str:
@@ -125,6 +196,9 @@ def wall_face(path: str, global_id: str = ""):
     if not global_id:
         walls = f.by_type("IfcWall")
         if len(walls) != 1:
-            raise core.IfcError(f"{path} has {len(walls)} IfcWall elements; give the wall's GlobalId")
+            raise core.IfcError(
+                f"{path} has {len(walls)} IfcWall elements: select the wall's object (import the class "
+                "IfcWall) or choose the wall by name"
+            )
         global_id = walls[0].GlobalId
     return core.bim_wall_face().wall_face_from_file(f, global_id)

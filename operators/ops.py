@@ -163,7 +163,19 @@ class MPAR_OT_import_ifc(MparOperatorMixin, bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     filepath: StringProperty(subtype="FILE_PATH", default="")
-    filter_glob: StringProperty(default="*.ifc", options={"HIDDEN"})
+    filter_glob: StringProperty(default="*.ifc;*.ifczip", options={"HIDDEN"})
+    classes: StringProperty(
+        name="Classes",
+        default="",
+        options={"SKIP_SAVE"},
+        description="IFC classes to import, comma-separated; empty: those ticked in the panel's list, else the building services",
+    )
+    systems: StringProperty(
+        name="Systems",
+        default="",
+        options={"SKIP_SAVE"},
+        description="Systems (names or GlobalIds), comma-separated; empty: those ticked in the panel's list, else every system",
+    )
 
     @classmethod
     def poll(cls, context):
@@ -176,19 +188,56 @@ class MPAR_OT_import_ifc(MparOperatorMixin, bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def run(self, context):
-        path = self.filepath or context.scene.mpar.ifc_path
+        props = context.scene.mpar
+        path = self.filepath or props.ifc_path
         bonsai = ifc_bridge.bonsai_ifc_path() is not None
         if not bonsai:
             path = str(_input_file(path, "IFC file", core.IfcError))
-        model = ifc_bridge.load_model(bpy.path.abspath(path))  # raises before anything changes
+        path = bpy.path.abspath(path)
+        # the operator's own lists (scripts) before the panel's ticks, before the core's defaults
+        classes = _names(self.classes) or ifc_bridge.chosen_classes(props, path)
+        systems = _names(self.systems) or ifc_bridge.chosen_systems(props, path)
+        model = ifc_bridge.load_model(path, classes, systems)  # raises before anything changes
         elements = model.elements
         if not elements:
             raise core.IfcError(ifc_bridge.nothing_loaded(model))
         tools.remove_objects(tools.objects_with_role(context.scene, cv.ROLE_IFC))
         ifc_bridge.add_element_objects(context.scene, elements)
         if path:
-            context.scene.mpar.ifc_path = path
-        return f"imported {len(elements)} IFC elements" + (" from Bonsai's open file" if bonsai else "")
+            props.ifc_path = path
+        if model.file is not None:
+            ifc_bridge.list_contents(props, model.file, path)
+        shown = ", ".join(model.classes) if len(model.classes) <= 4 else f"{len(model.classes)} classes"
+        return f"imported {len(elements)} IFC elements ({shown})" + (
+            " from Bonsai's open file" if bonsai else ""
+        )
+
+
+def _names(raw: str) -> list[str]:
+    return [n.strip() for n in raw.split(",") if n.strip()]
+
+
+class MPAR_OT_list_ifc(MparOperatorMixin, bpy.types.Operator):
+    """List the classes and systems the IFC file holds, with their element counts, to tick what
+    Import IFC loads"""
+
+    bl_idname = "mpar.list_ifc"
+    bl_label = "List Classes and Systems"
+    bl_options = {"REGISTER"}
+
+    filepath: StringProperty(subtype="FILE_PATH", default="", options={"SKIP_SAVE"})
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_needs(cls, context)
+
+    def run(self, context):
+        props = context.scene.mpar
+        path = str(_input_file(self.filepath or props.ifc_path, "IFC file", core.IfcError))
+        f = core.bim_model().open_ifc(path)
+        ifc_bridge.list_contents(props, f, path)
+        props.ifc_path = path
+        return f"{Path(path).name}: {len(props.ifc_classes)} classes, {len(props.ifc_systems)} systems"
 
 
 # -- wall, tags, rig, observers -------------------------------------------------------------------
@@ -261,15 +310,34 @@ class MPAR_OT_load_layout(MparOperatorMixin, bpy.types.Operator):
         return f"loaded {len(layout.tags)} tags from {path.name}"
 
 
+def _wall_items(self, context):
+    path = context.scene.mpar.ifc_path if context is not None and context.scene is not None else ""
+    return ifc_bridge.wall_items(bpy.path.abspath(path)) if path else ifc_bridge.wall_items("")
+
+
+def _selected_wall(context) -> str:
+    """The GlobalId of the active object when it is an imported IFC wall, else ""; an active
+    IFC element of another class is a ``ConfigError`` (the user meant it)."""
+    obj = context.active_object
+    if obj is None or obj.get(cv.ROLE) != cv.ROLE_IFC:
+        return ""
+    cls = str(obj.get(cv.IFC_CLASS, ""))
+    if not cls.startswith("IfcWall"):
+        raise core.ConfigError(f"the active object {obj.name!r} is an {cls or 'element'}, not an IfcWall")
+    return str(obj.get(cv.IFC_GLOBAL_ID, ""))
+
+
 class MPAR_OT_add_wall_from_ifc(MparOperatorMixin, bpy.types.Operator):
-    """Add the wall at the room-side face of the IFC model's wall (its only IfcWall, or the one
-    whose GlobalId is given), the size of that face"""
+    """Add the wall at the room-side face of an IfcWall of the model, the size of that face: the
+    active object if it is an imported wall, else the wall chosen by name (the file's only
+    wall needs no choice)"""
 
     bl_idname = "mpar.add_wall_from_ifc"
     bl_label = "Wall from IFC"
     bl_options = {"REGISTER", "UNDO"}
 
-    global_id: StringProperty(name="Wall GlobalId", default="")
+    wall: EnumProperty(name="Wall", items=_wall_items, description="The file's walls by name")
+    global_id: StringProperty(name="Wall GlobalId", default="", options={"SKIP_SAVE"})
 
     @classmethod
     def poll(cls, context):
@@ -280,10 +348,24 @@ class MPAR_OT_add_wall_from_ifc(MparOperatorMixin, bpy.types.Operator):
             return False
         return True
 
+    def invoke(self, context, event):
+        # The wall is known (given, selected, the only one): go; else offer the walls by name.
+        try:
+            known = bool(self.global_id or _selected_wall(context))
+        except core.MparError:
+            known = True  # execute reports it
+        if known or len(_wall_items(self, context)) <= 2:
+            return self.execute(context)
+        return context.window_manager.invoke_props_dialog(self)
+
+    def draw(self, context):
+        self.layout.prop(self, "wall")
+
     def run(self, context):
         scene = context.scene
         path = _input_file(scene.mpar.ifc_path, "IFC file", core.IfcError)
-        face = ifc_bridge.wall_face(str(path), self.global_id)
+        wall = self.global_id or _selected_wall(context) or (self.wall if self.wall != "NONE" else "")
+        face = ifc_bridge.wall_face(str(path), wall)
         obj = tools.make_wall(scene, face.length_mm / 1000.0, face.height_mm / 1000.0, (0.0, 0.0, 0.0), 0.0)
         obj.matrix_world = tools.to_blender_matrix(tools.wall_object_matrix(face.frame))
         obj["ifc_global_id"] = face.global_id
@@ -664,6 +746,7 @@ class MPAR_OT_simulate_rig(MparOperatorMixin, bpy.types.Operator):
 
 CLASSES = (
     MPAR_OT_import_ifc,
+    MPAR_OT_list_ifc,
     MPAR_OT_add_wall,
     MPAR_OT_load_layout,
     MPAR_OT_add_wall_from_ifc,

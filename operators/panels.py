@@ -53,7 +53,18 @@ class MPAR_PT_ifc(_MparPanel, bpy.types.Panel):
         p = context.scene.mpar
         col = self.layout.column(align=True)
         col.prop(p, "ifc_path", text="")
+        col.operator("mpar.list_ifc", icon="OUTLINER")
+        if len(p.ifc_classes):
+            box = col.box().column(align=True)
+            box.label(text="Classes")
+            for item in p.ifc_classes:
+                box.prop(item, "use", text=f"{item.label} ({item.count})")
+            if len(p.ifc_systems):
+                box.label(text="Systems (none ticked: all)")
+                for item in p.ifc_systems:
+                    box.prop(item, "use", text=f"{item.label} ({item.count})")
         col.operator("mpar.import_ifc", icon="IMPORT")
+        col.operator("mpar.add_wall_from_ifc", icon="MOD_BUILD")
         col.separator()
         col.prop(p, "silhouette_mode", expand=True)
         col.prop(p, "observer")

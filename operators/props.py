@@ -6,13 +6,30 @@ extension registered.
 """
 
 import bpy
-from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
+from bpy.props import (
+    BoolProperty,
+    CollectionProperty,
+    EnumProperty,
+    FloatProperty,
+    IntProperty,
+    PointerProperty,
+    StringProperty,
+)
 
 from . import conventions as cv
 
 
 def _is_observer(_self, obj):
     return obj.get(cv.ROLE) == cv.ROLE_OBSERVER
+
+
+class MparIfcChoice(bpy.types.PropertyGroup):
+    """One class or system of the IFC file, to import or not (``name``: the IFC class, or the
+    system's GlobalId; ``label``: what the list shows)."""
+
+    label: StringProperty(name="Label")
+    count: IntProperty(name="Elements", min=0)
+    use: BoolProperty(name="Import", default=False)
 
 
 class MparSceneProps(bpy.types.PropertyGroup):
@@ -31,6 +48,11 @@ class MparSceneProps(bpy.types.PropertyGroup):
     grid_origin_y_mm: FloatProperty(name="First Y (mm)", default=300.0)
     # IFC and silhouettes
     ifc_path: StringProperty(name="IFC File", subtype="FILE_PATH", default="")
+    ifc_classes: CollectionProperty(type=MparIfcChoice, name="IFC Classes")
+    ifc_systems: CollectionProperty(type=MparIfcChoice, name="IFC Systems")
+    ifc_contents_path: StringProperty(
+        name="Listed IFC File", default="", description="The file the class and system lists are of"
+    )
     silhouette_mode: EnumProperty(
         name="Silhouettes",
         items=[
@@ -70,7 +92,7 @@ class MparSceneProps(bpy.types.PropertyGroup):
     )
 
 
-CLASSES = (MparSceneProps,)
+CLASSES = (MparIfcChoice, MparSceneProps)
 
 
 def register_props():

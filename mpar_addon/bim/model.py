@@ -51,6 +51,8 @@ __all__ = [
     "open_ifc",
     "check_classes",
     "select_elements",
+    "FileContents",
+    "file_contents",
     "element_info",
     "load_model",
 ]
@@ -387,6 +389,48 @@ def _systems_of(element) -> tuple[SystemRef, ...]:
             )
         )
     return tuple(out)
+
+
+@dataclass(frozen=True)
+class FileContents:
+    """What an IFC file holds to choose from before loading it.
+
+    ``classes``: ``(ifc_class, count, default)`` per concrete class of its elements
+    (``IfcElement`` subtypes, openings and virtual elements left out, each counted once under its
+    own class), ``default`` when :data:`DEFAULT_CLASSES` includes it; by count, then name.
+    ``systems``: ``(global_id, label, count)`` per system (``IfcSystem`` and subtypes, zones
+    left out) with the elements grouped in it, by label.
+    """
+
+    classes: tuple[tuple[str, int, bool], ...]
+    systems: tuple[tuple[str, str, int], ...]
+
+
+def file_contents(f) -> FileContents:
+    """:class:`FileContents` of the open ``ifcopenshell.file`` ``f`` (metadata only, no geometry)."""
+    counts: dict[str, int] = {}
+    default: dict[str, bool] = {}
+    for e in f.by_type("IfcElement"):
+        if any(e.is_a(n) for n in NEVER_LOADED):
+            continue
+        cls = e.is_a()
+        counts[cls] = counts.get(cls, 0) + 1
+        if cls not in default:
+            default[cls] = any(e.is_a(d) for d in DEFAULT_CLASSES)
+    classes = tuple(sorted(((c, n, default[c]) for c, n in counts.items()), key=lambda x: (-x[1], x[0])))
+    systems = []
+    for s in f.by_type("IfcSystem"):
+        if s.is_a("IfcZone"):
+            continue
+        members = {
+            o.id()
+            for rel in getattr(s, "IsGroupedBy", None) or ()
+            for o in rel.RelatedObjects or ()
+            if o.is_a("IfcElement")
+        }
+        ref = SystemRef(s.GlobalId, s.Name or "", s.is_a(), getattr(s, "PredefinedType", None))
+        systems.append((s.GlobalId, ref.label, len(members)))
+    return FileContents(classes, tuple(sorted(systems, key=lambda x: (x[1].lower(), x[0]))))
 
 
 def select_elements(f, classes: Sequence[str] | None = None, systems: Sequence[str] | None = None):

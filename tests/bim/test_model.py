@@ -277,3 +277,27 @@ def test_copy_of_real_file_not_in_repository():
     # the real models are read from ../shared/ifc; none may be copied into the repository
     names = {p.name for p in REPO.rglob("*.ifc") if ".venv" not in p.parts}
     assert not names & set(REAL_FILES)
+
+
+def test_file_contents_lists_classes_and_systems(tmp_path):
+    from mpar_addon.bim.model import file_contents
+    from tests.bim import ifc_builder as b
+
+    f, body, storey = b.new_model()
+    for i in range(3):
+        w = b.add_wall(f, body, storey, f"W{i}", at_m=(0.0, 3.0 * i, 0.0))
+    b.add_opening(f, body, w, 1.0, 0.0, 0.9, 2.1, filling="IfcDoor")
+    b.add_opening(f, body, w, 2.5, 1.0, 1.0, 1.0, filling="IfcWindow")
+    pipe = f.createIfcPipeSegment(ifcopenshell.guid.new(), None, "pipe")
+    system = f.createIfcDistributionSystem(ifcopenshell.guid.new(), None, "Cold water")
+    f.createIfcRelAssignsToGroup(ifcopenshell.guid.new(), None, None, None, [pipe, w], None, system)
+    c = file_contents(f)
+    # openings are not listed; by count, then name; default = a building-services class
+    assert c.classes == (
+        ("IfcWall", 3, False),
+        ("IfcDoor", 1, False),
+        ("IfcPipeSegment", 1, True),
+        ("IfcWindow", 1, False),
+    )
+    assert c.systems == ((system.GlobalId, "Cold water", 2),)
+    assert file_contents(ifcopenshell.file(schema="IFC4")) == type(c)((), ())

@@ -347,7 +347,7 @@ BAD_INPUT = {
         _duplex,
         "add_wall_from_ifc",
         {},
-        r"Duplex_A_20110907\.ifc has 57 IfcWall elements; ",
+        r"Duplex_A_20110907\.ifc has 57 IfcWall elements: select the wall's object .* or choose the wall by name$",
     ),
     "wall from an unknown GlobalId": (
         _duplex,
@@ -501,3 +501,81 @@ def test_worker_reads_a_blend(scene, tmp_path):
     assert (
         res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1 and ".blend" in res.stderr.lower()
     ), res.stderr
+
+
+# -- choosing what to import, and which wall ------------------------------------------------------
+
+
+def test_import_chooses_classes_and_systems(scene, shared_ifc):
+    duplex = str(shared_ifc / "Duplex_A_20110907.ifc")
+    assert bpy.ops.mpar.list_ifc(filepath=duplex) == {"FINISHED"}
+    listed = {c.name: (c.count, c.use) for c in scene.mpar.ifc_classes}
+    assert listed["IfcWallStandardCase"] == (56, False) and listed["IfcDoor"] == (14, False)
+    assert not any(use for _, use in listed.values())  # no building services in it: nothing ticked
+    expect_error(bpy.ops.mpar.import_ifc, r"^no IFC class is ticked to import", filepath=duplex)
+    scene.mpar.ifc_classes["IfcDoor"].use = True
+    assert bpy.ops.mpar.import_ifc(filepath=duplex) == {"FINISHED"}
+    objs = tools.objects_with_role(scene, cv.ROLE_IFC)
+    assert len(objs) == 14 and {o[cv.IFC_CLASS] for o in objs} == {"IfcDoor"}
+    assert scene.mpar.ifc_classes["IfcDoor"].use  # the choice survives the import
+    # the operator's own list wins over the panel's (for scripts); an unknown class is one line
+    assert bpy.ops.mpar.import_ifc(filepath=duplex, classes="IfcWall, IfcSlab") == {"FINISHED"}
+    assert {o[cv.IFC_CLASS] for o in tools.objects_with_role(scene, cv.ROLE_IFC)} == {
+        "IfcWall",
+        "IfcWallStandardCase",
+        "IfcSlab",
+    }
+    expect_error(
+        bpy.ops.mpar.import_ifc,
+        r"^class 'IfcNope' does not exist in schema IFC2X3",
+        filepath=duplex,
+        classes="IfcNope",
+    )
+    # systems: the HVAC model's flue system, 3 elements, 2 of them in the default classes
+    hvac = str(shared_ifc / "PCERT_Building-Hvac.ifc")
+    assert bpy.ops.mpar.import_ifc(filepath=hvac) == {"FINISHED"}  # a new file: the default classes ticked
+    assert len(tools.objects_with_role(scene, cv.ROLE_IFC)) == 5
+    ticked = {c.name for c in scene.mpar.ifc_classes if c.use}
+    assert ticked == {"IfcAirTerminal", "IfcBuildingElementProxy", "IfcDuctSegment"}
+    (flue,) = scene.mpar.ifc_systems
+    assert (flue.label, flue.count, flue.use) == ("house - chimney flue", 3, False)
+    flue.use = True
+    assert bpy.ops.mpar.import_ifc(filepath=hvac) == {"FINISHED"}
+    objs = tools.objects_with_role(scene, cv.ROLE_IFC)
+    assert objs and all(o[cv.IFC_SYSTEM] == "house - chimney flue" for o in objs)
+    assert len(objs) < 5
+
+
+def test_wall_from_ifc_uses_the_selected_wall_or_one_by_name(scene, shared_ifc):
+    duplex = str(shared_ifc / "Duplex_A_20110907.ifc")
+    import ifcopenshell
+
+    f = ifcopenshell.open(duplex)
+    assert bpy.ops.mpar.import_ifc(filepath=duplex, classes="IfcWall") == {"FINISHED"}
+    walls = tools.objects_with_role(scene, cv.ROLE_IFC)
+    target = max(walls, key=lambda o: o.dimensions.x * o.dimensions.z + o.dimensions.y * o.dimensions.z)
+    bpy.context.view_layer.objects.active = target
+    assert bpy.ops.mpar.add_wall_from_ifc() == {"FINISHED"}
+    wall = adapters.the_wall(scene)
+    assert wall["ifc_global_id"] == target[cv.IFC_GLOBAL_ID]
+    # by name from the file's list, with nothing selected
+    tools.remove_objects([wall])
+    bpy.context.view_layer.objects.active = None
+    from operators import ifc_bridge
+
+    items = ifc_bridge.wall_items(duplex)
+    assert items[0][0] == "NONE" and len(items) == 58
+    named = next(w for w in f.by_type("IfcWall") if w.GlobalId != target[cv.IFC_GLOBAL_ID] and w.Name)
+    label = next(i[1] for i in items if i[0] == named.GlobalId)
+    assert label.startswith(named.Name)
+    assert bpy.ops.mpar.add_wall_from_ifc(wall=named.GlobalId) == {"FINISHED"}
+    assert adapters.the_wall(scene)["ifc_global_id"] == named.GlobalId
+    # an active IFC element that is not a wall is refused, naming it
+    tools.remove_objects([adapters.the_wall(scene)])
+    assert bpy.ops.mpar.import_ifc(filepath=duplex, classes="IfcDoor") == {"FINISHED"}
+    door = tools.objects_with_role(scene, cv.ROLE_IFC)[0]
+    bpy.context.view_layer.objects.active = door
+    expect_error(
+        bpy.ops.mpar.add_wall_from_ifc,
+        rf"^the active object '{re.escape(door.name)}' is an IfcDoor, not an IfcWall$",
+    )
