@@ -46,6 +46,7 @@ __all__ = [
     "bim_wall_face",
     "bim_wall_scene",
     "bim_silhouettes",
+    "bim_provenance",
     "scene",
     "session",
     "sim_rig",
@@ -102,6 +103,18 @@ def bim_silhouettes():
     except ImportError as e:
         raise _unavailable("the silhouette core", "bim.silhouettes", e) from None
     return silhouettes
+
+
+def bim_provenance():
+    """``mpar_addon.bim.provenance``: digests of what derived content came from."""
+    try:
+        if IN_EXTENSION:
+            from ..mpar_addon.bim import provenance
+        else:
+            from mpar_addon.bim import provenance
+    except ImportError as e:
+        raise _unavailable("the provenance core", "bim.provenance", e) from None
+    return provenance
 
 
 def scene():

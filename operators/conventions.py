@@ -36,6 +36,10 @@ OVERLAY_COLOR = "mpar_color"  # "#rrggbb"
 OVERLAY_WIDTH_MM = "mpar_width_mm"
 OVERLAY_KIND = "mpar_kind"  # "orthographic" | "observer"
 OVERLAY_EYE_MM = "mpar_eye_mm"  # JSON [x, y, z] for observer silhouettes
+OVERLAY_OBSERVER = "mpar_observer"  # the observer object's name, for observer silhouettes
+#: JSON {"model", "wall", "depth"[, "eye"]: digest} of what computed silhouettes came from
+#: (mpar_addon.bim.provenance); curves without it are the user's own and never stale
+OVERLAY_SOURCE = "mpar_source"
 
 COLLECTION_IFC = "MPAR IFC"
 COLLECTION_OVERLAY = "MPAR Overlay"

@@ -8,6 +8,7 @@ the objects' *current* meshes (a user may have moved one), in wall millimetres.
 
 from __future__ import annotations
 
+import json
 import sys
 
 import numpy as np
@@ -173,21 +174,90 @@ def silhouettes(scene, wall_obj, eye_mm: np.ndarray | None, max_depth_mm: float)
     """``[(meta, [(N, 2) wall-mm outline, ...]), ...]`` of the element objects behind the wall
     object's face (inside its extent): orthographic when ``eye_mm`` is None, else as seen from
     the eye through the wall (paper equation 4)."""
+    return silhouettes_stamped(scene, wall_obj, eye_mm, max_depth_mm)[0]
+
+
+def silhouettes_stamped(scene, wall_obj, eye_mm: np.ndarray | None, max_depth_mm: float):
+    """``(silhouettes(...), stamp)``: the outlines and the :func:`stamp` of their inputs."""
     meshes = element_meshes(scene)
     if not meshes:
         raise core.ConfigError("no IFC elements in the scene (import an IFC first)")
     wall = adapters.wall_frame(wall_obj)
-    ws = core.bim_wall_scene().WallScene.build(
-        meshes, wall, window_mm=adapters.wall_window_mm(wall_obj, wall)
-    )
+    window = adapters.wall_window_mm(wall_obj, wall)
+    ws = core.bim_wall_scene().WallScene.build(meshes, wall, window_mm=window)
     result = core.bim_silhouettes().silhouettes(ws, eye_mm=eye_mm, max_depth_mm=max_depth_mm)
-    return [
+    out = [
         (
             {"global_id": o.global_id, "ifc_class": o.info.ifc_class, "name": o.info.name or o.global_id},
             list(o.polygons_mm),
         )
         for o in result.outlines
     ]
+    return out, stamp(meshes, wall, window, eye_mm, max_depth_mm)
+
+
+def stamp(meshes, wall, window_mm, eye_mm, max_depth_mm: float) -> dict[str, str]:
+    """The digests (``mpar_addon.bim.provenance``) of a silhouette computation's inputs."""
+    prov = core.bim_provenance()
+    out = {
+        "model": prov.meshes_digest(meshes),
+        "wall": prov.wall_digest(wall.origin_m, wall.x_axis, wall.normal, window_mm),
+        "depth": f"{float(max_depth_mm):.3f}",
+    }
+    if eye_mm is not None:
+        out["eye"] = prov.eye_digest(eye_mm)
+    return out
+
+
+def stale_silhouettes(scene, kinds=("orthographic", "observer")) -> list[tuple[object, list[str]]]:
+    """``[(curve object, [what changed, ...]), ...]`` of the computed silhouette curves of
+    ``kinds`` whose inputs differ from now: the element objects' meshes, the wall, the depth
+    limit, their observer's eye (a deleted observer or wall counts as changed)."""
+    curves = [
+        o
+        for o in adapters.overlay_curves(scene)
+        if o.get(cv.OVERLAY_SOURCE) and o.get(cv.OVERLAY_KIND, "orthographic") in kinds
+    ]
+    if not curves:
+        return []
+    prov = core.bim_provenance()
+    try:
+        wall_obj = adapters.the_wall(scene)
+    except core.ConfigError as e:
+        return [(o, [str(e)]) for o in curves]
+    wall = adapters.wall_frame(wall_obj)
+    window = adapters.wall_window_mm(wall_obj, wall)
+    base = stamp(element_meshes(scene), wall, window, None, scene.mpar.max_depth_mm)
+    out = []
+    for o in curves:
+        try:
+            stored = json.loads(o[cv.OVERLAY_SOURCE])
+        except (TypeError, ValueError):
+            out.append((o, ["its source record is unreadable"]))
+            continue
+        current = dict(base)
+        name = o.get(cv.OVERLAY_OBSERVER)
+        if "eye" in stored or name:
+            obs = scene.objects.get(name or "")
+            if obs is None or obs.get(cv.ROLE) != cv.ROLE_OBSERVER:
+                out.append((o, [f"its observer {name!r} is gone"]))
+                continue
+            current["eye"] = prov.eye_digest(adapters.eye_mm(obs, wall))
+        reasons = prov.stale_reasons(stored, current)
+        if reasons:
+            out.append((o, reasons))
+    return out
+
+
+def refuse_stale(scene, kinds=("orthographic",)) -> None:
+    """``ConfigError`` naming what changed when computed silhouettes of ``kinds`` are stale."""
+    stale = stale_silhouettes(scene, kinds)
+    if stale:
+        reasons = sorted({r for _, rs in stale for r in rs})
+        raise core.ConfigError(
+            f"{len(stale)} silhouette curve(s) are stale ({'; '.join(reasons)}): "
+            "compute the silhouettes again, or delete them"
+        )
 
 
 def wall_face(path: str, global_id: str = ""):

@@ -8,6 +8,7 @@ in one error report and an unchanged scene.  Errors are turned into reports in o
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import bpy
@@ -284,7 +285,6 @@ class MPAR_OT_load_layout(MparOperatorMixin, bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def run(self, context):
-        import json
 
         path = Path(bpy.path.abspath(self.filepath))
         layout = core.tags.load_layout(path)  # raises ConfigError on a bad file, before any change
@@ -534,10 +534,10 @@ class MPAR_OT_compute_silhouettes(MparOperatorMixin, bpy.types.Operator):
         kind = mode.lower()
         observer = _active_observer(context) if mode == "OBSERVER" else None
         eye = adapters.eye_mm(observer, wall) if observer is not None else None
-        result = ifc_bridge.silhouettes(scene, wall_obj, eye, scene.mpar.max_depth_mm)  # before any change
+        result, source = ifc_bridge.silhouettes_stamped(scene, wall_obj, eye, scene.mpar.max_depth_mm)
         old = [o for o in adapters.overlay_curves(scene) if o.get(cv.OVERLAY_KIND) == kind]
         if observer is not None:
-            old = [o for o in old if o.get("mpar_observer") == observer.name]
+            old = [o for o in old if o.get(cv.OVERLAY_OBSERVER) == observer.name]
         tools.remove_objects(old)
         coll = tools.ensure_collection(scene, cv.COLLECTION_OVERLAY)
         made = 0
@@ -553,9 +553,10 @@ class MPAR_OT_compute_silhouettes(MparOperatorMixin, bpy.types.Operator):
                 cv.OVERLAY_WIDTH_MM: 6.0,
                 cv.IFC_GLOBAL_ID: meta.get("global_id", ""),
                 cv.IFC_CLASS: meta.get("ifc_class", ""),
+                cv.OVERLAY_SOURCE: json.dumps(source, sort_keys=True),
             }
             if eye is not None:
-                props["mpar_observer"] = observer.name
+                props[cv.OVERLAY_OBSERVER] = observer.name
                 props[cv.OVERLAY_EYE_MM] = str([round(float(v), 3) for v in eye])
             suffix = f" @ {observer.name}" if observer is not None else ""
             tools.make_polyline_curves(
@@ -609,6 +610,7 @@ class MPAR_OT_export_scene(MparOperatorMixin, bpy.types.Operator):
 
     def run(self, context):
         path = _output_file(self.filepath or context.scene.mpar.scene_path, "scene file")
+        ifc_bridge.refuse_stale(context.scene, ("orthographic",))  # the overlay the worker projects
         data = blend_scene.scene_dict(context.scene)
         path = blend_scene.save_scene_file(data, path)
         return f"exported the scene to {path}"

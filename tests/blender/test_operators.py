@@ -579,3 +579,89 @@ def test_wall_from_ifc_uses_the_selected_wall_or_one_by_name(scene, shared_ifc):
         bpy.ops.mpar.add_wall_from_ifc,
         rf"^the active object '{re.escape(door.name)}' is an IfcDoor, not an IfcWall$",
     )
+
+
+# -- derived content knows what it came from -----------------------------------------------------
+
+SAMPLES = Path(__file__).resolve().parents[2] / "samples"
+
+
+def demo_scene(sc):
+    assert bpy.ops.mpar.import_ifc(filepath=str(SAMPLES / "demo_wall.ifc")) == {"FINISHED"}
+    assert bpy.ops.mpar.add_wall_from_ifc() == {"FINISHED"}
+    assert bpy.ops.mpar.load_layout(filepath=str(SAMPLES / "demo_layout.json")) == {"FINISHED"}
+
+
+def test_stale_silhouettes_are_not_exported(scene, tmp_path, shared_ifc):
+    from operators import ifc_bridge
+
+    demo_scene(scene)
+    assert bpy.ops.mpar.compute_silhouettes(mode="ORTHOGRAPHIC") == {"FINISHED"}
+    curves = adapters.overlay_curves(scene)
+    assert curves and ifc_bridge.stale_silhouettes(scene) == []
+    out = tmp_path / "s.json"
+    assert bpy.ops.mpar.export_scene(filepath=str(out)) == {"FINISHED"}
+    # an element moved 5 mm: stale, and the export says why
+    pipe = tools.objects_with_role(scene, cv.ROLE_IFC)[0]
+    pipe.location.x += 0.005
+    bpy.context.view_layer.update()
+    assert [r for _, r in ifc_bridge.stale_silhouettes(scene)][0] == [
+        "the IFC elements changed (another import, or an element edited or moved)"
+    ]
+    expect_error(
+        bpy.ops.mpar.export_scene,
+        rf"^{len(curves)} silhouette curve\(s\) are stale \(the IFC elements changed .*\): compute the silhouettes again, or delete them$",
+        filepath=str(tmp_path / "never.json"),
+    )
+    pipe.location.x -= 0.005  # back: up to date again
+    bpy.context.view_layer.update()
+    assert ifc_bridge.stale_silhouettes(scene) == []
+    # another model imported: the old model's silhouettes are refused
+    assert bpy.ops.mpar.import_ifc(filepath=str(shared_ifc / "PCERT_Building-Hvac.ifc")) == {"FINISHED"}
+    expect_error(
+        bpy.ops.mpar.export_scene,
+        r"are stale \(the IFC elements changed",
+        filepath=str(tmp_path / "never.json"),
+    )
+    assert bpy.ops.mpar.import_ifc(filepath=str(SAMPLES / "demo_wall.ifc")) == {"FINISHED"}
+    assert ifc_bridge.stale_silhouettes(scene) == []  # the same model again: the same digest
+    # the wall moved, or the depth limit changed
+    wall = adapters.the_wall(scene)
+    wall.location.z += 0.01
+    bpy.context.view_layer.update()
+    expect_error(
+        bpy.ops.mpar.export_scene,
+        r"are stale \(the wall moved or changed size\)",
+        filepath=str(tmp_path / "never.json"),
+    )
+    wall.location.z -= 0.01
+    scene.mpar.max_depth_mm = 500.0
+    bpy.context.view_layer.update()
+    expect_error(
+        bpy.ops.mpar.export_scene,
+        r"are stale \(the depth limit changed\)",
+        filepath=str(tmp_path / "never.json"),
+    )
+    assert bpy.ops.mpar.compute_silhouettes(mode="ORTHOGRAPHIC") == {"FINISHED"}  # rebuilt: exported
+    assert bpy.ops.mpar.export_scene(filepath=str(out)) == {"FINISHED"}
+    assert not (tmp_path / "never.json").exists()
+
+
+def test_observer_silhouettes_know_their_eye(scene):
+    from operators import ifc_bridge
+
+    demo_scene(scene)
+    wall = adapters.wall_frame(adapters.the_wall(scene))
+    scene.cursor.location = tuple(wall.to_world_m(np.array([[2000.0, 0.0, 2500.0]]))[0])
+    assert bpy.ops.mpar.add_observer() == {"FINISHED"}
+    obs = scene.mpar.observer
+    assert bpy.ops.mpar.compute_silhouettes(mode="OBSERVER") == {"FINISHED"}
+    assert ifc_bridge.stale_silhouettes(scene) == []
+    obs.location.x += 0.2
+    bpy.context.view_layer.update()
+    stale = ifc_bridge.stale_silhouettes(scene)
+    assert stale and all(r == ["the observer moved"] for _, r in stale)
+    assert ifc_bridge.stale_silhouettes(scene, ("orthographic",)) == []  # only that observer's curves
+    name = obs.name
+    bpy.data.objects.remove(obs, do_unlink=True)
+    assert all(r == [f"its observer {name!r} is gone"] for _, r in ifc_bridge.stale_silhouettes(scene))
