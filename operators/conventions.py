@@ -31,6 +31,7 @@ IFC_GLOBAL_ID = "ifc_global_id"
 IFC_CLASS = "ifc_class"
 IFC_SYSTEM = "ifc_system"
 IFC_DEPTH_MM = "ifc_depth_mm"
+IFC_FROM_BONSAI = "mpar_bonsai"  # True on Bonsai's own objects MPAR uses (never deleted by MPAR)
 
 OVERLAY_COLOR = "mpar_color"  # "#rrggbb"
 OVERLAY_WIDTH_MM = "mpar_width_mm"

@@ -1,6 +1,14 @@
 """Between Blender and the IFC core: the open IFC file (Bonsai's when Bonsai has one), element
 meshes in and out of Blender, silhouettes of the element objects on the wall.
 
+Bonsai (IfcOpenShell's authoring extension) is used through its ``bonsai.tool.Ifc`` interface
+only: ``get()`` (the project's in-memory ``ifcopenshell.file``, unsaved edits included),
+``get_path()``, ``get_object(entity)`` / ``get_entity(obj)`` (its Blender objects and their
+entities) and ``link(entity, obj)``.  With a project open and no other file asked for, MPAR
+reads that file, never the disk; elements Bonsai already shows get MPAR's properties on Bonsai's
+own objects (no second mesh; ``mpar_bonsai`` marks them, so a new import only takes the
+properties off again), the others get MPAR meshes.
+
 Element objects carry ``ifc_global_id``, ``ifc_class``, ``ifc_system`` (:mod:`.conventions`);
 their meshes are in world metres.  Silhouettes are computed by ``mpar_addon.bim.silhouettes`` from
 the objects' *current* meshes (a user may have moved one), in wall millimetres.
@@ -18,20 +26,61 @@ from . import adapters
 from . import blender_tools as tools
 from . import conventions as cv
 
+#: The name an unsaved Bonsai project is listed under (it has no path yet).
+BONSAI_UNSAVED = "<Bonsai project>"
 
-def bonsai_ifc_path() -> str | None:
-    """The path of the IFC project Bonsai has open, or None (Bonsai not loaded / nothing open)."""
+
+def bonsai_tool():
+    """Bonsai's ``bonsai.tool`` module when Bonsai is loaded with a project open, else None."""
     mod = sys.modules.get("bonsai.tool")
     if mod is None:
         return None
     try:
-        return mod.Ifc.get_path() if mod.Ifc.get() is not None else None
+        return mod if mod.Ifc.get() is not None else None
     except Exception:  # Bonsai present but not in a state to hand out its file
         return None
 
 
-def load_model(path: str, classes=None, systems=None):
-    """The ``mpar_addon.bim.model.IfcModel`` of Bonsai's open project, else of ``path``:
+def bonsai_ifc_path() -> str | None:
+    """The path of the IFC project Bonsai has open (:data:`BONSAI_UNSAVED` before its first
+    save), or None (Bonsai not loaded / nothing open)."""
+    tool = bonsai_tool()
+    if tool is None:
+        return None
+    try:
+        return tool.Ifc.get_path() or BONSAI_UNSAVED
+    except Exception:
+        return BONSAI_UNSAVED
+
+
+def _same_file(a: str, b: str) -> bool:
+    import os
+
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.abspath(a) == os.path.abspath(b)
+
+
+def bonsai_file_for(path: str):
+    """Bonsai's in-memory file when ``path`` is empty or the file of Bonsai's open project,
+    else None (read ``path`` from the disk)."""
+    bonsai_path = bonsai_ifc_path()
+    if bonsai_path is None:
+        return None
+    if not path or path == bonsai_path or (bonsai_path != BONSAI_UNSAVED and _same_file(path, bonsai_path)):
+        return bonsai_tool().Ifc.get()
+    return None
+
+
+def open_file(path: str):
+    """The ``ifcopenshell.file`` of ``path``: Bonsai's in-memory one when it is Bonsai's project."""
+    f = bonsai_file_for(path)
+    return f if f is not None else core.bim_model().open_ifc(path)
+
+
+def load_model(path: str, classes=None, systems=None, file=None):
+    """The ``mpar_addon.bim.model.IfcModel`` of ``path``, or of the open ``file`` (Bonsai's):
     ``classes`` (None: the core's defaults) and ``systems`` (None: every system) as in
     ``mpar_addon.bim.model.load_model``.
 
@@ -39,7 +88,7 @@ def load_model(path: str, classes=None, systems=None):
     system) before anything changes.  The geometry runs in this process: a worker process would
     re-run the ``__main__`` that imported bpy (a script, or Blender itself), where bpy cannot start.
     """
-    return core.bim_model().load_model(bonsai_ifc_path() or path, classes, systems, processes=1)
+    return core.bim_model().load_model(path, classes, systems, processes=1, file=file)
 
 
 def list_contents(props, f, path: str) -> None:
@@ -90,14 +139,18 @@ def wall_items(path: str) -> list[tuple[str, str, str]]:
     import os
 
     none = ("NONE", "Choose a wall", "The wall whose room-side face becomes the projection wall")
-    try:
-        st = os.stat(path)
-        key = (path, st.st_mtime_ns, st.st_size)
-    except OSError:
-        return [none]
+    f = bonsai_file_for(path) if path else None
+    if f is not None:  # Bonsai's model in memory: it changes without the disk knowing
+        key = ("bonsai", id(f), tuple(w.id() for w in f.by_type("IfcWall")))
+    else:
+        try:
+            st = os.stat(path)
+            key = (path, st.st_mtime_ns, st.st_size)
+        except OSError:
+            return [none]
     if key not in _WALLS:
         try:
-            f = core.bim_model().open_ifc(path)
+            f = f if f is not None else core.bim_model().open_ifc(path)
         except core.MparError:
             return [none]
         walls = sorted(f.by_type("IfcWall"), key=lambda w: ((w.Name or "").lower(), w.GlobalId))
@@ -128,8 +181,25 @@ def nothing_loaded(model) -> str:
     )
 
 
-def add_element_objects(scene, elements) -> list:
-    coll = tools.ensure_collection(scene, cv.COLLECTION_IFC)
+_MPAR_KEYS = (cv.ROLE, cv.IFC_GLOBAL_ID, cv.IFC_CLASS, cv.IFC_SYSTEM, cv.IFC_FROM_BONSAI)
+
+
+def _bonsai_object(tool, f, global_id: str):
+    """Bonsai's mesh object of the element ``global_id`` of its file ``f``, or None."""
+    try:
+        obj = tool.Ifc.get_object(f.by_guid(global_id))
+    except (RuntimeError, AttributeError, ReferenceError):
+        return None
+    if obj is None or getattr(obj, "type", None) != "MESH" or not len(obj.data.polygons):
+        return None
+    return obj
+
+
+def add_element_objects(scene, elements, bonsai_file=None) -> list:
+    """An object per element with MPAR's properties: Bonsai's own mesh object when
+    ``bonsai_file`` is Bonsai's open file and it shows the element, else a new MPAR mesh."""
+    tool = bonsai_tool() if bonsai_file is not None else None
+    coll = None
     objs = []
     for el in elements:
         info = el.info
@@ -139,8 +209,28 @@ def add_element_objects(scene, elements) -> list:
             cv.IFC_CLASS: info.ifc_class,
             cv.IFC_SYSTEM: info.system_label or "",
         }
+        obj = _bonsai_object(tool, bonsai_file, info.global_id) if tool is not None else None
+        if obj is not None:
+            for k, v in props.items():
+                obj[k] = v
+            obj[cv.IFC_FROM_BONSAI] = True
+            objs.append(obj)
+            continue
+        coll = coll or tools.ensure_collection(scene, cv.COLLECTION_IFC)
         objs.append(tools.make_mesh_object(coll, info.label, el.vertices_m, el.faces, props))
     return objs
+
+
+def remove_element_objects(scene) -> None:
+    """Take the element objects out: MPAR's meshes deleted, Bonsai's objects left to Bonsai with
+    MPAR's properties taken off."""
+    objs = tools.objects_with_role(scene, cv.ROLE_IFC)
+    for obj in objs:
+        if obj.get(cv.IFC_FROM_BONSAI):
+            for k in _MPAR_KEYS:
+                if k in obj:
+                    del obj[k]
+    tools.remove_objects([o for o in objs if cv.ROLE in o])
 
 
 def element_meshes(scene) -> list:
@@ -262,7 +352,7 @@ def refuse_stale(scene, kinds=("orthographic",)) -> None:
 
 def wall_face(path: str, global_id: str = ""):
     """``mpar_addon.bim.wall_face.WallFace`` of the file's ``IfcWall`` ``global_id`` (or its only wall)."""
-    f = core.bim_model().open_ifc(path)
+    f = open_file(path)
     if not global_id:
         walls = f.by_type("IfcWall")
         if len(walls) != 1:

@@ -190,27 +190,31 @@ class MPAR_OT_import_ifc(MparOperatorMixin, bpy.types.Operator):
 
     def run(self, context):
         props = context.scene.mpar
-        path = self.filepath or props.ifc_path
-        bonsai = ifc_bridge.bonsai_ifc_path() is not None
-        if not bonsai:
-            path = str(_input_file(path, "IFC file", core.IfcError))
-        path = bpy.path.abspath(path)
+        # Bonsai's open project unless another file is asked for explicitly; never its disk copy
+        bonsai_file = ifc_bridge.bonsai_file_for(bpy.path.abspath(self.filepath) if self.filepath else "")
+        if bonsai_file is not None:
+            path = ifc_bridge.bonsai_ifc_path()
+        else:
+            path = str(_input_file(self.filepath or props.ifc_path, "IFC file", core.IfcError))
         # the operator's own lists (scripts) before the panel's ticks, before the core's defaults
         classes = _names(self.classes) or ifc_bridge.chosen_classes(props, path)
         systems = _names(self.systems) or ifc_bridge.chosen_systems(props, path)
-        model = ifc_bridge.load_model(path, classes, systems)  # raises before anything changes
+        model = ifc_bridge.load_model(path, classes, systems, bonsai_file)  # raises before any change
         elements = model.elements
         if not elements:
             raise core.IfcError(ifc_bridge.nothing_loaded(model))
-        tools.remove_objects(tools.objects_with_role(context.scene, cv.ROLE_IFC))
-        ifc_bridge.add_element_objects(context.scene, elements)
-        if path:
-            props.ifc_path = path
+        ifc_bridge.remove_element_objects(context.scene)
+        objs = ifc_bridge.add_element_objects(context.scene, elements, bonsai_file)
+        props.ifc_path = path
         if model.file is not None:
             ifc_bridge.list_contents(props, model.file, path)
         shown = ", ".join(model.classes) if len(model.classes) <= 4 else f"{len(model.classes)} classes"
-        return f"imported {len(elements)} IFC elements ({shown})" + (
-            " from Bonsai's open file" if bonsai else ""
+        if bonsai_file is None:
+            return f"imported {len(elements)} IFC elements ({shown})"
+        shared = sum(1 for o in objs if o.get(cv.IFC_FROM_BONSAI))
+        return (
+            f"imported {len(elements)} IFC elements ({shown}) from Bonsai's open project, "
+            f"{shared} of them Bonsai's own objects"
         )
 
 
@@ -234,8 +238,12 @@ class MPAR_OT_list_ifc(MparOperatorMixin, bpy.types.Operator):
 
     def run(self, context):
         props = context.scene.mpar
-        path = str(_input_file(self.filepath or props.ifc_path, "IFC file", core.IfcError))
-        f = core.bim_model().open_ifc(path)
+        f = ifc_bridge.bonsai_file_for(bpy.path.abspath(self.filepath) if self.filepath else "")
+        if f is not None:
+            path = ifc_bridge.bonsai_ifc_path()
+        else:
+            path = str(_input_file(self.filepath or props.ifc_path, "IFC file", core.IfcError))
+            f = core.bim_model().open_ifc(path)
         ifc_bridge.list_contents(props, f, path)
         props.ifc_path = path
         return f"{Path(path).name}: {len(props.ifc_classes)} classes, {len(props.ifc_systems)} systems"
@@ -343,7 +351,7 @@ class MPAR_OT_add_wall_from_ifc(MparOperatorMixin, bpy.types.Operator):
     def poll(cls, context):
         if not (_poll_needs(cls, context) and _poll_absent(cls, context, cv.ROLE_WALL, ONE_WALL)):
             return False
-        if not context.scene.mpar.ifc_path:
+        if not context.scene.mpar.ifc_path and ifc_bridge.bonsai_ifc_path() is None:
             cls.poll_message_set("Import an IFC model first")
             return False
         return True
@@ -363,7 +371,10 @@ class MPAR_OT_add_wall_from_ifc(MparOperatorMixin, bpy.types.Operator):
 
     def run(self, context):
         scene = context.scene
-        path = _input_file(scene.mpar.ifc_path, "IFC file", core.IfcError)
+        if ifc_bridge.bonsai_file_for(scene.mpar.ifc_path) is not None:
+            path = scene.mpar.ifc_path or ifc_bridge.bonsai_ifc_path()  # Bonsai's model in memory
+        else:
+            path = _input_file(scene.mpar.ifc_path, "IFC file", core.IfcError)
         wall = self.global_id or _selected_wall(context) or (self.wall if self.wall != "NONE" else "")
         face = ifc_bridge.wall_face(str(path), wall)
         obj = tools.make_wall(scene, face.length_mm / 1000.0, face.height_mm / 1000.0, (0.0, 0.0, 0.0), 0.0)

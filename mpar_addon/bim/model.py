@@ -713,6 +713,7 @@ def load_model(
     keep_file: bool = True,
     min_parallel: int = MIN_PARALLEL,
     cull_openings: bool = True,
+    file=None,
 ) -> IfcModel:
     """Load the selected elements of an IFC file as world-metre meshes with their metadata.
 
@@ -728,6 +729,9 @@ def load_model(
         min_parallel: models with fewer elements are meshed in this process.
         cull_openings: subtract only openings whose bounding box reaches the element's (the
             same solids, measured faster); ``False``: every opening the ordinary way.
+        file: an ``ifcopenshell.file`` already open (an authoring tool's in-memory model, with
+            edits not saved yet): it is used instead of reading ``path``, which then only names
+            the model, and the geometry runs in this process (workers would read the disk).
 
     Returns:
         :class:`IfcModel`.  Elements in file order; failures in ``skipped`` with reasons.
@@ -736,7 +740,13 @@ def load_model(
 
     t0 = time.perf_counter()
     path = Path(path)
-    f = open_ifc(path)
+    if file is not None:
+        if not hasattr(file, "by_type") or not hasattr(file, "schema"):
+            raise IfcError(f"file must be an open ifcopenshell.file, got {type(file).__name__}")
+        f = file
+        processes = 1
+    else:
+        f = open_ifc(path)
     t_open = time.perf_counter()
     unit_scale = float(uu.calculate_unit_scale(f))
     elements, counts, classes, membership = select_elements(f, classes, systems)

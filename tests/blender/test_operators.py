@@ -665,3 +665,92 @@ def test_observer_silhouettes_know_their_eye(scene):
     name = obs.name
     bpy.data.objects.remove(obs, do_unlink=True)
     assert all(r == [f"its observer {name!r} is gone"] for _, r in ifc_bridge.stale_silhouettes(scene))
+
+
+# -- Bonsai: its open project in memory, its objects, no duplicates -------------------------------
+#
+# Bonsai itself is a Blender extension outside the package registries; tests/blender/bonsai_standin
+# is a minimal package behaving as its documented ``bonsai.tool.Ifc`` interface does.
+
+
+@pytest.fixture
+def bonsai(scene):
+    import sys
+
+    standin = str(Path(__file__).resolve().parent / "bonsai_standin")
+    sys.path.insert(0, standin)
+    import bonsai as bonsai_mod
+
+    bonsai_mod.register()
+    try:
+        yield bonsai_mod
+    finally:
+        bonsai_mod.unregister()
+        sys.path.remove(standin)
+        for name in [m for m in sys.modules if m == "bonsai" or m.startswith("bonsai.")]:
+            del sys.modules[name]
+
+
+def _meshes(sc) -> int:
+    return sum(1 for o in sc.objects if o.type == "MESH")
+
+
+def test_bonsai_project_is_used_in_memory_with_its_objects(scene, bonsai, shared_ifc, tmp_path):
+    from operators import ifc_bridge
+
+    hvac = shared_ifc / "PCERT_Building-Hvac.ifc"
+    bonsai.load_project(str(hvac))
+    f = bonsai.tool.Ifc.get()
+    # an edit not saved yet: one air terminal removed from Bonsai's model (and its object)
+    gone = f.by_type("IfcAirTerminal")[0]
+    gone_id = gone.GlobalId
+    bpy.data.objects.remove(bonsai.tool.Ifc.get_object(gone), do_unlink=True)
+    bonsai.tool.Ifc.run("root.remove_product", product=gone)
+    meshes = _meshes(scene)
+    assert ifc_bridge.bonsai_ifc_path() == str(hvac)
+    assert bpy.ops.mpar.import_ifc() == {"FINISHED"}
+    objs = tools.objects_with_role(scene, cv.ROLE_IFC)
+    assert len(objs) == 4 and gone_id not in {o[cv.IFC_GLOBAL_ID] for o in objs}  # the disk has 5
+    assert _meshes(scene) == meshes  # no second mesh: Bonsai's own objects carry MPAR's properties
+    for o in objs:
+        assert o[cv.IFC_FROM_BONSAI] and bonsai.tool.Ifc.get_entity(o).GlobalId == o[cv.IFC_GLOBAL_ID]
+    assert scene.mpar.ifc_path == str(hvac)  # so Wall from IFC and the lists know the model
+    assert bpy.ops.mpar.import_ifc() == {"FINISHED"}  # again: still no duplicates, nothing deleted
+    assert len(tools.objects_with_role(scene, cv.ROLE_IFC)) == 4 and _meshes(scene) == meshes
+    # an explicit other file is read from the disk; Bonsai's objects lose MPAR's properties only
+    duct = shared_ifc / "1269--Project_IfcDuctFitting.ifc"
+    assert bpy.ops.mpar.import_ifc(filepath=str(duct)) == {"FINISHED"}
+    objs = tools.objects_with_role(scene, cv.ROLE_IFC)
+    assert len(objs) == 3 and not any(o.get(cv.IFC_FROM_BONSAI) for o in objs)
+    assert _meshes(scene) == meshes + 3 and scene.mpar.ifc_path == str(duct)
+    # the explicit path of Bonsai's own file is its model in memory, not the disk copy
+    assert bpy.ops.mpar.import_ifc(filepath=str(hvac)) == {"FINISHED"}
+    assert len(tools.objects_with_role(scene, cv.ROLE_IFC)) == 4 and _meshes(scene) == meshes
+    # the silhouettes read Bonsai's objects where they are (object coordinates and matrix)
+    assert len(ifc_bridge.element_meshes(scene)) == 4
+
+
+def test_bonsai_wall_from_the_model_in_memory(scene, bonsai):
+    import ifcopenshell.util.placement as up
+
+    bonsai.load_project(str(SAMPLES / "demo_wall.ifc"))
+    f = bonsai.tool.Ifc.get()
+    (wall,) = f.by_type("IfcWall")
+    m = np.asarray(up.get_local_placement(wall.ObjectPlacement), float)
+    m[:3, 3] += (0.0, 0.0, 0.5)  # raised 0.5 m in Bonsai, not saved
+    bonsai.tool.Ifc.run("geometry.edit_object_placement", product=wall, matrix=m, is_si=True)
+    assert bpy.ops.mpar.add_wall_from_ifc.poll()  # Bonsai's project counts as imported
+    assert bpy.ops.mpar.add_wall_from_ifc() == {"FINISHED"}
+    obj = adapters.the_wall(scene)
+    assert obj["ifc_global_id"] == wall.GlobalId
+    assert obj.matrix_world.translation.z == pytest.approx(m[2, 3], abs=1e-6)
+
+
+def test_import_ifczip(scene, tmp_path, shared_ifc):
+    import zipfile
+
+    z = tmp_path / "ducts.ifczip"
+    with zipfile.ZipFile(z, "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.write(shared_ifc / "1269--Project_IfcDuctFitting.ifc", "ducts.ifc")
+    assert bpy.ops.mpar.import_ifc(filepath=str(z)) == {"FINISHED"}
+    assert len(tools.objects_with_role(scene, cv.ROLE_IFC)) == 3
