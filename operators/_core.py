@@ -47,6 +47,7 @@ __all__ = [
     "bim_wall_scene",
     "bim_silhouettes",
     "bim_provenance",
+    "bim_writeback",
     "scene",
     "session",
     "sim_rig",
@@ -103,6 +104,18 @@ def bim_silhouettes():
     except ImportError as e:
         raise _unavailable("the silhouette core", "bim.silhouettes", e) from None
     return silhouettes
+
+
+def bim_writeback():
+    """``mpar_addon.bim.writeback``: detected elements recorded into the IFC model."""
+    try:
+        if IN_EXTENSION:
+            from ..mpar_addon.bim import writeback
+        else:
+            from mpar_addon.bim import writeback
+    except ImportError as e:
+        raise _unavailable("the IFC write-back", "bim.writeback", e) from None
+    return writeback
 
 
 def bim_provenance():

@@ -221,6 +221,51 @@ def add_element_objects(scene, elements, bonsai_file=None) -> list:
     return objs
 
 
+def record_detection(scene, path: str, detection):
+    """Write ``detection`` (``mpar_addon.bim.writeback.Detection``) into the model and add its
+    element object; returns ``(GlobalId, object, where)``.
+
+    With Bonsai's project (``path`` empty or its file): into Bonsai's in-memory file, so its
+    save writes it, and the new object is linked to the entity (``tool.Ifc.link``) and left to
+    Bonsai like its own.  Else into the file at ``path`` on disk (atomic save).
+    """
+    wb = core.bim_writeback()
+    f = bonsai_file_for(path)
+    in_bonsai = f is not None
+    if in_bonsai:
+        element = wb.add_detected_pipe(f, detection)
+        where = "Bonsai's project (saved with it)"
+    else:
+        gid = wb.record_detection(path, detection)
+        f = core.bim_model().open_ifc(path)
+        element = f.by_guid(gid)
+        where = path
+    mesh = _element_mesh(f, element)
+    (obj,) = add_element_objects(scene, [mesh])
+    if in_bonsai:
+        bonsai_tool().Ifc.link(element, obj)
+        obj[cv.IFC_FROM_BONSAI] = True
+    return element.GlobalId, obj, where
+
+
+def _element_mesh(f, element):
+    """``ElementMesh`` (world metres) of one element of the open file ``f``."""
+    import ifcopenshell.geom
+    import ifcopenshell.util.unit as uu
+
+    model = core.bim_model()
+    settings = ifcopenshell.geom.settings()
+    settings.set("use-world-coords", True)
+    try:
+        shape = ifcopenshell.geom.create_shape(settings, element)
+    except RuntimeError as e:
+        raise core.IfcError(f"the recorded element {element.GlobalId} has no shape: {e}") from None
+    v = np.asarray(shape.geometry.verts, dtype=np.float64).reshape(-1, 3)
+    faces = np.asarray(shape.geometry.faces, dtype=np.int64).reshape(-1, 3)
+    info = model.element_info(element, float(uu.calculate_unit_scale(f)))
+    return model.ElementMesh(info, v, faces)
+
+
 def remove_element_objects(scene) -> None:
     """Take the element objects out: MPAR's meshes deleted, Bonsai's objects left to Bonsai with
     MPAR's properties taken off."""

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import bpy
 import numpy as np
-from bpy.props import BoolProperty, EnumProperty, FloatProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, StringProperty
 
 from . import _core as core
 from . import adapters, blend_scene, ifc_bridge, rig_sim
@@ -247,6 +247,49 @@ class MPAR_OT_list_ifc(MparOperatorMixin, bpy.types.Operator):
         ifc_bridge.list_contents(props, f, path)
         props.ifc_path = path
         return f"{Path(path).name}: {len(props.ifc_classes)} classes, {len(props.ifc_systems)} systems"
+
+
+class MPAR_OT_record_pipe(MparOperatorMixin, bpy.types.Operator):
+    """Record a pipe found behind the wall (e.g. by the RF scanner) into the IFC model: into
+    Bonsai's open project when there is one (saved with it), else into the imported file"""
+
+    bl_idname = "mpar.record_pipe"
+    bl_label = "Record Detected Pipe"
+    bl_options = {"REGISTER", "UNDO"}
+
+    start_m: FloatVectorProperty(name="Start", size=3, subtype="XYZ", unit="LENGTH")
+    end_m: FloatVectorProperty(name="End", size=3, subtype="XYZ", unit="LENGTH", default=(1.0, 0.0, 0.0))
+    diameter_mm: FloatProperty(name="Diameter (mm)", default=50.0, min=1.0, max=4999.0)
+    confidence: FloatProperty(name="Confidence", default=1.0, min=0.0, max=1.0)
+    source: StringProperty(name="Source", default="RF scanner")
+    system: StringProperty(name="System", default="", description="Name or GlobalId of a system to join")
+
+    @classmethod
+    def poll(cls, context):
+        if not _poll_needs(cls, context):
+            return False
+        if not context.scene.mpar.ifc_path and ifc_bridge.bonsai_ifc_path() is None:
+            cls.poll_message_set("Import an IFC model first")
+            return False
+        return True
+
+    def run(self, context):
+        props = context.scene.mpar
+        wb = core.bim_writeback()
+        detection = wb.Detection(
+            tuple(self.start_m),
+            tuple(self.end_m),
+            self.diameter_mm,
+            self.confidence,
+            self.source,
+            system=self.system or None,
+        ).checked()  # raises before anything is written
+        if ifc_bridge.bonsai_file_for(props.ifc_path) is not None:
+            path = props.ifc_path
+        else:
+            path = str(_input_file(props.ifc_path, "IFC file", core.IfcError))
+        gid, obj, where = ifc_bridge.record_detection(context.scene, path, detection)
+        return f"recorded {obj.name} ({gid}) into {where}"
 
 
 # -- wall, tags, rig, observers -------------------------------------------------------------------
@@ -760,6 +803,7 @@ class MPAR_OT_simulate_rig(MparOperatorMixin, bpy.types.Operator):
 CLASSES = (
     MPAR_OT_import_ifc,
     MPAR_OT_list_ifc,
+    MPAR_OT_record_pipe,
     MPAR_OT_add_wall,
     MPAR_OT_load_layout,
     MPAR_OT_add_wall_from_ifc,

@@ -301,3 +301,20 @@ def test_file_contents_lists_classes_and_systems(tmp_path):
     )
     assert c.systems == ((system.GlobalId, "Cold water", 2),)
     assert file_contents(ifcopenshell.file(schema="IFC4")) == type(c)((), ())
+
+
+def test_load_model_from_an_open_file_sees_unsaved_edits(tmp_path):
+    from tests.bim import ifc_builder as b
+
+    f, body, storey = b.new_model()
+    b.add_wall(f, body, storey, "W0")
+    path = tmp_path / "w.ifc"
+    f.write(str(path))
+    b.add_wall(f, body, storey, "W1 (not saved)", at_m=(0.0, 3.0, 0.0))
+    on_disk = load_model(path, classes=["IfcWall"], processes=2)
+    in_memory = load_model(path, classes=["IfcWall"], processes=2, file=f)
+    assert [e.info.name for e in on_disk.elements] == ["W0"]
+    assert sorted(e.info.name for e in in_memory.elements) == ["W0", "W1 (not saved)"]
+    assert in_memory.file is f and in_memory.processes == 1  # workers would read the disk
+    with pytest.raises(IfcError, match="file must be an open ifcopenshell.file, got str"):
+        load_model(path, file="w.ifc")

@@ -754,3 +754,49 @@ def test_import_ifczip(scene, tmp_path, shared_ifc):
         zf.write(shared_ifc / "1269--Project_IfcDuctFitting.ifc", "ducts.ifc")
     assert bpy.ops.mpar.import_ifc(filepath=str(z)) == {"FINISHED"}
     assert len(tools.objects_with_role(scene, cv.ROLE_IFC)) == 3
+
+
+def test_record_pipe_into_the_file_or_bonsai(scene, tmp_path, request):
+    import shutil
+
+    import ifcopenshell
+
+    model = tmp_path / "demo.ifc"
+    shutil.copy(SAMPLES / "demo_wall.ifc", model)
+    before = model.read_bytes()
+    assert bpy.ops.mpar.import_ifc(filepath=str(model)) == {"FINISHED"}
+    n = len(tools.objects_with_role(scene, cv.ROLE_IFC))
+    kw = dict(start_m=(0.5, 0.3, 1.0), end_m=(2.5, 0.3, 1.0), diameter_mm=40.0, confidence=0.8)
+    expect_error(
+        bpy.ops.mpar.record_pipe, r"^detection start_m and end_m coincide", start_m=(1, 1, 1), end_m=(1, 1, 1)
+    )
+    assert model.read_bytes() == before
+    assert bpy.ops.mpar.record_pipe(**kw) == {"FINISHED"}
+    objs = tools.objects_with_role(scene, cv.ROLE_IFC)
+    assert len(objs) == n + 1
+    new = next(
+        o for o in objs if o[cv.IFC_CLASS] in ("IfcPipeSegment", "IfcFlowSegment") and "Detected" in o.name
+    )
+    new_gid = new[cv.IFC_GLOBAL_ID]
+    on_disk = ifcopenshell.open(str(model)).by_guid(new_gid)  # written to the file
+    assert on_disk.is_a() == new[cv.IFC_CLASS]
+    lo, hi = np.min([o for o in new.bound_box], axis=0), np.max([o for o in new.bound_box], axis=0)
+    assert hi[0] - lo[0] == pytest.approx(2.0 + 0.0, abs=0.05)  # 2 m along x
+
+    # with Bonsai's project open: into its model in memory, the disk copy untouched, linked
+    bonsai = request.getfixturevalue("bonsai")
+    bonsai.load_project(str(model))
+    saved = model.read_bytes()
+    assert bpy.ops.mpar.import_ifc() == {"FINISHED"}
+    assert bpy.ops.mpar.record_pipe(**{**kw, "start_m": (0.5, 0.3, 2.0), "end_m": (2.5, 0.3, 2.0)}) == {
+        "FINISHED"
+    }
+    assert model.read_bytes() == saved
+    f = bonsai.tool.Ifc.get()
+    gids = {o[cv.IFC_GLOBAL_ID] for o in tools.objects_with_role(scene, cv.ROLE_IFC)}
+    recorded = [e for e in f.by_type("IfcFlowSegment") if e.GlobalId in gids and e.Name == "Detected pipe"]
+    assert len(recorded) == 2  # the first one (from the file) and the new one (in memory only)
+    in_memory_only = [e for e in recorded if e.GlobalId != new_gid]
+    (entity,) = in_memory_only
+    obj = bonsai.tool.Ifc.get_object(entity)
+    assert obj is not None and bonsai.tool.Ifc.get_entity(obj) == entity and obj[cv.IFC_FROM_BONSAI]
