@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import struct
 import zlib
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -69,15 +70,16 @@ def _scale_bar(page: np.ndarray, dpi: int, page_h_mm: float) -> None:
     _text(page, f"{SCALE_BAR_MM:g} mm  (print at 100 %, {dpi} dpi)", (xb + _px(3, dpi), yp), dpi, 3.0)
 
 
-def compose_pages(layout: TagLayout, page: str = "A4", dpi: int = 300) -> list[np.ndarray]:
-    """Grey uint8 pages (white paper), tags packed in rows in id order."""
+def _pack(layout: TagLayout, page: str) -> list[list[tuple]]:
+    """Where each tag goes: per page, ``(tag, x_mm, y_mm)`` of its box's top-left, rows in id order."""
     if page not in PAGES_MM:
         raise ConfigError(f"page {page!r} is not one of {sorted(PAGES_MM)}")
     if not layout.tags:
         raise ConfigError("no tags to print")
     pw, ph = PAGES_MM[page]
     usable_w, usable_h = pw - 2 * MARGIN_MM, ph - 2 * MARGIN_MM - 8.0  # room for the scale bar
-    pages, x, y, row_h, cur = [], MARGIN_MM, MARGIN_MM, 0.0, None
+    pages: list[list[tuple]] = []
+    x, y, row_h = MARGIN_MM, MARGIN_MM, 0.0
     for tag in sorted(layout.tags, key=lambda t: t.id):
         box_w = tag.size_mm * (CELLS_BLACK + 2) / CELLS_BLACK
         box_h = box_w + LABEL_MM
@@ -85,16 +87,38 @@ def compose_pages(layout: TagLayout, page: str = "A4", dpi: int = 300) -> list[n
             raise ConfigError(
                 f"tag {tag.id} ({tag.size_mm:g} mm) does not fit on a {page} page; choose a larger page"
             )
-        if cur is not None and x + box_w > MARGIN_MM + usable_w:
+        if pages and x + box_w > MARGIN_MM + usable_w:
             x, y, row_h = MARGIN_MM, y + row_h + 4.0, 0.0
-        if cur is None or y + box_h > MARGIN_MM + usable_h:
-            cur = np.full((_px(ph, dpi), _px(pw, dpi)), 255, np.uint8)
-            _scale_bar(cur, dpi, ph)
-            pages.append(cur)
+        if not pages or y + box_h > MARGIN_MM + usable_h:
+            pages.append([])
             x, y, row_h = MARGIN_MM, MARGIN_MM, 0.0
-        _draw_tag(cur, tag.id, tag.size_mm, x, y, dpi)
+        pages[-1].append((tag, x, y))
         x += box_w + 4.0
         row_h = max(row_h, box_h)
+    return pages
+
+
+def compose_pages(
+    layout: TagLayout,
+    page: str = "A4",
+    dpi: int = 300,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[np.ndarray]:
+    """Grey uint8 pages (white paper), tags packed in rows in id order; ``progress(done, total)``
+    after each tag drawn (``total`` = the number of tags)."""
+    packed = _pack(layout, page)
+    pw, ph = PAGES_MM[page]
+    total = sum(len(p) for p in packed)
+    pages, done = [], 0
+    for boxes in packed:
+        cur = np.full((_px(ph, dpi), _px(pw, dpi)), 255, np.uint8)
+        _scale_bar(cur, dpi, ph)
+        pages.append(cur)
+        for tag, x, y in boxes:
+            _draw_tag(cur, tag.id, tag.size_mm, x, y, dpi)
+            done += 1
+            if progress is not None:
+                progress(done, total)
     return pages
 
 
@@ -160,14 +184,33 @@ def pdf_bytes(pages: list[np.ndarray], dpi: int) -> bytes:
 
 
 def write_sheets(
-    layout: TagLayout, out_dir: str | Path, page: str = "A4", dpi: int = 300, pdf: bool = True
+    layout: TagLayout,
+    out_dir: str | Path,
+    page: str = "A4",
+    dpi: int = 300,
+    pdf: bool = True,
+    progress: Callable[[int, int], None] | None = None,
 ) -> list[Path]:
-    """Write ``tags_page_NN.png`` (and ``tags.pdf``) into ``out_dir``; returns the paths written."""
-    pages = compose_pages(layout, page, dpi)
+    """Write ``tags_page_NN.png`` (and ``tags.pdf``) into ``out_dir``; returns the paths written.
+
+    ``progress(done, total)``: after each tag drawn and each file written (``total`` = tags +
+    pages + the PDF, known from the start).
+    """
+    n_tags = len(layout.tags)
+    n_pages = len(_pack(layout, page))
+    total = n_tags + n_pages + (1 if pdf else 0)
+
+    def step(done: int) -> None:
+        if progress is not None:
+            progress(done, total)
+
+    pages = compose_pages(layout, page, dpi, progress=lambda done, _n: step(done))
     out_dir = Path(out_dir)
     paths = []
     for i, img in enumerate(pages, start=1):
         paths.append(atomic_write_bytes(out_dir / f"tags_page_{i:02d}.png", png_with_dpi(img, dpi)))
+        step(n_tags + i)
     if pdf:
         paths.append(atomic_write_bytes(out_dir / "tags.pdf", pdf_bytes(pages, dpi)))
+        step(total)
     return paths

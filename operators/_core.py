@@ -48,6 +48,7 @@ __all__ = [
     "bim_silhouettes",
     "bim_provenance",
     "bim_writeback",
+    "evaluate",
     "scene",
     "session",
     "sim_rig",
@@ -104,6 +105,18 @@ def bim_silhouettes():
     except ImportError as e:
         raise _unavailable("the silhouette core", "bim.silhouettes", e) from None
     return silhouettes
+
+
+def evaluate():
+    """``mpar_addon.evaluate``: registration error on the wall against ground truth."""
+    try:
+        if IN_EXTENSION:
+            from ..mpar_addon import evaluate as evaluate_mod
+        else:
+            from mpar_addon import evaluate as evaluate_mod
+    except ImportError as e:
+        raise _unavailable("the evaluation core", "evaluate", e) from None
+    return evaluate_mod
 
 
 def bim_writeback():

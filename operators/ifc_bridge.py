@@ -79,16 +79,16 @@ def open_file(path: str):
     return f if f is not None else core.bim_model().open_ifc(path)
 
 
-def load_model(path: str, classes=None, systems=None, file=None):
+def load_model(path: str, classes=None, systems=None, file=None, progress=None):
     """The ``mpar_addon.bim.model.IfcModel`` of ``path``, or of the open ``file`` (Bonsai's):
     ``classes`` (None: the core's defaults) and ``systems`` (None: every system) as in
-    ``mpar_addon.bim.model.load_model``.
+    ``mpar_addon.bim.model.load_model``; ``progress(done, total)`` as the elements are meshed.
 
     Raises ``IfcError`` (missing, empty, truncated or unreadable file, an unknown class or
     system) before anything changes.  The geometry runs in this process: a worker process would
     re-run the ``__main__`` that imported bpy (a script, or Blender itself), where bpy cannot start.
     """
-    return core.bim_model().load_model(path, classes, systems, processes=1, file=file)
+    return core.bim_model().load_model(path, classes, systems, processes=1, progress=progress, file=file)
 
 
 def list_contents(props, f, path: str) -> None:

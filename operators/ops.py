@@ -57,6 +57,33 @@ class MparOperatorMixin:
         return {"CANCELLED"}
 
 
+class Progress:
+    """Blender's progress indicator (the counter at the mouse cursor) over a long step: a
+    ``progress(done, total)`` callback for the core, shown as 0..1000.  ``Progress.last`` keeps
+    the last run's values (what the tests read; Blender shows nothing without a window)."""
+
+    SCALE = 1000
+    last: list[int] = []
+
+    def __init__(self, context):
+        self.wm = context.window_manager
+        self.values: list[int] = []
+
+    def __enter__(self):
+        self.wm.progress_begin(0, self.SCALE)
+        Progress.last = self.values
+        return self
+
+    def __call__(self, done: int, total: int) -> None:
+        value = int(self.SCALE * min(max(done, 0), total) / total) if total > 0 else 0
+        self.wm.progress_update(value)
+        self.values.append(value)
+
+    def __exit__(self, *exc):
+        self.wm.progress_end()
+        return False
+
+
 # -- paths: checked before anything changes, each refusal one line naming the path ---------------
 
 
@@ -199,7 +226,8 @@ class MPAR_OT_import_ifc(MparOperatorMixin, bpy.types.Operator):
         # the operator's own lists (scripts) before the panel's ticks, before the core's defaults
         classes = _names(self.classes) or ifc_bridge.chosen_classes(props, path)
         systems = _names(self.systems) or ifc_bridge.chosen_systems(props, path)
-        model = ifc_bridge.load_model(path, classes, systems, bonsai_file)  # raises before any change
+        with Progress(context) as progress:
+            model = ifc_bridge.load_model(path, classes, systems, bonsai_file, progress)  # before any change
         elements = model.elements
         if not elements:
             raise core.IfcError(ifc_bridge.nothing_loaded(model))
@@ -644,7 +672,8 @@ class MPAR_OT_print_tag_sheet(MparOperatorMixin, bpy.types.Operator):
         p = context.scene.mpar
         layout = adapters.tag_layout(context.scene)
         out = _output_dir(self.directory, "tag sheet folder") if self.directory else _out_dir(context)
-        paths = tag_sheet.write_sheets(layout, out, p.sheet_page, p.sheet_dpi, p.sheet_pdf)
+        with Progress(context) as progress:
+            paths = tag_sheet.write_sheets(layout, out, p.sheet_page, p.sheet_dpi, p.sheet_pdf, progress)
         return f"wrote {len(paths)} files to {out}"
 
 
@@ -699,7 +728,7 @@ class MPAR_OT_preview_observer(MparOperatorMixin, bpy.types.Operator):
 
     bl_idname = "mpar.preview_observer"
     bl_label = "Preview Observer View"
-    bl_options = {"REGISTER"}
+    bl_options = {"REGISTER", "UNDO"}
 
     xray: BoolProperty(name="See-through Wall", default=True)
     filepath: StringProperty(subtype="FILE_PATH", default="", options={"SKIP_SAVE"})
@@ -740,11 +769,14 @@ class MPAR_OT_preview_observer(MparOperatorMixin, bpy.types.Operator):
         rig_sim.set_projector_frame(img, frame)
         out.parent.mkdir(parents=True, exist_ok=True)
         with (
+            Progress(context) as progress,
             rig_sim.eye_camera(scene, cam_local, eye_intr) as cam,
             rig_sim.xray_wall(wall_obj, enabled=self.xray),
         ):
+            progress(0, 1)
             with rig_sim.render_settings(scene, cam, size, max(p.sim_samples, 16), rig_sim.DEFAULT_AMBIENT):
                 rig_sim.render_to_array(scene, out)
+            progress(1, 1)
         name = f"MPAR Preview {observer.name}"
         old = bpy.data.images.get(name)
         if old is not None:
@@ -754,12 +786,14 @@ class MPAR_OT_preview_observer(MparOperatorMixin, bpy.types.Operator):
 
 
 class MPAR_OT_simulate_rig(MparOperatorMixin, bpy.types.Operator):
-    """Render the rig camera's view in Cycles with the projector as a spot light projecting the
-    current projector frame; saves camera frames for the worker to run against"""
+    """Render a short sequence of the rig camera in Cycles, the projector a spot light showing
+    what the projection session itself shows (its markers, then the overlay at the pose it
+    measured), and save it for the worker: camera frames in <folder>/camera, the projector
+    frames that lit them in <folder>/projector"""
 
     bl_idname = "mpar.simulate_rig"
     bl_label = "Simulate Rig"
-    bl_options = {"REGISTER"}
+    bl_options = {"REGISTER", "UNDO"}
 
     directory: StringProperty(subtype="DIR_PATH", default="", options={"SKIP_SAVE"})
 
@@ -778,26 +812,50 @@ class MPAR_OT_simulate_rig(MparOperatorMixin, bpy.types.Operator):
             if self.directory
             else _out_dir(context) / "rig"
         )
-        if p.projector_image_path:
+        cam_dir, proj_dir = out / "camera", out / "projector"
+        layout = adapters.tag_layout(scene, wall)
+        if p.projector_image_path:  # a picture of the user's own, shown unchanged on every frame
             path = str(_input_file(p.projector_image_path, "projector frame image"))
             frame = cv2.imread(path, cv2.IMREAD_COLOR)
             if frame is None:
                 raise core.ConfigError(f"cannot read the projector frame image {path}")
             size = adapters.rig_model(adapters.the_rig(scene)).projector.size
-            frame = (
-                cv2.resize(frame, size, interpolation=cv2.INTER_AREA) if frame.shape[1::-1] != size else frame
+            if frame.shape[1::-1] != size:
+                frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
+            source = rig_sim.BlenderRigSource(
+                scene, p.sim_frames, samples=p.sim_samples, save_dir=cam_dir, projector_dir=proj_dir
             )
-        else:
-            frame, _ = _ideal_projector_frame(
-                scene, wall, adapters.overlay_from_curves(scene, wall, ("orthographic",))
+            source.observe_output(frame)
+            with Progress(context) as progress:
+                for i, _ in enumerate(source):
+                    progress(i + 1, p.sim_frames)
+            return (
+                f"rendered {p.sim_frames} camera frame(s) lit by {Path(path).name} to {cam_dir} "
+                f"({np.median(source.render_s):.1f} s each)"
             )
-        source = rig_sim.BlenderRigSource(scene, p.sim_frames, samples=p.sim_samples, save_dir=out)
-        source.observe_output(frame)
-        out.mkdir(parents=True, exist_ok=True)
-        core.fileio.atomic_write_image(out / "projector.png", frame)
-        for _ in source:
-            pass
-        return f"rendered {p.sim_frames} camera frame(s) to {out} ({np.median(source.render_s):.1f} s each)"
+        ifc_bridge.refuse_stale(scene, ("orthographic",))  # the overlay the session projects
+        overlay = adapters.overlay_from_curves(scene, wall, ("orthographic",))
+        with Progress(context) as progress:
+            frames, source = rig_sim.run_session(
+                scene,
+                p.sim_frames,
+                samples=p.sim_samples,
+                overlay=overlay,
+                save_dir=cam_dir,
+                projector_dir=proj_dir,
+                progress=progress,
+            )
+        states = [f["state"] for f in frames]
+        errors = rig_sim.registration_errors_mm(frames, layout, source.model.projector.size)
+        error = (
+            f", {float(np.sqrt(np.mean(errors**2))):.2f} mm RMS against the rig's true pose"
+            if errors.size
+            else ""
+        )
+        return (
+            f"rendered {len(frames)} camera frame(s) to {cam_dir} (projector frames in {proj_dir}): "
+            f"{states.count('fresh')} fresh{error}, {np.median(source.render_s):.1f} s each"
+        )
 
 
 CLASSES = (

@@ -250,11 +250,15 @@ class BlenderRigSource:
 
     ``poses``: optional ``wall3d_from_projector3d`` (4x4 mm) per frame; the rig object is moved
     there before each render (its own pose is used when None).  ``truth()`` gives the ground
-    truth of the frame last rendered.  ``save_dir`` keeps every camera frame as PNG.
+    truth of the frame last rendered.  ``save_dir`` keeps every camera frame as PNG
+    (``camera_NNNN.png``); ``projector_dir`` the projector frame that lit it
+    (``projector_NNNN.png``, same number) — in another folder, since a worker replaying
+    ``save_dir`` reads every image in it as a camera frame.
     """
 
     def __init__(self, scene, n_frames: int, poses=None, samples: int = 8, ambient: float = DEFAULT_AMBIENT,
-                 energy_w: float = DEFAULT_ENERGY_W, save_dir: str | Path | None = None, fps: float = 10.0):  # fmt: skip
+                 energy_w: float = DEFAULT_ENERGY_W, save_dir: str | Path | None = None, fps: float = 10.0,
+                 projector_dir: str | Path | None = None):  # fmt: skip
         self.scene = scene
         self.wall_obj = adapters.the_wall(scene)
         self.wall = adapters.wall_frame(self.wall_obj)
@@ -265,6 +269,12 @@ class BlenderRigSource:
         self.n_frames, self.poses = int(n_frames), poses
         self.samples, self.ambient, self.fps = samples, ambient, fps
         self.save_dir = Path(save_dir) if save_dir else None
+        self.projector_dir = Path(projector_dir) if projector_dir else None
+        if self.save_dir is not None and self.projector_dir is not None:
+            if self.save_dir.resolve() == self.projector_dir.resolve():
+                raise core.ConfigError(
+                    "camera and projector frames need two folders (a worker reads every image)"
+                )
         w, h = self.model.projector.size
         self.projector_frame = np.zeros((h, w, 3), np.uint8)
         self.render_s: list[float] = []
@@ -294,6 +304,11 @@ class BlenderRigSource:
             self.place(self.poses[i])
         self._pose = self.pose()
         set_projector_frame(self.image, self.projector_frame)
+        if self.projector_dir is not None:
+            self.projector_dir.mkdir(parents=True, exist_ok=True)
+            core.fileio.atomic_write_image(
+                self.projector_dir / f"projector_{i:04d}.png", self.projector_frame
+            )
         path = self.save_dir / f"camera_{i:04d}.png" if self.save_dir else None
         if path:
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -366,17 +381,29 @@ def xray_wall(wall_obj, enabled: bool = True):
 
 
 def run_session(
-    scene, n_frames: int, poses=None, samples: int = 4, overlay=None, eye_mm=None, save_dir=None, config=None
+    scene,
+    n_frames: int,
+    poses=None,
+    samples: int = 4,
+    overlay=None,
+    eye_mm=None,
+    save_dir=None,
+    config=None,
+    projector_dir=None,
+    progress=None,
 ):
     """The worker's loop inside Blender: Cycles camera frames -> ``ProjectionSession`` -> the
-    projector frame back onto the wall for the next render.
+    projector frame back onto the wall for the next render.  ``save_dir`` / ``projector_dir``:
+    see :class:`BlenderRigSource`; ``progress(done, n_frames)`` after each frame.
 
     Returns ``(frames, source)``: per frame a dict with the session's diagnostics (``state``,
     ``projector_from_wall``) and the ground truth ``true_projector_from_wall`` of the rendered pose;
     ``source.projector_frame`` is the last projector frame.
     """
     session_mod = core.session()
-    source = BlenderRigSource(scene, n_frames, poses=poses, samples=samples, save_dir=save_dir)
+    source = BlenderRigSource(
+        scene, n_frames, poses=poses, samples=samples, save_dir=save_dir, projector_dir=projector_dir
+    )
     model = source.model
     session = session_mod.ProjectionSession(
         source.layout, model.projector.size, model.camera, overlay=overlay, config=config
@@ -402,4 +429,22 @@ def run_session(
                 "render_s": source.render_s[-1],
             }
         )
+        if progress is not None:
+            progress(len(out), n_frames)
     return out, source
+
+
+def registration_errors_mm(frames, layout, projector_size) -> np.ndarray:
+    """Wall-mm errors of every fresh frame of :func:`run_session` against its true pose: a 20 mm
+    grid over the tags wholly inside the true picture (``mpar_addon.evaluate``)."""
+    evaluate = core.evaluate()
+    errors = []
+    for f in frames:
+        if f["state"] != "fresh" or f["projector_from_wall"] is None:
+            continue
+        poly = evaluate.covered_tag_region(layout, f["true_projector_from_wall"], projector_size)
+        if poly is None:
+            continue
+        pts = evaluate.grid_in_polygon(poly, 20.0)
+        errors.append(evaluate.wall_errors_mm(f["projector_from_wall"], f["true_projector_from_wall"], pts))
+    return np.concatenate(errors) if errors else np.zeros(0)

@@ -40,3 +40,14 @@ def test_bad_sheets_are_refused():
         compose_pages(TagLayout.grid(1, 1, 100.0, 80.0), "B5")
     with pytest.raises(ConfigError, match="no tags to print"):
         compose_pages(TagLayout([]))
+
+
+def test_write_sheets_reports_progress(tmp_path):
+
+    layout = TagLayout.grid(4, 2, 300.0, 120.0)  # 8 tags of 120 mm: 2 per A4 row, 2 pages at 72 dpi
+    calls: list[tuple[int, int]] = []
+    paths = write_sheets(layout, tmp_path, "A4", 72, True, progress=lambda d, t: calls.append((d, t)))
+    pages = len(paths) - 1
+    total = 8 + pages + 1
+    assert pages >= 2 and {t for _, t in calls} == {total}  # the total is known from the start
+    assert [d for d, _ in calls] == list(range(1, total + 1))

@@ -800,3 +800,66 @@ def test_record_pipe_into_the_file_or_bonsai(scene, tmp_path, request):
     (entity,) = in_memory_only
     obj = bonsai.tool.Ifc.get_object(entity)
     assert obj is not None and bonsai.tool.Ifc.get_entity(obj) == entity and obj[cv.IFC_FROM_BONSAI]
+
+
+# -- long work shows progress; Simulate Rig renders what the worker registers ---------------------
+
+
+def test_long_operations_report_progress(scene, tmp_path, shared_ifc):
+    from operators.ops import Progress
+
+    assert bpy.ops.mpar.import_ifc(filepath=str(shared_ifc / "1269--Project_IfcDuctFitting.ifc")) == {
+        "FINISHED"
+    }
+    assert Progress.last and Progress.last[-1] == 1000 and Progress.last == sorted(Progress.last)
+    wall_with_grid(scene, 3, 2)
+    scene.mpar.sheet_dpi = 72
+    assert bpy.ops.mpar.print_tag_sheet(directory=str(tmp_path)) == {"FINISHED"}
+    pages = len(list(tmp_path.glob("tags_page_*.png")))
+    assert len(Progress.last) == 6 + pages + 1  # each tag drawn, each page and the PDF written
+    assert Progress.last[-1] == 1000 and Progress.last == sorted(Progress.last)
+    for op in ("simulate_rig", "preview_observer", "add_tag_grid", "import_ifc"):
+        assert "UNDO" in getattr(bpy.types, f"MPAR_OT_{op}").bl_options, op
+
+
+@pytest.mark.slow
+def test_simulate_rig_renders_frames_the_worker_registers(scene, tmp_path, capfd):
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[2]
+    wall_with_grid(scene, 10, 6)
+    assert bpy.ops.mpar.add_rig() == {"FINISHED"}
+    scene.mpar.sim_frames, scene.mpar.sim_samples = 4, 4
+    out = tmp_path / "rig"
+    capfd.readouterr()
+    assert bpy.ops.mpar.simulate_rig(directory=str(out)) == {"FINISHED"}
+    report = capfd.readouterr().out
+    cams = sorted((out / "camera").glob("*.png"))
+    projs = sorted((out / "projector").glob("*.png"))
+    assert [p.name for p in cams] == [f"camera_{i:04d}.png" for i in range(4)]
+    assert [p.name for p in projs] == [f"projector_{i:04d}.png" for i in range(4)]
+    # frame 0 is lit by a dark projector; from frame 1 on the session's markers are on the wall
+    assert cv2.imread(str(projs[0])).max() == 0 and cv2.imread(str(projs[1])).max() > 0
+    m = re.search(r"(\d) fresh, ([0-9.]+) mm RMS against the rig's true pose", report)
+    assert m and int(m.group(1)) >= 2 and float(m.group(2)) <= 2.0, report
+    # the worker itself on the camera frames
+    assert bpy.ops.mpar.export_scene(filepath=str(tmp_path / "scene.json")) == {"FINISHED"}
+    summary = tmp_path / "summary.json"
+    cmd = [
+        sys.executable,
+        str(root / "run_projection.py"),
+        str(tmp_path / "scene.json"),
+        "--source",
+        str(out / "camera"),
+    ]
+    res = subprocess.run(
+        cmd + ["--sink", "null", "--no-progress", "--summary-json", str(summary)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=tmp_path,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    states = json.loads(summary.read_text())["states"]
+    assert states.get("fresh", 0) >= 2, (states, res.stdout[-2000:])
