@@ -1,13 +1,13 @@
 """MPAR's Blender layer: operators, the scene property group, sidebar panels.
 
-``register`` adds every class in :data:`CLASSES` and the ``Scene.mpar`` pointer; ``unregister``
-removes exactly those (no handlers are used).  The modules the worker needs without the UI
+``register`` adds every class in :data:`CLASSES`, the ``Scene.mpar`` pointer and the viewport's
+draw and depsgraph handlers (:mod:`.viewport`); ``unregister`` removes exactly those.  The modules the worker needs without the UI
 (:mod:`.blend_scene`, :mod:`.rig_sim`, :mod:`.adapters`) import only ``bpy``.
 """
 
 import bpy
 
-from . import ops, panels, props
+from . import ops, panels, props, viewport
 
 CLASSES = (*props.CLASSES, *ops.CLASSES, *panels.CLASSES)
 
@@ -21,6 +21,7 @@ def register():
         return
     _register_classes()
     props.register_props()
+    viewport.register()
     _registered = True
 
 
@@ -28,6 +29,7 @@ def unregister():
     global _registered
     if not _registered:
         return
+    viewport.unregister()
     props.unregister_props()
     _unregister_classes()
     _registered = False

@@ -555,11 +555,21 @@ class MPAR_OT_add_rig(MparOperatorMixin, bpy.types.Operator):
 
 
 class MPAR_OT_add_observer(MparOperatorMixin, bpy.types.Operator):
-    """Add an observer (an empty at eye height) at the 3D cursor; it must stand in front of the wall"""
+    """Add an observer (an empty at eye height above the wall's base) where the 3D cursor
+    stands; it must stand in front of the wall"""
 
     bl_idname = "mpar.add_observer"
     bl_label = "Add Observer"
     bl_options = {"REGISTER", "UNDO"}
+
+    eye_height_m: FloatProperty(
+        name="Eye Height",
+        default=cv.EYE_HEIGHT_M,
+        min=0.3,
+        max=3.0,
+        unit="LENGTH",
+        description="Height of the eye above the wall's base (a child, a seated or a standing person)",
+    )
 
     @classmethod
     def poll(cls, context):
@@ -571,7 +581,7 @@ class MPAR_OT_add_observer(MparOperatorMixin, bpy.types.Operator):
         wall = adapters.wall_frame(wall_obj)
         x, y, _ = scene.cursor.location
         floor_z = float(tools.matrix(wall_obj.matrix_world)[2, 3])
-        loc = (x, y, floor_z + cv.EYE_HEIGHT_M)
+        loc = (x, y, floor_z + self.eye_height_m)
         eye = wall.to_wall_mm(np.array([loc]))[0]
         if not eye[2] > 0:
             raise core.ConfigError(

@@ -84,6 +84,7 @@ class MPAR_PT_rig(_MparPanel, bpy.types.Panel):
         p = context.scene.mpar
         col = self.layout.column(align=True)
         col.operator("mpar.add_rig", icon="LIGHT_SPOT")
+        col.prop(p, "show_projector")
         col.operator("mpar.add_observer", icon="USER")
         col.separator()
         row = col.row(align=True)

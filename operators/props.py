@@ -72,6 +72,11 @@ class MparSceneProps(bpy.types.PropertyGroup):
         min=1.0,
         description="Elements deeper behind the face are ignored",
     )
+    show_projector: BoolProperty(
+        name="Show Projector",
+        default=True,
+        description="Draw the rig's frustum, its picture on the wall and the overlay it projects, in the 3D view",
+    )
     # output
     output_dir: StringProperty(name="Output", subtype="DIR_PATH", default="//mpar_out/")
     scene_path: StringProperty(name="Scene File", subtype="FILE_PATH", default="//mpar_scene.json")

@@ -835,6 +835,8 @@ def test_simulate_rig_renders_frames_the_worker_registers(scene, tmp_path, capfd
     capfd.readouterr()
     assert bpy.ops.mpar.simulate_rig(directory=str(out)) == {"FINISHED"}
     report = capfd.readouterr().out
+    with capfd.disabled():
+        print(report.strip().splitlines()[-1])  # the measured figures, for the record
     cams = sorted((out / "camera").glob("*.png"))
     projs = sorted((out / "projector").glob("*.png"))
     assert [p.name for p in cams] == [f"camera_{i:04d}.png" for i in range(4)]
@@ -863,3 +865,81 @@ def test_simulate_rig_renders_frames_the_worker_registers(scene, tmp_path, capfd
     assert res.returncode == 0, res.stderr[-3000:]
     states = json.loads(summary.read_text())["states"]
     assert states.get("fresh", 0) >= 2, (states, res.stdout[-2000:])
+
+
+# -- the projector in the viewport ------------------------------------------------------------
+
+
+def test_viewport_lines_of_the_rig(scene):
+    from operators import viewport
+
+    assert viewport.world_lines(scene) == {"frustum": [], "picture": [], "overlay": []}  # no rig
+    wall_with_grid(scene, 10, 6)
+    bpy.ops.mpar.add_rig(distance_m=2.5)
+    lines = viewport.world_lines(scene)
+    wall = adapters.wall_frame(adapters.the_wall(scene))
+    rig_obj = adapters.the_rig(scene)
+    apex = np.array(rig_obj.matrix_world.translation)
+    assert len(lines["frustum"]) == 4 and len(lines["picture"]) == 1 and lines["overlay"] == []
+    for seg, _ in lines["frustum"]:
+        np.testing.assert_allclose(seg[0], apex, atol=1e-6)  # from the projector...
+        assert abs(wall.to_wall_mm(seg[1:])[0, 2]) < 1e-6  # ...to the wall
+    ring = wall.to_wall_mm(lines["picture"][0][0])
+    # the picture is centred on the tags (Add Rig aims it there)
+    centre = adapters.tag_layout(scene, wall).center_mm
+    np.testing.assert_allclose(ring[:4, :2].mean(axis=0), centre, atol=30.0)
+    # an orthographic overlay curve crossing the picture is drawn clipped to it
+    coll = tools.ensure_collection(scene, cv.COLLECTION_OVERLAY)
+    line = wall.to_world_m(np.array([[-3000.0, centre[1], 0.0], [9000.0, centre[1], 0.0]]))
+    tools.make_polyline_curves(
+        coll, "hand-drawn", [line], {cv.ROLE: cv.ROLE_OVERLAY, cv.OVERLAY_KIND: "orthographic"}, closed=False
+    )
+    bpy.context.view_layer.update()
+    ((strip, rgba),) = viewport.world_lines(scene)["overlay"]
+    xs = wall.to_wall_mm(strip)[:, 0]
+    assert xs.min() == pytest.approx(ring[:4, 0].min(), abs=1.0) and xs.max() == pytest.approx(
+        ring[:4, 0].max(), abs=1.0
+    )
+    # a rig turned away: nothing to draw, no error
+    rig_obj.rotation_euler.x += math.pi
+    bpy.context.view_layer.update()
+    assert viewport.world_lines(scene) == {"frustum": [], "picture": [], "overlay": []}
+
+
+def test_viewport_handlers_are_removed(scene):
+    from operators import viewport
+
+    assert viewport._handle is not None and viewport._mark_dirty in bpy.app.handlers.depsgraph_update_post
+    operators.unregister()
+    assert viewport._handle is None and viewport._mark_dirty not in bpy.app.handlers.depsgraph_update_post
+    operators.register()
+    assert viewport._handle is not None
+
+
+def test_observer_eye_height(scene):
+    wall_with_grid(scene)
+    scene.cursor.location = (1.0, -2.0, 0.0)
+    assert bpy.ops.mpar.add_observer(eye_height_m=1.1) == {"FINISHED"}
+    assert scene.mpar.observer.location.z == pytest.approx(1.1)
+
+
+def test_viewport_snapshot(scene, tmp_path):
+    """The draw handler's lines as a picture (no GPU in background mode): the rig's frustum and
+    picture in their colours over the wall and tags."""
+    from operators import viewport
+
+    demo_scene(scene)
+    bpy.ops.mpar.compute_silhouettes(mode="ORTHOGRAPHIC")
+    bpy.ops.mpar.add_rig(distance_m=3.0)
+    wall = adapters.wall_frame(adapters.the_wall(scene))
+    eye = wall.to_world_m(np.array([[-1500.0, 2500.0, 4500.0]]))[0]
+    img = viewport.snapshot(scene, eye)
+    cv2.imwrite(str(tmp_path / "viewport.png"), img)
+
+    def has(rgba):
+        bgr = np.array([int(255 * c) for c in rgba[2::-1]])
+        return np.count_nonzero(np.all(np.abs(img.astype(int) - bgr) <= 2, axis=2))
+
+    assert has(viewport.FRUSTUM_RGBA) > 500 and has(viewport.PICTURE_RGBA) > 500
+    cyan = np.array([255, 224, 0])  # the orthographic silhouettes' #00e0ff, as BGR
+    assert np.count_nonzero(np.all(np.abs(img.astype(int) - cyan) <= 2, axis=2)) > 200
