@@ -497,6 +497,95 @@ class MPAR_OT_add_tag(MparOperatorMixin, bpy.types.Operator):
         return f"added tag {tag.id} at ({at[0]:.0f}, {at[1]:.0f}) mm"
 
 
+def tag_at_ray(context, origin_world_m, direction_world, snap_mm: float = 10.0):
+    """The next tag (``scene.mpar`` id and size) where a view ray meets the wall plane, snapped
+    to ``snap_mm``; ``None`` when the ray misses the wall.  Checked (on the wall, no overlap,
+    id free) but not added."""
+    scene = context.scene
+    wall = adapters.wall_frame(adapters.the_wall(scene))
+    m = wall.wall_from_world
+    origin = wall.to_wall_mm(np.asarray([origin_world_m], dtype=np.float64))[0]
+    direction = m[:3, :3] @ np.asarray(direction_world, dtype=np.float64)
+    at = _projector_view().ray_on_wall(origin, direction, snap_mm)
+    if at is None:
+        return None
+    p = scene.mpar
+    tag = core.tags.Tag(int(p.tag_id), float(p.tag_size_mm), (float(at[0]), float(at[1])))
+    _check_tags(scene, [tag])
+    return tag
+
+
+def _projector_view():
+    if core.IN_EXTENSION:
+        from ..mpar_addon.bim import projector_view
+    else:
+        from mpar_addon.bim import projector_view
+    return projector_view
+
+
+class MPAR_OT_place_tag(bpy.types.Operator):
+    """Place tags by clicking on the wall: the pointer's ray meets the wall plane (snapped to
+    10 mm); click to add the next tag there, Esc or right-click to stop"""
+
+    bl_idname = "mpar.place_tag"
+    bl_label = "Place Tags by Clicking"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        if not _poll_needs(cls, context, cv.ROLE_WALL):
+            return False
+        if context.area is None or context.area.type != "VIEW_3D":
+            cls.poll_message_set("Run it from the 3D View")
+            return False
+        return True
+
+    def invoke(self, context, event):
+        context.window_manager.modal_handler_add(self)
+        context.workspace.status_text_set("MPAR: click on the wall to add a tag, Esc / right-click to stop")
+        self.added = 0
+        return {"RUNNING_MODAL"}
+
+    def _ray(self, context, event):
+        from bpy_extras import view3d_utils
+
+        region, rv3d = context.region, context.region_data
+        xy = (event.mouse_region_x, event.mouse_region_y)
+        origin = view3d_utils.region_2d_to_origin_3d(region, rv3d, xy)
+        direction = view3d_utils.region_2d_to_vector_3d(region, rv3d, xy)
+        return tuple(origin), tuple(direction)
+
+    def modal(self, context, event):
+        if event.type in {"ESC", "RIGHTMOUSE"} and event.value == "PRESS":
+            context.workspace.status_text_set(None)
+            context.area.header_text_set(None)
+            self.report({"INFO"}, f"placed {self.added} tag(s)")
+            return {"FINISHED"} if self.added else {"CANCELLED"}
+        if event.type == "MOUSEMOVE" and context.region_data is not None:
+            try:
+                tag = tag_at_ray(context, *self._ray(context, event))
+                text = (
+                    "off the wall"
+                    if tag is None
+                    else f"tag {tag.id} at ({tag.center_mm[0]:.0f}, {tag.center_mm[1]:.0f}) mm"
+                )
+            except core.MparError as e:
+                text = str(e)
+            context.area.header_text_set(f"MPAR: {text}")
+            return {"RUNNING_MODAL"}
+        if event.type == "LEFTMOUSE" and event.value == "PRESS" and context.region_data is not None:
+            try:
+                tag = tag_at_ray(context, *self._ray(context, event))
+                if tag is not None:
+                    _add_tags(context, [tag])
+                    context.scene.mpar.tag_id = min(tag.id + 1, core.tags.MAX_ID)
+                    self.added += 1
+            except core.MparError as e:
+                self.report({"WARNING"}, str(e))  # one refused click; placing goes on
+            return {"RUNNING_MODAL"}
+        return {"PASS_THROUGH"}
+
+
 class MPAR_OT_add_tag_grid(MparOperatorMixin, bpy.types.Operator):
     """Lay out a grid of tags on the wall (ids row by row from the bottom-left)"""
 
@@ -876,6 +965,7 @@ CLASSES = (
     MPAR_OT_load_layout,
     MPAR_OT_add_wall_from_ifc,
     MPAR_OT_add_tag,
+    MPAR_OT_place_tag,
     MPAR_OT_add_tag_grid,
     MPAR_OT_add_rig,
     MPAR_OT_add_observer,

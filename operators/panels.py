@@ -30,6 +30,7 @@ class MPAR_PT_wall(_MparPanel, bpy.types.Panel):
         col.prop(p, "tag_id")
         col.prop(p, "tag_size_mm")
         col.operator("mpar.add_tag", icon="IMAGE_PLANE")
+        col.operator("mpar.place_tag", icon="RESTRICT_SELECT_OFF")
         box = col.box().column(align=True)
         row = box.row(align=True)
         row.prop(p, "grid_cols")

@@ -18,7 +18,14 @@ import numpy as np
 from ..errors import GeometryError
 from ..overlay import Overlay, Polygon, Polyline
 
-__all__ = ["ProjectorView", "picture_corners_px", "picture_on_wall", "projector_view", "clip_polyline"]
+__all__ = [
+    "ProjectorView",
+    "picture_corners_px",
+    "picture_on_wall",
+    "projector_view",
+    "clip_polyline",
+    "ray_on_wall",
+]
 
 
 def _pose(wall3d_from_projector3d) -> np.ndarray:
@@ -151,3 +158,25 @@ def clip_polyline(points_mm, polygon_mm, closed: bool = False) -> list[np.ndarra
         if t1 < 1.0:
             current = None
     return [np.array(p) for p in pieces if len(p) >= 2]
+
+
+def ray_on_wall(origin_mm, direction, snap_mm: float = 0.0) -> np.ndarray | None:
+    """Where a ray (``origin_mm`` ``(3,)`` and ``direction`` ``(3,)``, wall 3D frame) meets the
+    wall plane z = 0 in front of its origin: ``(2,)`` wall mm, rounded to the nearest multiple of
+    ``snap_mm`` when it is > 0; ``None`` when the ray runs parallel to the wall or away from it
+    (what a mouse pointed above the horizon gives)."""
+    o = np.asarray(origin_mm, dtype=np.float64)
+    d = np.asarray(direction, dtype=np.float64)
+    if o.shape != (3,) or d.shape != (3,):
+        raise ValueError(f"origin_mm and direction must be (3,), got {o.shape} and {d.shape}")
+    if not (np.all(np.isfinite(o)) and np.all(np.isfinite(d))):
+        raise GeometryError("the ray has NaN or inf")
+    if abs(d[2]) < 1e-12:
+        return None
+    t = -o[2] / d[2]
+    if t <= 0:
+        return None
+    hit = (o + t * d)[:2]
+    if snap_mm > 0:
+        hit = np.round(hit / snap_mm) * snap_mm
+    return hit

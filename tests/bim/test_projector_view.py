@@ -7,7 +7,13 @@ import numpy as np
 import pytest
 
 from mpar_addon import rig
-from mpar_addon.bim.projector_view import clip_polyline, picture_corners_px, picture_on_wall, projector_view
+from mpar_addon.bim.projector_view import (
+    clip_polyline,
+    picture_corners_px,
+    picture_on_wall,
+    projector_view,
+    ray_on_wall,
+)
 from mpar_addon.errors import GeometryError
 from mpar_addon.overlay import Overlay, Polygon, Polyline, Text
 
@@ -103,3 +109,17 @@ def test_clip_polyline():
         clip_polyline(zigzag, square[:2])
     with pytest.raises(GeometryError, match="no area"):
         clip_polyline(zigzag, np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]]))
+
+
+def test_ray_on_wall():
+    np.testing.assert_allclose(ray_on_wall([100.0, 200.0, 1000.0], [0.5, 0.25, -1.0]), [600.0, 450.0])
+    np.testing.assert_allclose(
+        ray_on_wall([100.0, 200.0, 1000.0], [0.5, 0.254, -1.0], snap_mm=10.0), [600.0, 450.0]
+    )
+    assert ray_on_wall([0.0, 0.0, 1000.0], [0.0, 0.0, 1.0]) is None  # away from the wall
+    assert ray_on_wall([0.0, 0.0, 1000.0], [1.0, 0.0, 0.0]) is None  # parallel
+    assert ray_on_wall([0.0, 0.0, -10.0], [0.0, 0.0, -1.0]) is None  # behind it, looking away
+    with pytest.raises(ValueError, match=r"must be \(3,\)"):
+        ray_on_wall([0.0, 0.0], [0.0, 0.0, -1.0])
+    with pytest.raises(GeometryError, match="NaN"):
+        ray_on_wall([0.0, np.nan, 1.0], [0.0, 0.0, -1.0])

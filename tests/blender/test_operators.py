@@ -943,3 +943,18 @@ def test_viewport_snapshot(scene, tmp_path):
     assert has(viewport.FRUSTUM_RGBA) > 500 and has(viewport.PICTURE_RGBA) > 500
     cyan = np.array([255, 224, 0])  # the orthographic silhouettes' #00e0ff, as BGR
     assert np.count_nonzero(np.all(np.abs(img.astype(int) - cyan) <= 2, axis=2)) > 200
+
+
+def test_place_tag_by_ray(scene):
+    from operators.ops import tag_at_ray
+
+    wall_with_grid(scene, 2, 1)  # tags 0, 1 at (300, 300), (700, 300) mm; the wall at y = 0, room at -y
+    assert not bpy.ops.mpar.place_tag.poll()  # a modal tool of the 3D View: not from a script
+    scene.mpar.tag_id = 7
+    tag = tag_at_ray(bpy.context, (2.0, -3.0, 1.5), (0.1034, 1.0, 0.0))  # a view ray towards the wall
+    assert tag.id == 7 and tag.center_mm == pytest.approx((2310.0, 1500.0))  # 310.2 mm over, snapped
+    assert tag_at_ray(bpy.context, (2.0, -3.0, 1.5), (0.0, -1.0, 0.0)) is None  # away from the wall
+    with pytest.raises(operators._core.ConfigError, match="tags 0 and 7 overlap"):
+        tag_at_ray(bpy.context, (0.3, -3.0, 0.32), (0.0, 1.0, 0.0))
+    with pytest.raises(operators._core.ConfigError, match="mm off the wall"):
+        tag_at_ray(bpy.context, (2.0, -3.0, 1.5), (3.0, 1.0, 0.0))  # 9 m along a 4.4 m wall
