@@ -49,6 +49,7 @@ __all__ = [
     "bim_provenance",
     "bim_writeback",
     "evaluate",
+    "bim_projector_view",
     "scene",
     "session",
     "sim_rig",
@@ -105,6 +106,18 @@ def bim_silhouettes():
     except ImportError as e:
         raise _unavailable("the silhouette core", "bim.silhouettes", e) from None
     return silhouettes
+
+
+def bim_projector_view():
+    """``mpar_addon.bim.projector_view``: the projector's frustum and picture on the wall."""
+    try:
+        if IN_EXTENSION:
+            from ..mpar_addon.bim import projector_view
+        else:
+            from mpar_addon.bim import projector_view
+    except ImportError as e:
+        raise _unavailable("the projector view core", "bim.projector_view", e) from None
+    return projector_view
 
 
 def evaluate():

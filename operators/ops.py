@@ -3,7 +3,7 @@
 Every operator validates everything it needs *before* changing anything, so a bad input (an IFC
 that fails to load, a wall without tags, a tag id used twice, an observer behind the wall) ends
 in one error report and an unchanged scene.  Errors are turned into reports in one place,
-:class:`MparOperatorMixin`.
+:class:`.op_base.MparOperatorMixin`.
 """
 
 from __future__ import annotations
@@ -21,162 +21,21 @@ from . import blender_tools as tools
 from . import conventions as cv
 from ._core import blender_optics as optics
 from ._core import tag_sheet
+from .op_base import (
+    ONE_WALL,
+    MparOperatorMixin,
+    Progress,
+    active_observer,
+    has_role,
+    input_file,
+    out_dir,
+    output_dir,
+    output_file,
+    poll_absent,
+    poll_needs,
+)
 
 SIL_COLORS = {"orthographic": "#00e0ff", "observer": "#ffb000"}
-
-
-class MparOperatorMixin:
-    """``execute`` runs ``self.run(context)`` and turns every failure into one ERROR report and
-    CANCELLED, here and nowhere else: an ``MparError`` (bad input: its message), an ``OSError``
-    (a file that cannot be read or written: the path and the system's reason), and anything else
-    (a bug: one line naming the operator, the traceback printed to the system console only).
-    ``run`` returns an INFO message or None."""
-
-    def execute(self, context):
-        try:
-            message = self.run(context)
-        except core.MparError as e:
-            return self._fail(str(e))
-        except OSError as e:
-            where = e.filename or ""
-            return self._fail(f"{where}: {e.strerror or e}" if where else str(e.strerror or e))
-        except Exception as e:  # a bug, not bad input: still a report, the details in the console
-            import traceback
-
-            traceback.print_exc()
-            return self._fail(
-                f"{self.bl_label} failed unexpectedly ({type(e).__name__}: {e}); see the system console"
-            )
-        if message:
-            self.report({"INFO"}, message)
-        return {"FINISHED"}
-
-    def _fail(self, message: str) -> set[str]:
-        # One line: a report is shown in the status bar, where a second line is lost.
-        self.report({"ERROR"}, " ".join(message.split()) or f"{self.bl_label} failed")
-        return {"CANCELLED"}
-
-
-class Progress:
-    """Blender's progress indicator (the counter at the mouse cursor) over a long step: a
-    ``progress(done, total)`` callback for the core, shown as 0..1000.  ``Progress.last`` keeps
-    the last run's values (what the tests read; Blender shows nothing without a window)."""
-
-    SCALE = 1000
-    last: list[int] = []
-
-    def __init__(self, context):
-        self.wm = context.window_manager
-        self.values: list[int] = []
-
-    def __enter__(self):
-        self.wm.progress_begin(0, self.SCALE)
-        Progress.last = self.values
-        return self
-
-    def __call__(self, done: int, total: int) -> None:
-        value = int(self.SCALE * min(max(done, 0), total) / total) if total > 0 else 0
-        self.wm.progress_update(value)
-        self.values.append(value)
-
-    def __exit__(self, *exc):
-        self.wm.progress_end()
-        return False
-
-
-# -- paths: checked before anything changes, each refusal one line naming the path ---------------
-
-
-def _input_file(raw: str, what: str, error=core.ConfigError) -> Path:
-    """The existing file at ``raw`` (Blender's ``//`` resolved); ``error`` for a folder or nothing."""
-    if not raw:
-        raise error(f"choose the {what}")
-    path = Path(bpy.path.abspath(raw))
-    if path.is_dir():
-        raise error(f"{path} is a folder; choose the {what} inside it")
-    if not path.is_file():
-        raise error(f"{what} not found: {path}")
-    return path
-
-
-def _output_file(raw: str, what: str) -> Path:
-    """Where to write ``what``: not a folder, and its folder (made if missing) not a file."""
-    if raw.startswith("//") and not bpy.data.filepath:
-        raise core.ConfigError(f"save the .blend first, or give an absolute path for the {what}")
-    path = Path(bpy.path.abspath(raw))
-    if not path.name or path.is_dir():
-        raise core.ConfigError(f"{path} is a folder; give a file name for the {what}")
-    _output_dir(str(path.parent), f"folder of the {what}")
-    return path
-
-
-def _output_dir(raw: str, what: str) -> Path:
-    """The folder ``raw`` for ``what``; refused when it (or a parent) is a file."""
-    path = Path(bpy.path.abspath(raw))
-    for p in (path, *path.parents):
-        if p.exists():
-            if not p.is_dir():
-                raise core.ConfigError(f"{p} is a file, not a folder (the {what})")
-            break
-    return path
-
-
-# -- poll helpers: cheap, read-only, they say why an operator is unavailable ---------------------
-
-
-def _has(context, role: str) -> bool:
-    return any(o.get(cv.ROLE) == role for o in context.scene.objects)
-
-
-def _poll_needs(cls, context, *roles: str) -> bool:
-    if context.scene is None or not hasattr(context.scene, "mpar"):
-        cls.poll_message_set("MPAR is not registered for this scene")
-        return False
-    why = {
-        cv.ROLE_WALL: "Add a wall first (MPAR > Add Wall)",
-        cv.ROLE_TAG: "The wall has no tags yet (MPAR > Tag Grid)",
-        cv.ROLE_RIG: "Add a projector rig first (MPAR > Add Rig)",
-        cv.ROLE_OBSERVER: "Add an observer first (MPAR > Add Observer)",
-        cv.ROLE_IFC: "Import an IFC model first",
-    }
-    for role in roles:
-        if not _has(context, role):
-            cls.poll_message_set(why[role])
-            return False
-    return True
-
-
-def _poll_absent(cls, context, role: str, why: str) -> bool:
-    """False (saying ``why``) when the scene already has an object of ``role``."""
-    if _has(context, role):
-        cls.poll_message_set(why)
-        return False
-    return True
-
-
-ONE_WALL = "The scene has a wall already (MPAR uses one wall)"
-
-
-def _out_dir(context) -> Path:
-    raw = context.scene.mpar.output_dir or "//mpar_out/"
-    if raw.startswith("//") and not bpy.data.filepath:
-        raise core.ConfigError(
-            "save the .blend first, or set an absolute output folder (relative '//' paths need a saved file)"
-        )
-    return _output_dir(raw, "output folder")
-
-
-def _active_observer(context):
-    props = context.scene.mpar
-    obj = context.active_object
-    if obj is not None and obj.get(cv.ROLE) == cv.ROLE_OBSERVER:
-        return obj
-    if props.observer is not None:
-        return props.observer
-    obs = tools.objects_with_role(context.scene, cv.ROLE_OBSERVER)
-    if not obs:
-        raise core.ConfigError("no observer in the scene (MPAR > Add Observer)")
-    return obs[0]
 
 
 # -- IFC ------------------------------------------------------------------------------------------
@@ -207,7 +66,7 @@ class MPAR_OT_import_ifc(MparOperatorMixin, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _poll_needs(cls, context)
+        return poll_needs(cls, context)
 
     def invoke(self, context, event):
         if ifc_bridge.bonsai_ifc_path() is not None:
@@ -222,7 +81,7 @@ class MPAR_OT_import_ifc(MparOperatorMixin, bpy.types.Operator):
         if bonsai_file is not None:
             path = ifc_bridge.bonsai_ifc_path()
         else:
-            path = str(_input_file(self.filepath or props.ifc_path, "IFC file", core.IfcError))
+            path = str(input_file(self.filepath or props.ifc_path, "IFC file", core.IfcError))
         # the operator's own lists (scripts) before the panel's ticks, before the core's defaults
         classes = _names(self.classes) or ifc_bridge.chosen_classes(props, path)
         systems = _names(self.systems) or ifc_bridge.chosen_systems(props, path)
@@ -262,7 +121,7 @@ class MPAR_OT_list_ifc(MparOperatorMixin, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _poll_needs(cls, context)
+        return poll_needs(cls, context)
 
     def run(self, context):
         props = context.scene.mpar
@@ -270,7 +129,7 @@ class MPAR_OT_list_ifc(MparOperatorMixin, bpy.types.Operator):
         if f is not None:
             path = ifc_bridge.bonsai_ifc_path()
         else:
-            path = str(_input_file(self.filepath or props.ifc_path, "IFC file", core.IfcError))
+            path = str(input_file(self.filepath or props.ifc_path, "IFC file", core.IfcError))
             f = core.bim_model().open_ifc(path)
         ifc_bridge.list_contents(props, f, path)
         props.ifc_path = path
@@ -294,7 +153,7 @@ class MPAR_OT_record_pipe(MparOperatorMixin, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if not _poll_needs(cls, context):
+        if not poll_needs(cls, context):
             return False
         if not context.scene.mpar.ifc_path and ifc_bridge.bonsai_ifc_path() is None:
             cls.poll_message_set("Import an IFC model first")
@@ -315,7 +174,7 @@ class MPAR_OT_record_pipe(MparOperatorMixin, bpy.types.Operator):
         if ifc_bridge.bonsai_file_for(props.ifc_path) is not None:
             path = props.ifc_path
         else:
-            path = str(_input_file(props.ifc_path, "IFC file", core.IfcError))
+            path = str(input_file(props.ifc_path, "IFC file", core.IfcError))
         gid, obj, where = ifc_bridge.record_detection(context.scene, path, detection)
         return f"recorded {obj.name} ({gid}) into {where}"
 
@@ -333,7 +192,7 @@ class MPAR_OT_add_wall(MparOperatorMixin, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _poll_needs(cls, context) and _poll_absent(cls, context, cv.ROLE_WALL, ONE_WALL)
+        return poll_needs(cls, context) and poll_absent(cls, context, cv.ROLE_WALL, ONE_WALL)
 
     def run(self, context):
         p = context.scene.mpar
@@ -357,7 +216,7 @@ class MPAR_OT_load_layout(MparOperatorMixin, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _poll_needs(cls, context)
+        return poll_needs(cls, context)
 
     def invoke(self, context, event):
         context.window_manager.fileselect_add(self)
@@ -370,7 +229,7 @@ class MPAR_OT_load_layout(MparOperatorMixin, bpy.types.Operator):
         if not layout.tags:
             raise core.ConfigError(f"{path} has no tags")
         scene = context.scene
-        if _has(context, cv.ROLE_WALL):
+        if has_role(context, cv.ROLE_WALL):
             _check_tags(scene, layout.tags)  # a clash with the wall's tags, or off it: refused here
         else:
             core.tags.check_tags_on_wall(layout)  # overlaps in the file: refused before the wall
@@ -420,7 +279,7 @@ class MPAR_OT_add_wall_from_ifc(MparOperatorMixin, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if not (_poll_needs(cls, context) and _poll_absent(cls, context, cv.ROLE_WALL, ONE_WALL)):
+        if not (poll_needs(cls, context) and poll_absent(cls, context, cv.ROLE_WALL, ONE_WALL)):
             return False
         if not context.scene.mpar.ifc_path and ifc_bridge.bonsai_ifc_path() is None:
             cls.poll_message_set("Import an IFC model first")
@@ -445,7 +304,7 @@ class MPAR_OT_add_wall_from_ifc(MparOperatorMixin, bpy.types.Operator):
         if ifc_bridge.bonsai_file_for(scene.mpar.ifc_path) is not None:
             path = scene.mpar.ifc_path or ifc_bridge.bonsai_ifc_path()  # Bonsai's model in memory
         else:
-            path = _input_file(scene.mpar.ifc_path, "IFC file", core.IfcError)
+            path = input_file(scene.mpar.ifc_path, "IFC file", core.IfcError)
         wall = self.global_id or _selected_wall(context) or (self.wall if self.wall != "NONE" else "")
         face = ifc_bridge.wall_face(str(path), wall)
         obj = tools.make_wall(scene, face.length_mm / 1000.0, face.height_mm / 1000.0, (0.0, 0.0, 0.0), 0.0)
@@ -485,7 +344,7 @@ class MPAR_OT_add_tag(MparOperatorMixin, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _poll_needs(cls, context, cv.ROLE_WALL)
+        return poll_needs(cls, context, cv.ROLE_WALL)
 
     def run(self, context):
         p = context.scene.mpar
@@ -506,21 +365,13 @@ def tag_at_ray(context, origin_world_m, direction_world, snap_mm: float = 10.0):
     m = wall.wall_from_world
     origin = wall.to_wall_mm(np.asarray([origin_world_m], dtype=np.float64))[0]
     direction = m[:3, :3] @ np.asarray(direction_world, dtype=np.float64)
-    at = _projector_view().ray_on_wall(origin, direction, snap_mm)
+    at = core.bim_projector_view().ray_on_wall(origin, direction, snap_mm)
     if at is None:
         return None
     p = scene.mpar
     tag = core.tags.Tag(int(p.tag_id), float(p.tag_size_mm), (float(at[0]), float(at[1])))
     _check_tags(scene, [tag])
     return tag
-
-
-def _projector_view():
-    if core.IN_EXTENSION:
-        from ..mpar_addon.bim import projector_view
-    else:
-        from mpar_addon.bim import projector_view
-    return projector_view
 
 
 class MPAR_OT_place_tag(bpy.types.Operator):
@@ -533,7 +384,7 @@ class MPAR_OT_place_tag(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if not _poll_needs(cls, context, cv.ROLE_WALL):
+        if not poll_needs(cls, context, cv.ROLE_WALL):
             return False
         if context.area is None or context.area.type != "VIEW_3D":
             cls.poll_message_set("Run it from the 3D View")
@@ -595,7 +446,7 @@ class MPAR_OT_add_tag_grid(MparOperatorMixin, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _poll_needs(cls, context, cv.ROLE_WALL)
+        return poll_needs(cls, context, cv.ROLE_WALL)
 
     def run(self, context):
         p = context.scene.mpar
@@ -624,7 +475,7 @@ class MPAR_OT_add_rig(MparOperatorMixin, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _poll_needs(cls, context, cv.ROLE_WALL) and _poll_absent(
+        return poll_needs(cls, context, cv.ROLE_WALL) and poll_absent(
             cls, context, cv.ROLE_RIG, "The scene has a rig already"
         )
 
@@ -662,7 +513,7 @@ class MPAR_OT_add_observer(MparOperatorMixin, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _poll_needs(cls, context, cv.ROLE_WALL)
+        return poll_needs(cls, context, cv.ROLE_WALL)
 
     def run(self, context):
         scene = context.scene
@@ -705,7 +556,7 @@ class MPAR_OT_compute_silhouettes(MparOperatorMixin, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _poll_needs(cls, context, cv.ROLE_WALL, cv.ROLE_IFC)
+        return poll_needs(cls, context, cv.ROLE_WALL, cv.ROLE_IFC)
 
     def run(self, context):
         scene = context.scene
@@ -713,7 +564,7 @@ class MPAR_OT_compute_silhouettes(MparOperatorMixin, bpy.types.Operator):
         wall_obj = adapters.the_wall(scene)
         wall = adapters.wall_frame(wall_obj)
         kind = mode.lower()
-        observer = _active_observer(context) if mode == "OBSERVER" else None
+        observer = active_observer(context) if mode == "OBSERVER" else None
         eye = adapters.eye_mm(observer, wall) if observer is not None else None
         result, source = ifc_bridge.silhouettes_stamped(scene, wall_obj, eye, scene.mpar.max_depth_mm)
         old = [o for o in adapters.overlay_curves(scene) if o.get(cv.OVERLAY_KIND) == kind]
@@ -765,12 +616,12 @@ class MPAR_OT_print_tag_sheet(MparOperatorMixin, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _poll_needs(cls, context, cv.ROLE_WALL, cv.ROLE_TAG)
+        return poll_needs(cls, context, cv.ROLE_WALL, cv.ROLE_TAG)
 
     def run(self, context):
         p = context.scene.mpar
         layout = adapters.tag_layout(context.scene)
-        out = _output_dir(self.directory, "tag sheet folder") if self.directory else _out_dir(context)
+        out = output_dir(self.directory, "tag sheet folder") if self.directory else out_dir(context)
         with Progress(context) as progress:
             paths = tag_sheet.write_sheets(layout, out, p.sheet_page, p.sheet_dpi, p.sheet_pdf, progress)
         return f"wrote {len(paths)} files to {out}"
@@ -788,10 +639,10 @@ class MPAR_OT_export_scene(MparOperatorMixin, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _poll_needs(cls, context, cv.ROLE_WALL, cv.ROLE_TAG)
+        return poll_needs(cls, context, cv.ROLE_WALL, cv.ROLE_TAG)
 
     def run(self, context):
-        path = _output_file(self.filepath or context.scene.mpar.scene_path, "scene file")
+        path = output_file(self.filepath or context.scene.mpar.scene_path, "scene file")
         ifc_bridge.refuse_stale(context.scene, ("orthographic",))  # the overlay the worker projects
         data = blend_scene.scene_dict(context.scene)
         path = blend_scene.save_scene_file(data, path)
@@ -834,21 +685,21 @@ class MPAR_OT_preview_observer(MparOperatorMixin, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _poll_needs(cls, context, cv.ROLE_WALL, cv.ROLE_TAG, cv.ROLE_RIG, cv.ROLE_OBSERVER)
+        return poll_needs(cls, context, cv.ROLE_WALL, cv.ROLE_TAG, cv.ROLE_RIG, cv.ROLE_OBSERVER)
 
     def run(self, context):
         scene = context.scene
         p = scene.mpar
         wall_obj = adapters.the_wall(scene)
         wall = adapters.wall_frame(wall_obj)
-        observer = _active_observer(context)
+        observer = active_observer(context)
         eye = adapters.eye_mm(observer, wall)
         overlay = _observer_overlay(scene, wall_obj, wall, eye)
         frame, model = _ideal_projector_frame(scene, wall, overlay)
         out = (
-            _output_file(self.filepath, "preview image")
+            output_file(self.filepath, "preview image")
             if self.filepath
-            else _out_dir(context) / f"preview_{bpy.path.clean_name(observer.name)}.png"
+            else out_dir(context) / f"preview_{bpy.path.clean_name(observer.name)}.png"
         )
         bounds = overlay.bounds_mm()
         if bounds is None:
@@ -898,7 +749,7 @@ class MPAR_OT_simulate_rig(MparOperatorMixin, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _poll_needs(cls, context, cv.ROLE_WALL, cv.ROLE_TAG, cv.ROLE_RIG)
+        return poll_needs(cls, context, cv.ROLE_WALL, cv.ROLE_TAG, cv.ROLE_RIG)
 
     def run(self, context):
         import cv2
@@ -907,14 +758,12 @@ class MPAR_OT_simulate_rig(MparOperatorMixin, bpy.types.Operator):
         p = scene.mpar
         wall = adapters.wall_frame(adapters.the_wall(scene))
         out = (
-            _output_dir(self.directory, "camera frame folder")
-            if self.directory
-            else _out_dir(context) / "rig"
+            output_dir(self.directory, "camera frame folder") if self.directory else out_dir(context) / "rig"
         )
         cam_dir, proj_dir = out / "camera", out / "projector"
         layout = adapters.tag_layout(scene, wall)
         if p.projector_image_path:  # a picture of the user's own, shown unchanged on every frame
-            path = str(_input_file(p.projector_image_path, "projector frame image"))
+            path = str(input_file(p.projector_image_path, "projector frame image"))
             frame = cv2.imread(path, cv2.IMREAD_COLOR)
             if frame is None:
                 raise core.ConfigError(f"cannot read the projector frame image {path}")

@@ -26,14 +26,6 @@ _handle = None
 _cache: dict = {"key": None, "lines": None}
 
 
-def _view_core():
-    if core.IN_EXTENSION:
-        from ..mpar_addon.bim import projector_view
-    else:
-        from mpar_addon.bim import projector_view
-    return projector_view
-
-
 def world_lines(scene) -> dict[str, list[tuple[np.ndarray, tuple]]]:
     """``{"frustum": [...], "picture": [...], "overlay": [...]}``, each ``[(points (N, 3) world m,
     rgba), ...]`` (line strips) of the scene's rig; empty lists without a wall or rig, or when
@@ -48,7 +40,7 @@ def world_lines(scene) -> dict[str, list[tuple[np.ndarray, tuple]]]:
         pose = adapters.rig_pose(rigs[0], wall)
         model = adapters.rig_model(rigs[0])
         overlay = adapters.overlay_from_curves(scene, wall, ("orthographic",))
-        view = _view_core().projector_view(model.projector, pose, overlay)
+        view = core.bim_projector_view().projector_view(model.projector, pose, overlay)
     except core.MparError:
         return out
     lift = np.array([0.0, 0.0, LIFT_M * 1000.0])
