@@ -739,7 +739,7 @@ class MPAR_OT_simulate_rig(MparOperatorMixin, bpy.types.Operator):
     """Render a short sequence of the rig camera in Cycles, the projector a spot light showing
     what the projection session itself shows (its markers, then the overlay at the pose it
     measured), and save it for the worker: camera frames in <folder>/camera, the projector
-    frames that lit them in <folder>/projector"""
+    frames that lit them in <folder>/projector.  From the UI one frame per step, Esc stops"""
 
     bl_idname = "mpar.simulate_rig"
     bl_label = "Simulate Rig"
@@ -751,7 +751,8 @@ class MPAR_OT_simulate_rig(MparOperatorMixin, bpy.types.Operator):
     def poll(cls, context):
         return poll_needs(cls, context, cv.ROLE_WALL, cv.ROLE_TAG, cv.ROLE_RIG)
 
-    def run(self, context):
+    def _start(self, context):
+        """Check everything, then the frame generator and what the report needs."""
         import cv2
 
         scene = context.scene
@@ -760,8 +761,9 @@ class MPAR_OT_simulate_rig(MparOperatorMixin, bpy.types.Operator):
         out = (
             output_dir(self.directory, "camera frame folder") if self.directory else out_dir(context) / "rig"
         )
-        cam_dir, proj_dir = out / "camera", out / "projector"
-        layout = adapters.tag_layout(scene, wall)
+        self.cam_dir, self.proj_dir = out / "camera", out / "projector"
+        self.tags = adapters.tag_layout(scene, wall)
+        self.n, self.frames, self.holder = p.sim_frames, [], []
         if p.projector_image_path:  # a picture of the user's own, shown unchanged on every frame
             path = str(input_file(p.projector_image_path, "projector frame image"))
             frame = cv2.imread(path, cv2.IMREAD_COLOR)
@@ -771,39 +773,87 @@ class MPAR_OT_simulate_rig(MparOperatorMixin, bpy.types.Operator):
             if frame.shape[1::-1] != size:
                 frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
             source = rig_sim.BlenderRigSource(
-                scene, p.sim_frames, samples=p.sim_samples, save_dir=cam_dir, projector_dir=proj_dir
+                scene, self.n, samples=p.sim_samples, save_dir=self.cam_dir, projector_dir=self.proj_dir
             )
             source.observe_output(frame)
-            with Progress(context) as progress:
-                for i, _ in enumerate(source):
-                    progress(i + 1, p.sim_frames)
-            return (
-                f"rendered {p.sim_frames} camera frame(s) lit by {Path(path).name} to {cam_dir} "
-                f"({np.median(source.render_s):.1f} s each)"
-            )
+            self.holder.append(source)
+            self.fixed = Path(path).name
+            return ({"state": None} for _ in source)
+        self.fixed = None
         ifc_bridge.refuse_stale(scene, ("orthographic",))  # the overlay the session projects
         overlay = adapters.overlay_from_curves(scene, wall, ("orthographic",))
-        with Progress(context) as progress:
-            frames, source = rig_sim.run_session(
-                scene,
-                p.sim_frames,
-                samples=p.sim_samples,
-                overlay=overlay,
-                save_dir=cam_dir,
-                projector_dir=proj_dir,
-                progress=progress,
-            )
-        states = [f["state"] for f in frames]
-        errors = rig_sim.registration_errors_mm(frames, layout, source.model.projector.size)
+        return rig_sim.iter_session(
+            scene,
+            self.n,
+            samples=p.sim_samples,
+            overlay=overlay,
+            save_dir=self.cam_dir,
+            projector_dir=self.proj_dir,
+            source_out=self.holder,
+        )
+
+    def _summary(self, stopped: bool = False) -> str:
+        source = self.holder[0]
+        each = f"{np.median(source.render_s):.1f} s each" if source.render_s else "none rendered"
+        done = f"{len(self.frames)} of {self.n}" if stopped else f"{len(self.frames)}"
+        if self.fixed is not None:
+            return f"rendered {done} camera frame(s) lit by {self.fixed} to {self.cam_dir} ({each})"
+        states = [f["state"] for f in self.frames]
+        errors = rig_sim.registration_errors_mm(self.frames, self.tags, source.model.projector.size)
         error = (
             f", {float(np.sqrt(np.mean(errors**2))):.2f} mm RMS against the rig's true pose"
             if errors.size
             else ""
         )
         return (
-            f"rendered {len(frames)} camera frame(s) to {cam_dir} (projector frames in {proj_dir}): "
-            f"{states.count('fresh')} fresh{error}, {np.median(source.render_s):.1f} s each"
+            f"rendered {done} camera frame(s) to {self.cam_dir} (projector frames in {self.proj_dir}): "
+            f"{states.count('fresh')} fresh{error}, {each}"
         )
+
+    def run(self, context):
+        frames = self._start(context)
+        with Progress(context) as progress:
+            for f in frames:
+                self.frames.append(f)
+                progress(len(self.frames), self.n)
+        return self._summary()
+
+    # From the UI: one frame per timer tick, so Blender stays responsive and Esc can stop it.
+    def invoke(self, context, event):
+        try:
+            self.gen = self._start(context)
+        except core.MparError as e:
+            return self._fail(str(e))
+        wm = context.window_manager
+        self.timer = wm.event_timer_add(0.05, window=context.window)
+        wm.modal_handler_add(self)
+        wm.progress_begin(0, self.n)
+        context.workspace.status_text_set("MPAR: simulating the rig, Esc to stop")
+        return {"RUNNING_MODAL"}
+
+    def _finish(self, context, stopped: bool):
+        wm = context.window_manager
+        wm.event_timer_remove(self.timer)
+        wm.progress_end()
+        context.workspace.status_text_set(None)
+        self.gen.close()  # restores the render settings when stopped early
+        self.report({"WARNING" if stopped else "INFO"}, self._summary(stopped))
+        return {"FINISHED"} if self.frames else {"CANCELLED"}
+
+    def modal(self, context, event):
+        if event.type == "ESC":
+            return self._finish(context, stopped=True)
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        try:
+            self.frames.append(next(self.gen))
+        except StopIteration:
+            return self._finish(context, stopped=False)
+        except core.MparError as e:
+            self.report({"ERROR"}, " ".join(str(e).split()))
+            return self._finish(context, stopped=True)
+        context.window_manager.progress_update(len(self.frames))
+        return {"RUNNING_MODAL"}
 
 
 CLASSES = (

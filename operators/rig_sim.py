@@ -380,6 +380,56 @@ def xray_wall(wall_obj, enabled: bool = True):
         bpy.data.materials.remove(mat)
 
 
+def iter_session(
+    scene,
+    n_frames: int,
+    poses=None,
+    samples: int = 4,
+    overlay=None,
+    eye_mm=None,
+    save_dir=None,
+    config=None,
+    projector_dir=None,
+    source_out: list | None = None,
+):
+    """The worker's loop inside Blender, one frame per ``next()``: Cycles camera frame ->
+    ``ProjectionSession`` -> the projector frame back onto the wall for the next render.
+
+    Yields per frame a dict with the session's diagnostics (``state``, ``projector_from_wall``)
+    and the ground truth ``true_projector_from_wall`` of the rendered pose.  ``source_out``, if
+    given, receives the :class:`BlenderRigSource` first.  Closing the generator early (a modal
+    operator's Esc) restores the render settings like running to the end does.
+    """
+    session_mod = core.session()
+    source = BlenderRigSource(
+        scene, n_frames, poses=poses, samples=samples, save_dir=save_dir, projector_dir=projector_dir
+    )
+    if source_out is not None:
+        source_out.append(source)
+    model = source.model
+    session = session_mod.ProjectionSession(
+        source.layout, model.projector.size, model.camera, overlay=overlay, config=config
+    )
+    if eye_mm is not None:
+        session.set_eye(eye_mm)
+    for frame, t in source:
+        result = session.step(frame, t)
+        truth = source.truth()
+        source.observe_output(result.projector_frame)
+        d = result.diag
+        yield {
+            "state": d.state,
+            "reason": d.reason,
+            "projector_from_wall": None
+            if d.projector_from_wall is None
+            else np.asarray(d.projector_from_wall),
+            "true_projector_from_wall": truth.projector_from_wall,
+            "tags_used": d.tags_used,
+            "markers_used": d.markers_used,
+            "render_s": source.render_s[-1],
+        }
+
+
 def run_session(
     scene,
     n_frames: int,
@@ -392,46 +442,20 @@ def run_session(
     projector_dir=None,
     progress=None,
 ):
-    """The worker's loop inside Blender: Cycles camera frames -> ``ProjectionSession`` -> the
-    projector frame back onto the wall for the next render.  ``save_dir`` / ``projector_dir``:
-    see :class:`BlenderRigSource`; ``progress(done, n_frames)`` after each frame.
+    """:func:`iter_session` to the end; ``progress(done, n_frames)`` after each frame.
 
-    Returns ``(frames, source)``: per frame a dict with the session's diagnostics (``state``,
-    ``projector_from_wall``) and the ground truth ``true_projector_from_wall`` of the rendered pose;
-    ``source.projector_frame`` is the last projector frame.
+    Returns ``(frames, source)``: the per-frame dicts and the :class:`BlenderRigSource`
+    (``source.projector_frame`` is the last projector frame).
     """
-    session_mod = core.session()
-    source = BlenderRigSource(
-        scene, n_frames, poses=poses, samples=samples, save_dir=save_dir, projector_dir=projector_dir
-    )
-    model = source.model
-    session = session_mod.ProjectionSession(
-        source.layout, model.projector.size, model.camera, overlay=overlay, config=config
-    )
-    if eye_mm is not None:
-        session.set_eye(eye_mm)
+    holder: list = []
     out = []
-    for frame, t in source:
-        result = session.step(frame, t)
-        truth = source.truth()
-        source.observe_output(result.projector_frame)
-        d = result.diag
-        out.append(
-            {
-                "state": d.state,
-                "reason": d.reason,
-                "projector_from_wall": None
-                if d.projector_from_wall is None
-                else np.asarray(d.projector_from_wall),
-                "true_projector_from_wall": truth.projector_from_wall,
-                "tags_used": d.tags_used,
-                "markers_used": d.markers_used,
-                "render_s": source.render_s[-1],
-            }
-        )
+    for f in iter_session(
+        scene, n_frames, poses, samples, overlay, eye_mm, save_dir, config, projector_dir, holder
+    ):
+        out.append(f)
         if progress is not None:
             progress(len(out), n_frames)
-    return out, source
+    return out, holder[0]
 
 
 def registration_errors_mm(frames, layout, projector_size) -> np.ndarray:

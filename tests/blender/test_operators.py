@@ -958,3 +958,28 @@ def test_place_tag_by_ray(scene):
         tag_at_ray(bpy.context, (0.3, -3.0, 0.32), (0.0, 1.0, 0.0))
     with pytest.raises(operators._core.ConfigError, match="mm off the wall"):
         tag_at_ray(bpy.context, (2.0, -3.0, 1.5), (3.0, 1.0, 0.0))  # 9 m along a 4.4 m wall
+
+
+@pytest.mark.slow
+def test_a_stopped_rig_simulation_restores_the_scene(scene, tmp_path):
+    """What Esc does in Simulate Rig's modal run: the frame generator closed after one frame
+    leaves one camera frame and the scene's render settings as they were."""
+    from operators import rig_sim
+
+    wall_with_grid(scene, 10, 6)
+    bpy.ops.mpar.add_rig()
+    engine, camera, res = (
+        scene.render.engine,
+        scene.camera,
+        (scene.render.resolution_x, scene.render.resolution_y),
+    )
+    gen = rig_sim.iter_session(
+        scene, 5, samples=1, save_dir=tmp_path / "camera", projector_dir=tmp_path / "projector"
+    )
+    first = next(gen)
+    assert first["state"] in ("blank", "fresh")
+    assert scene.render.engine == "CYCLES"  # rendering
+    gen.close()
+    assert (scene.render.engine, scene.camera) == (engine, camera)
+    assert (scene.render.resolution_x, scene.render.resolution_y) == res
+    assert len(list((tmp_path / "camera").glob("*.png"))) == 1
