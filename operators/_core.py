@@ -46,6 +46,10 @@ __all__ = [
     "bim_wall_face",
     "bim_wall_scene",
     "bim_silhouettes",
+    "bim_provenance",
+    "bim_writeback",
+    "evaluate",
+    "bim_projector_view",
     "scene",
     "session",
     "sim_rig",
@@ -102,6 +106,54 @@ def bim_silhouettes():
     except ImportError as e:
         raise _unavailable("the silhouette core", "bim.silhouettes", e) from None
     return silhouettes
+
+
+def bim_projector_view():
+    """``mpar_addon.bim.projector_view``: the projector's frustum and picture on the wall."""
+    try:
+        if IN_EXTENSION:
+            from ..mpar_addon.bim import projector_view
+        else:
+            from mpar_addon.bim import projector_view
+    except ImportError as e:
+        raise _unavailable("the projector view core", "bim.projector_view", e) from None
+    return projector_view
+
+
+def evaluate():
+    """``mpar_addon.evaluate``: registration error on the wall against ground truth."""
+    try:
+        if IN_EXTENSION:
+            from ..mpar_addon import evaluate as evaluate_mod
+        else:
+            from mpar_addon import evaluate as evaluate_mod
+    except ImportError as e:
+        raise _unavailable("the evaluation core", "evaluate", e) from None
+    return evaluate_mod
+
+
+def bim_writeback():
+    """``mpar_addon.bim.writeback``: detected elements recorded into the IFC model."""
+    try:
+        if IN_EXTENSION:
+            from ..mpar_addon.bim import writeback
+        else:
+            from mpar_addon.bim import writeback
+    except ImportError as e:
+        raise _unavailable("the IFC write-back", "bim.writeback", e) from None
+    return writeback
+
+
+def bim_provenance():
+    """``mpar_addon.bim.provenance``: digests of what derived content came from."""
+    try:
+        if IN_EXTENSION:
+            from ..mpar_addon.bim import provenance
+        else:
+            from mpar_addon.bim import provenance
+    except ImportError as e:
+        raise _unavailable("the provenance core", "bim.provenance", e) from None
+    return provenance
 
 
 def scene():

@@ -30,6 +30,7 @@ class MPAR_PT_wall(_MparPanel, bpy.types.Panel):
         col.prop(p, "tag_id")
         col.prop(p, "tag_size_mm")
         col.operator("mpar.add_tag", icon="IMAGE_PLANE")
+        col.operator("mpar.place_tag", icon="RESTRICT_SELECT_OFF")
         box = col.box().column(align=True)
         row = box.row(align=True)
         row.prop(p, "grid_cols")
@@ -53,7 +54,19 @@ class MPAR_PT_ifc(_MparPanel, bpy.types.Panel):
         p = context.scene.mpar
         col = self.layout.column(align=True)
         col.prop(p, "ifc_path", text="")
+        col.operator("mpar.list_ifc", icon="OUTLINER")
+        if len(p.ifc_classes):
+            box = col.box().column(align=True)
+            box.label(text="Classes")
+            for item in p.ifc_classes:
+                box.prop(item, "use", text=f"{item.label} ({item.count})")
+            if len(p.ifc_systems):
+                box.label(text="Systems (none ticked: all)")
+                for item in p.ifc_systems:
+                    box.prop(item, "use", text=f"{item.label} ({item.count})")
         col.operator("mpar.import_ifc", icon="IMPORT")
+        col.operator("mpar.add_wall_from_ifc", icon="MOD_BUILD")
+        col.operator("mpar.record_pipe", icon="ADD")
         col.separator()
         col.prop(p, "silhouette_mode", expand=True)
         col.prop(p, "observer")
@@ -72,6 +85,7 @@ class MPAR_PT_rig(_MparPanel, bpy.types.Panel):
         p = context.scene.mpar
         col = self.layout.column(align=True)
         col.operator("mpar.add_rig", icon="LIGHT_SPOT")
+        col.prop(p, "show_projector")
         col.operator("mpar.add_observer", icon="USER")
         col.separator()
         row = col.row(align=True)

@@ -6,13 +6,30 @@ extension registered.
 """
 
 import bpy
-from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
+from bpy.props import (
+    BoolProperty,
+    CollectionProperty,
+    EnumProperty,
+    FloatProperty,
+    IntProperty,
+    PointerProperty,
+    StringProperty,
+)
 
 from . import conventions as cv
 
 
 def _is_observer(_self, obj):
     return obj.get(cv.ROLE) == cv.ROLE_OBSERVER
+
+
+class MparIfcChoice(bpy.types.PropertyGroup):
+    """One class or system of the IFC file, to import or not (``name``: the IFC class, or the
+    system's GlobalId; ``label``: what the list shows)."""
+
+    label: StringProperty(name="Label")
+    count: IntProperty(name="Elements", min=0)
+    use: BoolProperty(name="Import", default=False)
 
 
 class MparSceneProps(bpy.types.PropertyGroup):
@@ -31,6 +48,11 @@ class MparSceneProps(bpy.types.PropertyGroup):
     grid_origin_y_mm: FloatProperty(name="First Y (mm)", default=300.0)
     # IFC and silhouettes
     ifc_path: StringProperty(name="IFC File", subtype="FILE_PATH", default="")
+    ifc_classes: CollectionProperty(type=MparIfcChoice, name="IFC Classes")
+    ifc_systems: CollectionProperty(type=MparIfcChoice, name="IFC Systems")
+    ifc_contents_path: StringProperty(
+        name="Listed IFC File", default="", description="The file the class and system lists are of"
+    )
     silhouette_mode: EnumProperty(
         name="Silhouettes",
         items=[
@@ -49,6 +71,11 @@ class MparSceneProps(bpy.types.PropertyGroup):
         default=1000.0,
         min=1.0,
         description="Elements deeper behind the face are ignored",
+    )
+    show_projector: BoolProperty(
+        name="Show Projector",
+        default=True,
+        description="Draw the rig's frustum, its picture on the wall and the overlay it projects, in the 3D view",
     )
     # output
     output_dir: StringProperty(name="Output", subtype="DIR_PATH", default="//mpar_out/")
@@ -70,7 +97,7 @@ class MparSceneProps(bpy.types.PropertyGroup):
     )
 
 
-CLASSES = (MparSceneProps,)
+CLASSES = (MparIfcChoice, MparSceneProps)
 
 
 def register_props():
