@@ -45,7 +45,8 @@ _AXIS_HINTS = (
     "pan left and right too (rotate about the vertical axis)",
     "roll the rig about its optical axis too",
 )
-MIN_RATE_STD_RAD_S = math.radians(2.0)  # per axis: below this the axis is not observed well enough
+MIN_RATE_STD_RAD_S = math.radians(0.5)  # rate std about an axis below which it counts as unmoved
+MAX_ROTATION_SPREAD_DEG = 0.3  # converged when fits to the two halves of the data agree this well
 MAX_OFFSET_S = 0.2  # the time offset searched: +-200 ms
 
 
@@ -91,27 +92,34 @@ def matrix_from_rotvec(v: np.ndarray) -> np.ndarray:
     return np.eye(3) + s * kx + c * (kx @ kx)
 
 
-def visual_rates(t_s, wall3d_from_camera3d) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Body rates of the camera between consecutive poses.
+def visual_rates(t_s, wall3d_from_camera3d, stride: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Body rates of the camera between poses ``stride`` frames apart.
+
+    A longer stride divides the pose noise by a longer interval: at 30 fps, ``stride=3`` (100 ms)
+    still follows hand-held aim changes, with a third of the rate noise.
 
     Args:
         t_s: ``(N,)`` capture times, s, increasing.
         wall3d_from_camera3d: ``(N, 4, 4)`` or ``(N, 3, 3)`` camera poses.
+        stride: pair pose ``k`` with pose ``k + stride``.
 
     Returns:
-        ``(t0_s (N-1,), t1_s (N-1,), omega_rad_s (N-1, 3))``: each interval's ends and the mean
-        angular velocity over it in the camera frame (rotation vector of ``R_k^T R_{k+1}`` / dt).
+        ``(t0_s (N-s,), t1_s (N-s,), omega_rad_s (N-s, 3))``: each interval's ends and the mean
+        angular velocity over it in the camera frame (rotation vector of ``R_k^T R_{k+s}`` / dt).
     """
     t = np.asarray(t_s, dtype=np.float64).reshape(-1)
     m = np.asarray(wall3d_from_camera3d, dtype=np.float64)
     if m.ndim != 3 or m.shape[1:] not in ((4, 4), (3, 3)) or len(m) != len(t):
         raise ValueError(f"poses must have shape (N, 4, 4) or (N, 3, 3) with N = {len(t)}, got {m.shape}")
+    s = int(stride)
+    if s < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
     r = m[:, :3, :3]
-    dt = np.diff(t)
-    if np.any(~(dt > 0)):
+    if np.any(~(np.diff(t) > 0)):
         raise ValueError("pose times must increase")
-    rel = np.swapaxes(r[:-1], 1, 2) @ r[1:]
-    return t[:-1], t[1:], rotvec_from_matrix(rel) / dt[:, None]
+    dt = t[s:] - t[:-s]
+    rel = np.swapaxes(r[:-s], 1, 2) @ r[s:]
+    return t[:-s], t[s:], rotvec_from_matrix(rel) / dt[:, None]
 
 
 def gyro_interval_means(t_s: np.ndarray, gyro: np.ndarray, t0_s: np.ndarray, t1_s: np.ndarray) -> np.ndarray:
@@ -147,6 +155,7 @@ class ImuAlignment:
     missing: str | None = "no motion yet"
     pairs: int = 0
     correlation: float = 0.0
+    rotation_spread_deg: float = math.inf
 
     def camera_rates(self, gyro_rad_s: np.ndarray) -> np.ndarray:
         """Gyro rows ``(N, 3)`` (IMU frame) as bias-corrected camera-frame rates ``(N, 3)``."""
@@ -190,6 +199,7 @@ def estimate_alignment(
     gyro_rad_s,
     max_offset_s: float = MAX_OFFSET_S,
     min_rate_std_rad_s: float = MIN_RATE_STD_RAD_S,
+    max_rotation_spread_deg: float = MAX_ROTATION_SPREAD_DEG,
 ) -> ImuAlignment:
     """Estimate the alignment from visual rates (:func:`visual_rates`) and gyro samples.
 
@@ -200,6 +210,8 @@ def estimate_alignment(
         gyro_rad_s: ``(M, 3)`` gyro samples (IMU frame).
         max_offset_s: the offset is searched in ``[-max_offset_s, max_offset_s]``.
         min_rate_std_rad_s: each rotation axis needs this much rate variation to be observed.
+        max_rotation_spread_deg: converged only when the rotations fitted to the first and the
+            second half of the data differ by less than this.
 
     Returns:
         An :class:`ImuAlignment`; ``converged`` is false (with ``missing`` saying what motion is
@@ -261,15 +273,30 @@ def estimate_alignment(
     result.imu_from_camera3d, result.gyro_bias_rad_s, result.residual_rad_s = r, b, res
     result.time_offset_s, result.pairs = float(off), int(use.sum())
 
-    # 3. observability: every axis of the camera must have turned back and forth enough
+    # 3. observability.  A small rotation error dtheta changes the fit by dtheta x omega: two axes
+    # of varied rotation determine the rotation (the weakest direction is about the dominant rate
+    # axis, with information ~ the sum of the two smaller rate variances).  The rotation's
+    # uncertainty is taken from the data, as the angle between fits to its two halves (noise in
+    # overlapping intervals largely cancels, so a formula from the residual is far too pessimistic).
     centred = cam[use] - cam[use].mean(axis=0)
-    w, vecs = np.linalg.eigh(centred.T @ centred / len(centred))
-    std_min = math.sqrt(max(float(w[0]), 0.0))
-    if std_min < min_rate_std_rad_s:
-        result.missing = _AXIS_HINTS[int(np.argmax(np.abs(vecs[:, 0])))]
-        return result
+    lam, vecs = np.linalg.eigh(centred.T @ centred / len(centred))  # ascending rate variances
+    std = np.sqrt(np.maximum(lam, 0.0))
+    half = len(centred) // 2
+    idx = np.nonzero(use)[0]
+    r_a = _kabsch(cam[idx[:half]], gm[idx[:half]])[0]
+    r_b = _kabsch(cam[idx[half:]], gm[idx[half:]])[0]
+    result.rotation_spread_deg = math.degrees(float(np.linalg.norm(rotvec_from_matrix(r_a.T @ r_b))))
     if result.correlation < 0.5 or res > 0.5 * math.sqrt(float(np.mean(np.sum(centred**2, axis=1)))):
         result.missing = "the gyro does not follow the camera's rotation (wrong sensor or bad timestamps)"
+        return result
+    # an axis counts as moved when its rate varies clearly more than the fit's noise
+    moved = max(min_rate_std_rad_s, 2.0 * res / math.sqrt(3.0))
+    if std[1] < moved:
+        weak = [i for i in range(2) if std[i] < moved]
+        result.missing = " and ".join(_AXIS_HINTS[int(np.argmax(np.abs(vecs[:, i])))] for i in weak)
+        return result
+    if result.rotation_spread_deg > max_rotation_spread_deg:
+        result.missing = "keep moving the rig a little longer (the estimate is not stable yet)"
         return result
     result.converged, result.missing = True, None
     return result

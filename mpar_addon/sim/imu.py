@@ -35,16 +35,23 @@ GRAVITY_M_S2 = 9.81
 _H = 1e-3  # s: differentiation step (central differences, exact to ~1e-7 for smooth motion)
 
 
-def camera_rates(trajectory, rig: RigModel, t_s: float, h: float = _H) -> tuple[np.ndarray, np.ndarray]:
-    """True ``(omega_camera_rad_s (3,), accel_wall_m_s2 (3,))`` of the camera at ``t_s``."""
+def camera_rates(trajectory, rig: RigModel, t_s, h: float = _H) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The camera's true motion at times ``t_s`` (scalar or ``(N,)``).
+
+    Returns ``(omega_camera_rad_s, accel_wall_m_s2, wall3d_from_camera3d)``, shaped ``(N, 3)``,
+    ``(N, 3)``, ``(N, 4, 4)`` (without the ``N`` axis for a scalar time): the body rate in the
+    camera frame, the camera origin's acceleration in the wall frame, and the camera's pose.
+    """
+    ts = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
     pc = np.asarray(rig.projector_from_camera3d, dtype=np.float64)
-    m0, m1, m2 = (
-        np.asarray(trajectory.wall3d_from_projector3d(t), dtype=np.float64) @ pc
-        for t in (t_s - h, t_s, t_s + h)
-    )
-    omega = rotvec_from_matrix(m0[:3, :3].T @ m2[:3, :3]) / (2.0 * h)
-    accel = (m0[:3, 3] - 2.0 * m1[:3, 3] + m2[:3, 3]) / (h * h) / 1000.0
-    return omega, accel
+    m = np.array(
+        [[trajectory.wall3d_from_projector3d(float(t + d)) @ pc for d in (-h, 0.0, h)] for t in ts]
+    ).reshape(len(ts), 3, 4, 4)
+    omega = rotvec_from_matrix(np.swapaxes(m[:, 0, :3, :3], 1, 2) @ m[:, 2, :3, :3]) / (2.0 * h)
+    accel = (m[:, 0, :3, 3] - 2.0 * m[:, 1, :3, 3] + m[:, 2, :3, 3]) / (h * h) / 1000.0
+    if np.ndim(t_s) == 0:
+        return omega[0], accel[0], m[0, 1]
+    return omega, accel, m[:, 1]
 
 
 class SimImu(BaseMotionSource):
@@ -123,22 +130,31 @@ class SimImu(BaseMotionSource):
         self._k = 0
         self._bias = self.gyro_bias_rad_s.copy()
 
-    def sample_at(self, t_s: float) -> MotionSample:
-        """The sample measured at true time ``t_s`` (noise drawn now), stamped on the sensor's clock."""
-        omega, accel_wall = camera_rates(self.trajectory, self.rig, t_s)
-        m = np.asarray(self.trajectory.wall3d_from_projector3d(t_s), float) @ self.rig.projector_from_camera3d
-        camera_from_wall = m[:3, :3].T
-        force_cam = camera_from_wall @ (accel_wall - np.array([0.0, -GRAVITY_M_S2, 0.0]))
-        self._bias = (
-            self._bias + self.rng.normal(0.0, self._walk_sigma, 3) if self._walk_sigma else self._bias
-        )
-        gyro = self.imu_from_camera3d @ omega + self._bias + self.rng.normal(0.0, self._gyro_sigma, 3)
+    def samples_at(self, t_s) -> list[MotionSample]:
+        """The samples measured at true times ``t_s`` ``(N,)`` (noise drawn now), stamped on the
+        sensor's clock."""
+        t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+        if len(t) == 0:
+            return []
+        omega, accel_wall, cam = camera_rates(self.trajectory, self.rig, t)
+        # specific force in the camera frame: R^T (a - g), gravity along the wall's -y
+        force = np.einsum("nji,nj->ni", cam[:, :3, :3], accel_wall - np.array([0.0, -GRAVITY_M_S2, 0.0]))
+        n = len(t)
+        if self._walk_sigma:
+            walk = np.cumsum(self.rng.normal(0.0, self._walk_sigma, (n, 3)), axis=0)
+            bias, self._bias = self._bias + walk, self._bias + walk[-1]
+        else:
+            bias = np.broadcast_to(self._bias, (n, 3))
+        gyro = omega @ self.imu_from_camera3d.T + bias + self.rng.normal(0.0, self._gyro_sigma, (n, 3))
         accel = (
-            self.imu_from_camera3d @ force_cam
+            force @ self.imu_from_camera3d.T
             + self.accel_bias_m_s2
-            + self.rng.normal(0, self._accel_sigma, 3)
+            + self.rng.normal(0, self._accel_sigma, (n, 3))
         )
-        return MotionSample(t_s + self.time_offset_s, gyro, accel)
+        return [
+            MotionSample(float(ti) + self.time_offset_s, gi, ai)
+            for ti, gi, ai in zip(t, gyro, accel, strict=True)
+        ]
 
     def _lost(self, t_s: float) -> bool:
         if self.disconnect_at_s is not None and t_s >= self.disconnect_at_s:
@@ -146,17 +162,17 @@ class SimImu(BaseMotionSource):
         return any(a <= t_s < b for a, b in self.dropouts)
 
     def _pull(self) -> list[MotionSample]:
-        out = []
+        due = []
         while True:
             t = self.t_start_s + self._k / self.rate_hz
             if t + self.latency_s > self._now:
                 break
             self._k += 1
             if not self._lost(t):
-                out.append(self.sample_at(t))
+                due.append(t)
         if self.disconnect_at_s is not None and self._now >= self.disconnect_at_s + self.latency_s:
             self.disconnected = True
-        return out
+        return self.samples_at(due)
 
     def read_new(self, now_s: float | None = None) -> list[MotionSample]:
         """Samples readable by ``now_s`` (default: the clock given) that were not read yet."""

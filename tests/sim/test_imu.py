@@ -95,7 +95,7 @@ def test_rates_are_body_rates_in_the_imu_frame():
     )
     s = imu.read_new(0.5)
     np.testing.assert_allclose(s[-1].gyro_rad_s, r @ omega, atol=1e-6)
-    w, _ = camera_rates(SpinTrajectory(rig, omega), rig, 0.2)
+    w, _, _ = camera_rates(SpinTrajectory(rig, omega), rig, 0.2)
     np.testing.assert_allclose(w, omega, atol=1e-7)
 
 
