@@ -198,6 +198,7 @@ def estimate_alignment(
     gyro_t_s,
     gyro_rad_s,
     max_offset_s: float = MAX_OFFSET_S,
+    offset_guess_s: float = 0.0,
     min_rate_std_rad_s: float = MIN_RATE_STD_RAD_S,
     max_rotation_spread_deg: float = MAX_ROTATION_SPREAD_DEG,
 ) -> ImuAlignment:
@@ -208,7 +209,8 @@ def estimate_alignment(
         omega_camera_rad_s: ``(N, 3)`` visual body rates (camera frame); rows with NaN are ignored.
         gyro_t_s: ``(M,)`` gyro sample times (s, sensor clock as reported), increasing.
         gyro_rad_s: ``(M, 3)`` gyro samples (IMU frame).
-        max_offset_s: the offset is searched in ``[-max_offset_s, max_offset_s]``.
+        max_offset_s, offset_guess_s: the offset is searched in ``offset_guess_s +- max_offset_s``
+            (a narrow search around the last estimate is cheap: ~40 ms for 20 s at 1 kHz).
         min_rate_std_rad_s: each rotation axis needs this much rate variation to be observed.
         max_rotation_spread_deg: converged only when the rotations fitted to the first and the
             second half of the data differ by less than this.
@@ -243,7 +245,7 @@ def estimate_alignment(
     # 1. coarse offset: correlation of rate magnitudes (independent of the rotation) on a 1 ms grid
     cam_mag = np.linalg.norm(cam, axis=1)
     best, best_off = -math.inf, 0.0
-    for off in np.arange(-max_offset_s, max_offset_s + 1e-9, 0.001):
+    for off in offset_guess_s + np.arange(-max_offset_s, max_offset_s + 1e-9, 0.001):
         mag = np.linalg.norm(means(off), axis=1)
         use = np.isfinite(mag)
         if use.sum() < max(10, len(cam) // 2):
@@ -270,6 +272,12 @@ def estimate_alignment(
     gm = means(off)
     use = np.all(np.isfinite(gm), axis=1)
     r, b, res = _kabsch(cam[use], gm[use])
+    # a wrong vision pose makes two wrong rates: leave out pairs far off the fit, fit again
+    err = np.linalg.norm(gm - (cam @ r.T + b), axis=1)
+    inlier = use & ~(err > 4.0 * np.median(err[use]) + 1e-9)
+    if inlier.sum() >= max(10, use.sum() // 2) and inlier.sum() < use.sum():
+        use = inlier
+        r, b, res = _kabsch(cam[use], gm[use])
     result.imu_from_camera3d, result.gyro_bias_rad_s, result.residual_rad_s = r, b, res
     result.time_offset_s, result.pairs = float(off), int(use.sum())
 
