@@ -1,5 +1,9 @@
 """Registration error on the wall against ground truth (simulator or a surveyed rig).
 
+On a moving rig the error that matters is motion-to-photon: the estimate a frame was drawn with
+against the truth at the moment it is shown (:func:`wall_errors_mm` with the truth at display
+time; the timed simulator, :mod:`mpar_addon.sim.timing`, gives both).
+
 The error of an estimated ``projector_from_wall`` at a wall point X is how far from X the light
 meant for X actually lands: ``|true_wall_from_projector(est_projector_from_wall(X)) - X|`` in
 wall millimetres.  It is evaluated over the wall area spanned by the tags that the projector's
@@ -68,3 +72,17 @@ def summarize(errors_mm: np.ndarray) -> dict:
         "max_mm": float(e.max()),
         "n": int(e.size),
     }
+
+
+def content_motion_mm(
+    prev_projector_from_wall: np.ndarray,
+    projector_from_wall: np.ndarray,
+    true_projector_from_wall: np.ndarray,
+    points_mm: np.ndarray,
+) -> np.ndarray:
+    """``(N,)`` mm: how far the content for ``points_mm`` moves on the wall between two drawn
+    frames while the rig stands at ``true_projector_from_wall`` (a still rig's jitter)."""
+    inv_true = np.linalg.inv(true_projector_from_wall)
+    a = apply_homography(inv_true, apply_homography(prev_projector_from_wall, points_mm))
+    b = apply_homography(inv_true, apply_homography(projector_from_wall, points_mm))
+    return np.linalg.norm(b - a, axis=1)

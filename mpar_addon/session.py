@@ -38,6 +38,8 @@ import numpy as np
 
 from .errors import ConfigError, GeometryError
 from .geometry import apply_homography, check_homography, normalize_homography
+from .motion.latency import LatencyMeter
+from .motion.predict import PointPredictor, PosePredictor
 from .overlay import DrawOp, Overlay, compile_overlay, rasterize
 from .projector_markers import MarkerTiles, Tile
 from .registration import (
@@ -50,8 +52,16 @@ from .registration import (
     refine_corners,
     verify_codes,
 )
-from .rig import Intrinsics, distort_px, lens_distortion, undistort_px
-from .tags import TagLayout
+from .rig import (
+    Intrinsics,
+    distort_px,
+    invert_rigid,
+    lens_distortion,
+    plane_homography,
+    pose_from_homography,
+    undistort_px,
+)
+from .tags import CELLS_BLACK, TagLayout
 
 
 class OverlayProvider(Protocol):
@@ -80,6 +90,17 @@ class SessionConfig:
     confirm_first: also require confirmation of the very first pose (and after blanking).
     max_track_tags: between full detections, re-measure at most this many wall tags (spread
         over the view; every tag when 0): the pose rests on 64 corners either way.
+    display_latency_s: from a camera frame's timestamp (mid-exposure) to the moment the projector
+        starts showing the frame computed from it, in (0, 1] s; ``None``: measured by the session
+        itself from its projected markers (:mod:`mpar_addon.motion.latency`).
+    predict: draw each frame for the pose predicted at its display time
+        (:mod:`mpar_addon.motion.predict`); off, it is drawn for the pose at capture time.
+    predict_alpha / predict_beta / predict_still_mm: the predictor's gains and still-rig
+        threshold (docs/MOTION.md).
+    camera_exposure_s: the camera's exposure time, for the latency measurement's sub-frame
+        refinement (``None``: half the frame interval is assumed).
+    latency_probe_every: while measuring, one projected marker blinks (is left out of 3 frames)
+        every this many frames.
     """
 
     hold_s: float = 0.5
@@ -99,6 +120,13 @@ class SessionConfig:
     jump_ref_fps: float = 30.0
     confirm_first: bool = False
     max_track_tags: int = 16
+    display_latency_s: float | None = None
+    predict: bool = True
+    predict_alpha: float = 0.6
+    predict_beta: float = 0.12
+    predict_still_mm: float = 0.6
+    camera_exposure_s: float | None = None
+    latency_probe_every: int = 30
 
     def __post_init__(self):
         if not (math.isfinite(self.hold_s) and self.hold_s >= 0):
@@ -115,6 +143,27 @@ class SessionConfig:
             raise ConfigError(f"max_track_tags must be an integer >= 0, got {self.max_track_tags!r}")
         if not (0.0 <= float(self.min_marker_coverage) < 1.0):
             raise ConfigError(f"min_marker_coverage must be in [0, 1), got {self.min_marker_coverage}")
+        lat = self.display_latency_s
+        if lat is not None and not (
+            isinstance(lat, int | float)
+            and not isinstance(lat, bool)
+            and math.isfinite(lat)
+            and 0 < lat <= 1.0
+        ):
+            raise ConfigError(
+                f"display_latency_s must be a number of seconds in (0, 1] or null (measure), got {lat!r}"
+            )
+        exp = self.camera_exposure_s
+        if exp is not None and not (isinstance(exp, int | float) and math.isfinite(exp) and 0 <= exp <= 1.0):
+            raise ConfigError(f"camera_exposure_s must be in [0, 1] s or null, got {exp!r}")
+        if not (isinstance(self.latency_probe_every, int) and self.latency_probe_every >= 6):
+            raise ConfigError(
+                f"latency_probe_every must be an integer >= 6, got {self.latency_probe_every!r}"
+            )
+        if not isinstance(self.predict, bool):
+            raise ConfigError(f"predict must be true or false, got {self.predict!r}")
+        # the predictor checks its gains itself (ConfigError naming them)
+        PosePredictor(self.predict_alpha, self.predict_beta, self.predict_still_mm)
 
     @classmethod
     def from_dict(cls, d: dict | None) -> SessionConfig:
@@ -148,6 +197,15 @@ class Diagnostics:
     pose_age_s: float
     reason: str = ""
     stage_ms: dict = field(default_factory=dict)
+    #: the ``projector_from_wall`` the frame was drawn with: ``projector_from_wall`` predicted to
+    #: ``display_time_s`` (the same when not predicting; the last drawn one while held)
+    display_projector_from_wall: np.ndarray | None = None
+    #: the display latency used (s; ``None``: not known yet) and where it came from:
+    #: ``"fixed"`` (the setting), ``"measured"``, ``"unmeasured"``
+    latency_s: float | None = None
+    latency_source: str = ""
+    #: when the frame is expected to be shown (the camera frame's timestamp + latency)
+    display_time_s: float = float("nan")
 
     def as_dict(self) -> dict:
         def m(x):
@@ -166,6 +224,10 @@ class Diagnostics:
             "pose_age_s": self.pose_age_s,
             "reason": self.reason,
             "stage_ms": dict(self.stage_ms),
+            "display_projector_from_wall": m(self.display_projector_from_wall),
+            "latency_s": self.latency_s,
+            "latency_source": self.latency_source,
+            "display_time_s": self.display_time_s,
         }
 
 
@@ -285,6 +347,24 @@ class ProjectionSession:
         self._layout_corners_mm = layout.all_corners_mm()
         self._frames_since_detect = 0
         self.frame_index = 0
+        # display time: the predictor of the rig's motion and the loop's latency meter
+        cfg = self.config
+        if self.intrinsics is not None:
+            self._predictor = PosePredictor(cfg.predict_alpha, cfg.predict_beta, cfg.predict_still_mm)
+        else:
+            self._predictor = PointPredictor(cfg.predict_alpha, cfg.predict_beta, cfg.predict_still_mm)
+        self._latency_meter = (
+            LatencyMeter(probe_every=cfg.latency_probe_every, exposure_s=cfg.camera_exposure_s)
+            if cfg.display_latency_s is None
+            else None
+        )
+        self._last_drawn: np.ndarray | None = None
+        self._probe_cp: np.ndarray | None = None  # this frame's camera_from_projector, for probes
+        # without intrinsics the predictor follows the wall points seen at these camera pixels
+        cw_, ch_ = camera_intrinsics.size if camera_intrinsics is not None else (1280, 720)
+        self._cam_quad = np.array(
+            [[0.2 * cw_, 0.2 * ch_], [0.8 * cw_, 0.2 * ch_], [0.8 * cw_, 0.8 * ch_], [0.2 * cw_, 0.8 * ch_]]
+        )
 
     # -- content ------------------------------------------------------------------------------
 
@@ -390,6 +470,7 @@ class ProjectionSession:
             self._fit_hist = [(fit[0].dst_from_src, fit[1].dst_from_src)]
             fit, reason = None, "pose jumped; waiting for the next frame to confirm it"
             self._last_good = None
+            self._predictor.reset()
         if fit is not None:
             fcw, fcp, projector_from_wall = fit
             self._last_good, self._last_good_t = projector_from_wall, t_now
@@ -402,6 +483,18 @@ class ProjectionSession:
             age = t_now - self._last_good_t
             state = "held" if self._last_good is not None and age <= self.config.hold_s else "blank"
         pose = self._last_good if state != "blank" else None
+        latency_s, latency_source = self._latency()
+        if state == "fresh":
+            drawn = self._predicted(fcw.dst_from_src, fcp.dst_from_src, projector_from_wall, t_now, latency_s)
+            self._last_drawn = drawn
+        elif state == "held":
+            drawn = self._last_drawn if self._last_drawn is not None else pose
+        else:
+            drawn = self._last_drawn = None
+            self._predictor.reset()
+        if self._latency_meter is not None:
+            self._probe_cp = None if fcp is None else fcp.dst_from_src
+            self._latency_meter.observe(t_now, self._tile_contrast)
         diag = Diagnostics(
             state=state,
             projector_from_wall=None if pose is None else pose.copy(),
@@ -417,6 +510,10 @@ class ProjectionSession:
             else (t_now - self._last_good_t if self._last_good is not None else float("inf")),
             reason=reason,
             stage_ms=stage,
+            display_projector_from_wall=None if drawn is None else drawn.copy(),
+            latency_s=latency_s,
+            latency_source=latency_source,
+            display_time_s=t_now + (latency_s or 0.0),
         )
         stage["draw"] = _ms(t0)
         if before_draw is not None:
@@ -426,11 +523,16 @@ class ProjectionSession:
             before_draw(diag)
             stage["before_draw"] = _ms(t1)
         t0 = time.perf_counter()
-        if state == "fresh":
-            self.markers.select(pose, self.layout, avoid_mm=self._dark_mm)
+        if state == "fresh":  # clear of the printed tags where they will be when it is shown
+            self.markers.select(drawn, self.layout, avoid_mm=self._dark_mm)
         elif self._rough is not None:
             self.markers.select(self._rough, self.layout, avoid_mm=self._dark_mm)
-        canvas, display = self._render(pose)
+        leave_out = None
+        if self._latency_meter is not None:
+            leave_out = self._latency_meter.plan(
+                t_now, [t.id for t in self.markers.tiles], self._tile_contrast, may_probe=state == "fresh"
+            )
+        canvas, display = self._render(drawn, leave_out)
         stage["draw"] += _ms(t0)
         self.frame_index += 1
         return StepResult(canvas, diag, display)
@@ -449,6 +551,65 @@ class ProjectionSession:
         if self.camera_distortion is None:
             return np.asarray(points_px, dtype=np.float64)
         return distort_px(points_px, self._K, self.camera_distortion)
+
+    def _latency(self) -> tuple[float | None, str]:
+        """The display latency in use (s, or ``None``) and its source."""
+        if self.config.display_latency_s is not None:
+            return float(self.config.display_latency_s), "fixed"
+        if self._latency_meter is not None and self._latency_meter.latency_s is not None:
+            return self._latency_meter.latency_s, "measured"
+        return None, "unmeasured"
+
+    def _predicted(
+        self,
+        camera_from_wall: np.ndarray,
+        camera_from_projector: np.ndarray,
+        projector_from_wall: np.ndarray,
+        t_s: float,
+        latency_s: float | None,
+    ) -> np.ndarray:
+        """``projector_from_wall`` at ``t_s + latency_s``: the rig's motion extrapolated.
+
+        The camera and the projector are rigid, so over the latency ``camera_from_projector``
+        changes only with the wall's depth and tilt as seen from the rig (the parallax of their
+        ~0.1 m baseline at ~2 m, a fraction of a millimetre over 0.1 s of hand-held motion): it is
+        held, and the predicted ``camera_from_wall`` is chained through it (equation 2).
+        """
+        if not self.config.predict:
+            return projector_from_wall
+        try:
+            if isinstance(self._predictor, PosePredictor):
+                wall3d_from_camera3d = invert_rigid(pose_from_homography(self.intrinsics, camera_from_wall))
+                self._predictor.update(t_s, wall3d_from_camera3d)
+                if latency_s is None or not self._predictor.ready:
+                    return projector_from_wall
+                pred = self._predictor.predict(t_s + latency_s)
+                cw = plane_homography(self.intrinsics, invert_rigid(pred))
+            else:
+                self._predictor.update(t_s, apply_homography(np.linalg.inv(camera_from_wall), self._cam_quad))
+                if latency_s is None or not self._predictor.ready:
+                    return projector_from_wall
+                cw = _homography_4pt(self._predictor.predict(t_s + latency_s), self._cam_quad)
+            out = normalize_homography(np.linalg.solve(camera_from_projector, cw))
+        except (GeometryError, np.linalg.LinAlgError):
+            return projector_from_wall
+        return out if np.all(np.isfinite(out)) and self._plausible(out) else projector_from_wall
+
+    def _tile_contrast(self, tile_id: int) -> float | None:
+        """A projected marker's contrast in this camera frame (linear light, its white quiet zone
+        minus its black border), or ``None`` when it cannot be measured."""
+        cp, linear = self._probe_cp, self.last_linear
+        tile = self.markers.tile_for(tile_id)
+        if cp is None or linear is None or tile is None:
+            return None
+        cam = self.distort_px(apply_homography(cp, _probe_points(tile)))
+        h, w = linear.shape
+        ij = np.rint(cam).astype(np.int64) if np.all(np.isfinite(cam)) else None
+        if ij is None or ij.min() < 0 or np.any(ij[:, 0] >= w) or np.any(ij[:, 1] >= h):
+            return None
+        v = linear[ij[:, 1], ij[:, 0]].astype(np.float64)
+        n = len(v) // 2
+        return float(v[n:].mean() - v[:n].mean())
 
     def _estimate(self, dets: Detections) -> tuple[tuple[PlaneFit, PlaneFit, np.ndarray] | None, str]:
         cfg = self.config
@@ -521,7 +682,11 @@ class ProjectionSession:
         t_now = float(timestamp_s)
         self._fit_hist = []
         held = self._last_good is not None and t_now - self._last_good_t <= self.config.hold_s
-        canvas, display = self._render(self._last_good if held else None)
+        if self._latency_meter is not None:
+            self._latency_meter.abort()
+        drawn = (self._last_drawn if self._last_drawn is not None else self._last_good) if held else None
+        canvas, display = self._render(drawn)
+        latency_s, latency_source = self._latency()
         diag = Diagnostics(
             state="held" if held else "blank",
             projector_from_wall=self._last_good.copy() if held else None,
@@ -534,6 +699,10 @@ class ProjectionSession:
             tracked=False,
             pose_age_s=t_now - self._last_good_t if self._last_good is not None else float("inf"),
             reason=reason,
+            display_projector_from_wall=None if drawn is None else drawn.copy(),
+            latency_s=latency_s,
+            latency_source=latency_source,
+            display_time_s=t_now + (latency_s or 0.0),
         )
         return StepResult(canvas, diag, display)
 
@@ -542,8 +711,11 @@ class ProjectionSession:
         frame = np.zeros((self.projector_size[1], self.projector_size[0], 3), np.uint8)
         return self.markers.stamp(frame)
 
-    def _render(self, pose: np.ndarray | None) -> tuple[np.ndarray, DisplayList]:
-        """The projector frame for ``pose`` (``None``: markers only), and it as a display list."""
+    def _render(
+        self, pose: np.ndarray | None, leave_out: int | None = None
+    ) -> tuple[np.ndarray, DisplayList]:
+        """The projector frame for ``pose`` (``None``: markers only), and it as a display list;
+        the marker ``leave_out`` (a latency probe) is left dark."""
         canvas = self._canvas
         canvas[:] = 0
         ops: list[DrawOp] = []
@@ -557,7 +729,13 @@ class ProjectionSession:
                     canvas, [np.round(q * 16).astype(np.int32).reshape(-1, 1, 2)], (0, 0, 0), cv2.LINE_8, 4
                 )
         self.markers.stamp(canvas)
-        display = DisplayList(self.projector_size, ops, dark, list(self.markers.tiles), self.markers.quiet_px)
+        tiles = list(self.markers.tiles)
+        if leave_out is not None:
+            for t, (x0, y0, x1, y1) in zip(tiles, self.markers.tile_boxes(), strict=True):
+                if t.id == leave_out:
+                    canvas[y0:y1, x0:x1] = 0
+            tiles = [t for t in tiles if t.id != leave_out]
+        display = DisplayList(self.projector_size, ops, dark, tiles, self.markers.quiet_px)
         return canvas, display
 
     def _dark_polygons_px(
@@ -668,6 +846,31 @@ class ProjectionSession:
         if tags_ok < max(4, 0.5 * n_tags) or markers_ok < 3:
             return None
         return Detections(ids_a[inside][ok], refined[ok])
+
+
+def _probe_points(tile) -> np.ndarray:
+    """Projector pixels ``(64, 2)``: 32 centres of the black border's cells, then 32 points in
+    the white quiet zone beside them (0.6 cell out)."""
+    c = float(tile.cell_px)
+    a = np.array([tile.x0 - 0.5, tile.y0 - 0.5])
+    u = (np.arange(CELLS_BLACK) + 0.5) * c
+    n = CELLS_BLACK * c
+    black, white = [], []
+    for edge, out in ((0.5 * c, -0.6 * c), (n - 0.5 * c, n + 0.6 * c)):
+        black += [np.column_stack([u, np.full_like(u, edge)]), np.column_stack([np.full_like(u, edge), u])]
+        white += [np.column_stack([u, np.full_like(u, out)]), np.column_stack([np.full_like(u, out), u])]
+    return a + np.vstack(black + white)
+
+
+def _homography_4pt(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """The homography ``dst_from_src`` through 4 point pairs ``(4, 2)`` (float64, exact)."""
+    a = np.zeros((8, 8))
+    b = np.zeros(8)
+    for i, ((x, y), (u, v)) in enumerate(zip(src, dst, strict=True)):
+        a[2 * i] = [x, y, 1, 0, 0, 0, -u * x, -u * y]
+        a[2 * i + 1] = [0, 0, 0, x, y, 1, -v * x, -v * y]
+        b[2 * i], b[2 * i + 1] = u, v
+    return np.append(np.linalg.solve(a, b), 1.0).reshape(3, 3)
 
 
 def _spread(points: np.ndarray, k: int) -> np.ndarray:

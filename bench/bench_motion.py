@@ -1,0 +1,225 @@
+"""Benchmark of the moving rig: motion-to-photon error, latency self-measurement, step cost.
+
+On the timed simulator (mpar_addon/sim/timing.py: 1280x720 camera at 30 frames/s, 12 ms
+exposure, 1920x1080 projector showing each computed frame ``latency`` after its camera frame's
+timestamp), closed loop through the real session, per trajectory x latency:
+
+* motion-to-photon error on the wall (mm): for every projector frame, the pose it was drawn
+  with against the TRUE pose when it starts to be shown, over the tagged area the picture
+  covers (RMS / p95 / max over frames and seeds);
+* rows: "no prediction" (the frame drawn for the pose at capture time), "MPAR" (the session's
+  prediction to display time, with the latency it measured itself), and "true-pose CV floor"
+  (the TRUE pose at capture time extrapolated at its TRUE velocity: what constant-velocity
+  extrapolation of a perfect 30 frames/s measurement gives);
+* still rig: error and content motion between consecutive frames (jitter);
+* the self-measured latency against the truth at 33, 67, 100 ms with +-3 ms jitter;
+* step cost: the session step with and without prediction (and the latency probes), as a ratio
+  to one 1920x1080x3 warpPerspective measured in the same run.
+
+The first ``--warmup`` frames (1.5 s: first pose, latency measured) are not scored.
+
+    python bench/bench_motion.py                      # 1 seed, 150 frames (a few minutes)
+    python bench/bench_motion.py --seeds 3 --frames 180
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy: see mpar_addon/__init__.py
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from mpar_addon.evaluate import (  # noqa: E402
+    content_motion_mm,
+    covered_tag_region,
+    grid_in_polygon,
+    summarize,
+    wall_errors_mm,
+)
+from mpar_addon.overlay import load_overlay  # noqa: E402
+from mpar_addon.session import ProjectionSession, SessionConfig  # noqa: E402
+from mpar_addon.sim.rig import default_layout  # noqa: E402
+from mpar_addon.sim.timing import TimedSimSource, projector_from_wall_at  # noqa: E402
+from mpar_addon.sim.trajectories import constant_velocity_pose, make_trajectory  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+SIZE = (1920, 1080)
+LATENCIES_S = (0.0, 1 / 30, 2 / 30, 0.1)
+
+
+def run_case(
+    trajectory: str,
+    latency_s: float,
+    seed: int,
+    frames: int,
+    warmup: int,
+    jitter_s: float = 0.0,
+    session_options: dict | None = None,
+    exposure_s: float = 0.012,
+) -> dict:
+    """One closed-loop run; per scored frame the errors (mm) of the three rows, and the session's
+    latency estimate at the end."""
+    layout = default_layout()
+    traj = make_trajectory(trajectory, layout, seed=seed)
+    src = TimedSimSource(
+        traj, frames=frames, latency_s=latency_s, jitter_s=jitter_s, seed=seed, exposure_s=exposure_s
+    )
+    overlay = load_overlay(ROOT / "samples" / "pipes_overlay.json")
+    cfg = SessionConfig(**(session_options or {}))
+    session = ProjectionSession(layout, SIZE, src.rig.camera, overlay, cfg)
+    drawn, measured, steps = {}, {}, []
+    states: dict[str, int] = {}
+    for f in src:
+        t = time.perf_counter()
+        r = session.step(f.image, f.timestamp_s)
+        steps.append((time.perf_counter() - t) * 1e3)
+        src.observe_output(r.projector_frame)
+        k = len(steps) - 1
+        if k >= warmup:
+            states[r.diag.state] = states.get(r.diag.state, 0) + 1
+        if r.diag.state == "fresh":
+            drawn[k] = r.diag.display_projector_from_wall
+            measured[k] = r.diag.projector_from_wall
+    rows = {"none": [], "mpar": [], "floor": []}
+    jitter, prev = [], None
+    for k, start in src.displayed():
+        if k < warmup or k not in drawn:
+            prev = None
+            continue
+        true_w3p = traj.wall3d_from_projector3d(start)
+        true_h = projector_from_wall_at(src.rig, true_w3p)
+        region = covered_tag_region(layout, true_h, SIZE)
+        if region is None:
+            continue
+        pts = grid_in_polygon(region, 40.0)
+        rows["mpar"].append(wall_errors_mm(drawn[k], true_h, pts))
+        rows["none"].append(wall_errors_mm(measured[k], true_h, pts))
+        floor = constant_velocity_pose(traj, src.timestamp_s(k), start, src.rig)
+        rows["floor"].append(wall_errors_mm(projector_from_wall_at(src.rig, floor), true_h, pts))
+        if prev is not None:
+            jitter.append(content_motion_mm(prev, drawn[k], true_h, pts))
+        prev = drawn[k]
+    return {
+        "rows": rows,
+        "jitter": jitter,
+        "latency_est_s": session._latency()[0],
+        "latency_source": session._latency()[1],
+        "steps_ms": steps,
+        "states": states,
+    }
+
+
+def _summ(chunks: list[np.ndarray]) -> dict:
+    return summarize(np.concatenate(chunks)) if chunks else summarize(np.zeros(0))
+
+
+def warp_ref_ms() -> float:
+    src = np.random.default_rng(0).integers(0, 255, (1080, 1920, 3), dtype=np.uint8)
+    h = np.array([[1.01, 0.02, 3.0], [0.01, 0.99, -2.0], [1e-5, 2e-5, 1.0]])
+    ts = []
+    for _ in range(30):
+        t = time.perf_counter()
+        cv2.warpPerspective(src, h, SIZE)
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts)) * 1e3
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=1)
+    ap.add_argument("--frames", type=int, default=150)
+    ap.add_argument("--warmup", type=int, default=45)
+    ap.add_argument("--trajectories", default="handheld,robot")
+    ap.add_argument("--skip-latency", action="store_true")
+    ap.add_argument("--skip-cost", action="store_true")
+    args = ap.parse_args()
+    cv2.setNumThreads(2)
+    print(
+        f"command: python bench/bench_motion.py --seeds {args.seeds} --frames {args.frames} "
+        f"--warmup {args.warmup} --trajectories {args.trajectories}"
+    )
+    seeds = list(range(args.seeds))
+    t_all = time.perf_counter()
+
+    print("\nmotion-to-photon error on the wall (mm; RMS / p95 / max over frames and seeds; per-seed RMS):")
+    print(
+        f"  {'trajectory':10s} {'latency':>8s}  {'no prediction':>22s}  {'MPAR (vision)':>22s}  {'true-pose CV floor':>22s}  latency measured"
+    )
+    for name in args.trajectories.split(","):
+        for lat in LATENCIES_S:
+            res = [run_case(name, lat, s, args.frames, args.warmup) for s in seeds]
+            cells = []
+            for row in ("none", "mpar", "floor"):
+                s = _summ([e for r in res for e in r["rows"][row]])
+                per = [_summ(r["rows"][row])["rms_mm"] for r in res]
+                cells.append(f"{s['rms_mm']:6.2f} / {s['p95_mm']:5.2f} / {s['max_mm']:5.1f}")
+                cells[-1] += "" if len(per) < 2 else f" ({min(per):.2f}-{max(per):.2f})"
+            ests = ", ".join(
+                "-" if r["latency_est_s"] is None else f"{r['latency_est_s'] * 1e3:.1f}" for r in res
+            )
+            print(
+                f"  {name:10s} {lat * 1e3:6.1f}ms  {cells[0]:>22s}  {cells[1]:>22s}  {cells[2]:>22s}  {ests} ms"
+            )
+            sys.stdout.flush()
+
+    print("\nstill rig (67 ms latency): error and content motion between consecutive frames (mm):")
+    for pred in (False, True):
+        res = [
+            run_case("still", 2 / 30, s, args.frames, args.warmup, session_options={"predict": pred})
+            for s in seeds
+        ]
+        e = _summ([c for r in res for c in r["rows"]["mpar"]])
+        j = _summ([c for r in res for c in r["jitter"]])
+        print(
+            f"  prediction {'on ' if pred else 'off'}: error RMS {e['rms_mm']:.3f}, max {e['max_mm']:.3f}; "
+            f"frame-to-frame content motion RMS {j['rms_mm']:.4f}, p95 {j['p95_mm']:.4f}, max {j['max_mm']:.4f}"
+        )
+
+    if not args.skip_latency:
+        print("\nself-measured latency, +-3 ms jitter (hand-held sweep; truth -> measured, error):")
+        for lat in (1 / 30, 2 / 30, 0.1, 0.05):
+            out = []
+            for s in seeds:
+                r = run_case("handheld", lat, s, args.frames, args.frames, jitter_s=0.003)
+                est = r["latency_est_s"]
+                out.append(
+                    "not measured" if est is None else f"{est * 1e3:.1f} ms ({(est - lat) * 1e3:+.1f})"
+                )
+            print(f"  {lat * 1e3:5.1f} ms -> {', '.join(out)}")
+            sys.stdout.flush()
+
+    if not args.skip_cost:
+        print(
+            "\nstep cost (hand-held, 67 ms; median ms; ratio to a 1920x1080x3 warpPerspective in the same run):"
+        )
+        ref0 = warp_ref_ms()
+        runs = {
+            "no prediction, latency fixed": {"predict": False, "display_latency_s": 2 / 30},
+            "prediction, latency fixed": {"display_latency_s": 2 / 30},
+            "prediction, latency measured": {},
+        }
+        med = {}
+        for label, opts in runs.items():
+            r = run_case("handheld", 2 / 30, 0, args.frames, args.frames, session_options=opts)
+            med[label] = float(np.median(r["steps_ms"][10:]))
+        ref = float(np.median([ref0, warp_ref_ms()]))
+        base = med["no prediction, latency fixed"]
+        for label, m in med.items():
+            print(
+                f"  {label:30s} {m:6.2f} ms  step / warp {m / ref:.3f}  (+{m - base:.2f} ms, +{(m - base) / ref:.3f} warps)"
+            )
+        print(f"  reference warpPerspective: {ref:.2f} ms")
+    print(f"\n(total {time.perf_counter() - t_all:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
