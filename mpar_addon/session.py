@@ -206,6 +206,9 @@ class Diagnostics:
     latency_source: str = ""
     #: when the frame is expected to be shown (the camera frame's timestamp + latency)
     display_time_s: float = float("nan")
+    #: the motion sensor's part in the prediction (:meth:`ProjectionSession.set_motion_fusion`):
+    #: ``"fused"``, ``"aligning"``, ``"vision only: stalled"`` ...; ``""`` without a sensor
+    motion: str = ""
 
     def as_dict(self) -> dict:
         def m(x):
@@ -228,6 +231,7 @@ class Diagnostics:
             "latency_s": self.latency_s,
             "latency_source": self.latency_source,
             "display_time_s": self.display_time_s,
+            "motion": self.motion,
         }
 
 
@@ -359,6 +363,7 @@ class ProjectionSession:
             else None
         )
         self._last_drawn: np.ndarray | None = None
+        self._fusion = None  # a motion sensor's fusion (set_motion_fusion), or None
         self._probe_cp: np.ndarray | None = None  # this frame's camera_from_projector, for probes
         # without intrinsics the predictor follows the wall points seen at these camera pixels
         cw_, ch_ = camera_intrinsics.size if camera_intrinsics is not None else (1280, 720)
@@ -367,6 +372,16 @@ class ProjectionSession:
         )
 
     # -- content ------------------------------------------------------------------------------
+
+    def set_motion_fusion(self, fusion) -> None:
+        """Gyro-aided prediction: ``fusion`` (:class:`mpar_addon.motion.fusion.GyroFusion`, or
+        ``None`` to stop) is given every measured camera pose and becomes the predictor's rotation
+        source, falling back to vision alone whenever it cannot cover an interval.  Needs the
+        camera's intrinsics (the pose predictor)."""
+        if fusion is not None and not isinstance(self._predictor, PosePredictor):
+            raise ConfigError("a motion sensor needs the camera's intrinsics (the 6-DoF pose predictor)")
+        self._fusion = fusion
+        self._predictor.set_rotation_source(None if fusion is None else fusion.rotation)
 
     def set_overlay(self, overlay: Overlay | OverlayProvider | None) -> None:
         if overlay is None:
@@ -514,6 +529,7 @@ class ProjectionSession:
             latency_s=latency_s,
             latency_source=latency_source,
             display_time_s=t_now + (latency_s or 0.0),
+            motion="" if self._fusion is None else self._fusion.state,
         )
         stage["draw"] = _ms(t0)
         if before_draw is not None:
@@ -581,6 +597,8 @@ class ProjectionSession:
             if isinstance(self._predictor, PosePredictor):
                 wall3d_from_camera3d = invert_rigid(pose_from_homography(self.intrinsics, camera_from_wall))
                 self._predictor.update(t_s, wall3d_from_camera3d)
+                if self._fusion is not None:
+                    self._fusion.add_vision_pose(t_s, wall3d_from_camera3d)
                 if latency_s is None or not self._predictor.ready:
                     return projector_from_wall
                 pred = self._predictor.predict(t_s + latency_s)

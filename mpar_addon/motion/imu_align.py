@@ -46,7 +46,8 @@ _AXIS_HINTS = (
     "roll the rig about its optical axis too",
 )
 MIN_RATE_STD_RAD_S = math.radians(0.5)  # rate std about an axis below which it counts as unmoved
-MAX_ROTATION_SPREAD_DEG = 0.3  # converged when fits to the two halves of the data agree this well
+MAX_ROTATION_SPREAD_DEG = 0.7  # converged when fits to the two halves agree this well (the whole
+# data's estimate is then about twice as good: each half has twice its variance)
 MAX_OFFSET_S = 0.2  # the time offset searched: +-200 ms
 
 
