@@ -382,6 +382,7 @@ class ProjectionSession:
             raise ConfigError("a motion sensor needs the camera's intrinsics (the 6-DoF pose predictor)")
         self._fusion = fusion
         self._predictor.set_rotation_source(None if fusion is None else fusion.rotation)
+        self._predictor.set_translation_source(None if fusion is None else fusion.translation)
 
     def set_overlay(self, overlay: Overlay | OverlayProvider | None) -> None:
         if overlay is None:

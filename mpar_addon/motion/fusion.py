@@ -46,7 +46,22 @@ import numpy as np
 from .imu_align import ImuAlignment, estimate_alignment, matrix_from_rotvec, visual_rates
 from .sources import MotionSource
 
+GRAVITY_M_S2 = 9.81
+
 __all__ = ["GyroFusion", "integrate_rates"]
+
+
+def _double_integral(t: np.ndarray, acc: np.ndarray, t0: float, t1: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(dv, dp)``: the velocity change ``int a`` and the displacement ``int int a`` (with zero
+    start velocity) over ``[t0, t1]`` of accelerations ``(N, 3)`` linear between times ``(N,)``."""
+    inside = (t > t0) & (t < t1)
+    tb = np.concatenate([[t0], t[inside], [t1]])
+    ab = np.stack([np.interp(tb, t, acc[:, i]) for i in range(3)], axis=1)
+    h = np.diff(tb)[:, None]
+    dv_steps = 0.5 * (ab[1:] + ab[:-1]) * h
+    v_before = np.vstack([np.zeros(3), np.cumsum(dv_steps, axis=0)[:-1]])
+    dp = np.sum(v_before * h + (ab[:-1] / 3.0 + ab[1:] / 6.0) * h * h, axis=0)  # exact for linear a
+    return dv_steps.sum(axis=0), dp
 
 
 def integrate_rates(t_s: np.ndarray, omega_rad_s: np.ndarray, t0_s: float, t1_s: float) -> np.ndarray:
@@ -87,6 +102,9 @@ class GyroFusion:
         stride: visual rates are taken between poses this many frames apart (noise / stride).
         background: run the alignment on a thread (``False``: inline, reproducible; for tests
             and benches).
+        use_accel: predict translation with the accelerometer (:meth:`translation`).
+        accel_gains: ``(alpha, beta, gamma)`` of the velocity filter: position, velocity and
+            accelerometer-bias gains.
     """
 
     def __init__(
@@ -104,6 +122,8 @@ class GyroFusion:
         ar_history_s: float = 1.0,
         stride: int = 3,
         background: bool = True,
+        use_accel: bool = True,
+        accel_gains: tuple[float, float, float] = (0.5, 0.1, 0.005),
     ):
         self.source = source
         self.alignment = alignment if alignment is not None and alignment.converged else None
@@ -129,13 +149,17 @@ class GyroFusion:
         self.last_attempt: ImuAlignment | None = None
         self.counts = collections.Counter()
         self.state = "aligning"
+        self.use_accel = bool(use_accel)
+        self.accel_gains = tuple(float(g) for g in accel_gains)
+        self._vel: dict | None = None  # the accelerometer-aided velocity filter's state
+        self.translation_state = "vision"
 
     # -- inputs
 
     def poll(self) -> None:
         """Take the samples that arrived from the source (called by :meth:`rotation` too)."""
         for s in self.source.read_new():
-            self._gyro.append((s.t_s, s.gyro_rad_s))
+            self._gyro.append((s.t_s, s.gyro_rad_s, s.accel_m_s2))
         if self._gyro:
             horizon = self._gyro[-1][0] - self.window_s - 1.0
             while self._gyro and self._gyro[0][0] < horizon:
@@ -154,6 +178,8 @@ class GyroFusion:
             self._poses.popleft()
         self.poll()
         self._maybe_align(float(t_s))
+        if m.shape == (4, 4):
+            self._update_velocity(float(t_s), m)
 
     def _maybe_align(self, t_s: float) -> None:
         if self._job is not None and self._job.is_alive():
@@ -307,6 +333,116 @@ class GyroFusion:
             vq = np.interp(tq, tt, vals[:, i])
             inc[i] = float(np.sum(0.5 * (vq[1:] + vq[:-1]) * np.diff(tq)))
         return inc
+
+    # -- translation: the accelerometer-aided velocity
+
+    def _accel_wall(
+        self, a: ImuAlignment, items, wall_from_camera: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Sample times (camera clock) and accelerations in the wall frame (mm/s^2, gravity
+        removed) of gyro items ``(t, g, accel)``, with the camera's attitude held."""
+        t = np.array([x[0] for x in items]) - a.time_offset_s
+        f = np.array([x[2] for x in items], dtype=np.float64)  # IMU frame, m/s^2
+        acc = 1000.0 * (f @ a.imu_from_camera3d) @ wall_from_camera.T  # camera -> wall, mm/s^2
+        acc[:, 1] -= 1000.0 * GRAVITY_M_S2  # the wall frame's y is up: gravity is -y
+        return t, acc
+
+    def _samples_between(self, t_sensor0: float) -> list:
+        out = []
+        for item in reversed(self._gyro):
+            out.append(item)
+            if item[0] <= t_sensor0:
+                break
+        out.reverse()
+        return out
+
+    def _update_velocity(self, t_s: float, wall3d_from_camera3d: np.ndarray) -> None:
+        """Advance the velocity filter to the pose measured at ``t_s``: the accelerometer carries
+        position and velocity from the last pose, the measured position corrects them (an
+        alpha-beta filter whose motion model is the measured acceleration, so a change of speed
+        does not lag; gamma learns the accelerometer's bias in the wall frame)."""
+        a = self.alignment
+        p_meas = wall3d_from_camera3d[:3, 3]
+        if a is None or not self.use_accel:
+            self._vel = None
+            return
+        v = self._vel
+        if v is None or not (0.0 < t_s - v["t"] <= 0.25):
+            self._vel = {
+                "t": t_s,
+                "p": p_meas.copy(),
+                "v": None,
+                "b": np.zeros(3),
+                "r": wall3d_from_camera3d[:3, :3],
+            }
+            return
+        dt = t_s - v["t"]
+        items = self._samples_between(v["t"] + a.time_offset_s)
+        if len(items) < 2 or any(x[2] is None for x in items):
+            self._vel = None
+            return
+        ts, acc = self._accel_wall(a, items, v["r"])
+        if (
+            ts[0] > v["t"] + self.max_gap_s
+            or ts[-1] < t_s - self.max_gap_s
+            or np.max(np.diff(ts)) > self.max_gap_s
+        ):
+            self._vel = None  # the accelerometer does not cover the interval: start over
+            return
+        acc = acc - v["b"]
+        if v["v"] is None:  # the second pose: the first velocity is the finite difference
+            v.update(t=t_s, p=p_meas.copy(), v=(p_meas - v["p"]) / dt, r=wall3d_from_camera3d[:3, :3])
+            return
+        dv, dp = _double_integral(ts, acc, v["t"], t_s)
+        p_pred = v["p"] + v["v"] * dt + dp
+        v_pred = v["v"] + dv
+        res = p_meas - p_pred
+        alpha, beta, gamma = self.accel_gains
+        v["p"] = p_pred + alpha * res
+        v["v"] = v_pred + (beta / dt) * res
+        v["b"] = v["b"] - (gamma / (dt * dt)) * res
+        v["t"], v["r"] = t_s, wall3d_from_camera3d[:3, :3]
+
+    def translation(self, t0_s: float, t1_s: float) -> np.ndarray | None:
+        """The camera centre's displacement (3,) in wall mm from ``t0_s`` (the latest pose given
+        to :meth:`add_vision_pose`) to ``t1_s``: the filtered velocity times the horizon plus the
+        measured acceleration, double-integrated up to the last sample and held beyond it; or
+        ``None`` (the predictor then uses its own velocity) when the filter is not running, the
+        accelerometer stalled, or the interval is not covered."""
+        v = self._vel
+        a = self.alignment
+        t0, t1 = float(t0_s), float(t1_s)
+        if v is None or v["v"] is None or a is None or abs(v["t"] - t0) > 1e-6:
+            self.translation_state = "vision"
+            return None
+        st = self.source.stats()
+        if st.get("stalled") or st.get("disconnected"):
+            self.translation_state = "vision"
+            return None
+        items = self._samples_between(t0 + a.time_offset_s)
+        if len(items) < 2 or any(x[2] is None for x in items):
+            self.translation_state = "vision"
+            return None
+        ts, acc = self._accel_wall(a, items, v["r"])
+        acc = acc - v["b"]
+        t_last = float(ts[-1])
+        if (
+            ts[0] > t0 + self.max_gap_s
+            or t1 - t_last > self.max_extrapolation_s
+            or np.max(np.diff(ts)) > self.max_gap_s
+        ):
+            self.translation_state = "vision"
+            return None
+        end = min(t1, t_last)
+        dp = v["v"] * (t1 - t0)
+        if end > t0:
+            dv, dpi = _double_integral(ts, acc, t0, end)
+            dp = dp + dpi + dv * (t1 - end)
+        if t1 > end:  # beyond the last sample: the recent acceleration held
+            a_hold = acc[ts >= t_last - self.rate_window_s].mean(axis=0)
+            dp = dp + 0.5 * a_hold * (t1 - end) ** 2
+        self.translation_state = "accel"
+        return dp
 
     # -- reporting
 

@@ -51,6 +51,9 @@ from ..errors import ConfigError
 #: ``fn(t0_s, t1_s) -> camera0_from_camera1 (3, 3) | None``: see the module docstring.
 RotationSource = Callable[[float, float], "np.ndarray | None"]
 
+#: ``fn(t0_s, t1_s) -> displacement (3,) | None``: the camera centre's move in wall mm.
+TranslationSource = Callable[[float, float], "np.ndarray | None"]
+
 #: velocities are forgotten after a gap this long between measurements (s)
 MAX_GAP_S = 0.25
 
@@ -123,6 +126,7 @@ class PosePredictor:
         self.alpha, self.beta, self.still_mm = float(alpha), float(beta), float(still_mm)
         self.max_horizon_s = float(max_horizon_s)
         self._rotation_source: RotationSource | None = None
+        self._translation_source: TranslationSource | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -141,6 +145,14 @@ class PosePredictor:
         if fn is not None and not callable(fn):
             raise ConfigError(f"rotation source must be callable fn(t0_s, t1_s), got {type(fn).__name__}")
         self._rotation_source = fn
+
+    def set_translation_source(self, fn: TranslationSource | None) -> None:
+        """Take the camera centre's displacement (wall mm) between the latest measurement and the
+        target time from ``fn(t0_s, t1_s) -> (3,) | None`` (an accelerometer-aided velocity), or
+        from the filter again with ``None``."""
+        if fn is not None and not callable(fn):
+            raise ConfigError(f"translation source must be callable fn(t0_s, t1_s), got {type(fn).__name__}")
+        self._translation_source = fn
 
     @property
     def ready(self) -> bool:
@@ -204,7 +216,9 @@ class PosePredictor:
             inc_r = np.asarray(inc_r, dtype=np.float64)
             if inc_r.shape != (3, 3):
                 raise ValueError(f"rotation source must return (3, 3), got {inc_r.shape}")
-        dp = self._v * h if self._n >= 2 else np.zeros(3)
+        dp = self._translation_source(self._t, self._t + h) if self._translation_source is not None else None
+        if dp is None:
+            dp = self._v * h if self._n >= 2 else np.zeros(3)
         r0, p0 = out[:3, :3], out[:3, 3]
         r1, p1 = r0 @ inc_r, p0 + dp
         g = still_gain(_wall_displacement_mm(r0, p0, r1, p1), self.still_mm)
