@@ -19,17 +19,23 @@ it) are extrapolated, from the latest rates.  :class:`GyroFusion` does this:
   the last second of rates (hand tremor is narrow-band: a straight-line extension of a 7-10 Hz
   tremor over 30-50 ms overshoots it by about its own amplitude).
 
-It returns ``None`` (the predictor then uses vision alone) while the alignment has not converged,
-when the source is stalled (no sample for 100 ms) or disconnected, when samples are missing in
-the interval (a gap longer than ``max_gap_s``), or when more than ``max_extrapolation_s`` would
-have to be extrapolated; :meth:`GyroFusion.diagnostics` says which, and counts each.  Switching
-between gyro and vision changes only the extrapolated rotation (both start from the same
-measured pose), so a fallback never makes the projection jump.
+:meth:`GyroFusion.rotation` returns ``None`` (the predictor then uses vision alone) while the
+alignment has not converged, when the source is stalled (no sample for 100 ms) or disconnected,
+when samples are missing in the interval (a gap longer than ``max_gap_s``), or when more than
+``max_extrapolation_s`` would have to be extrapolated; :meth:`GyroFusion.diagnostics` says
+which, and counts each.  Both predictions start from the same measured pose, so a fallback
+changes only the extrapolated part: the picture moves by the difference between the two
+predictions (the vision-only error, a few mm), with no re-registration, hold or blank.
 
-Translation stays with vision (constant velocity): at 2 m a hand-held rig's few-mm/s hand
-shake is mostly rotation, and double-integrating an accelerometer over 100 ms with an
-uncalibrated bias of ~0.05 m/s^2 alone would move the picture by ~0.25 mm while its gravity
-compensation needs the attitude to 0.1 deg; the accelerometer is read but not used.
+Translation: :meth:`GyroFusion.translation` (the predictor's translation source) predicts the
+camera centre's move from a velocity filtered with the accelerometer: an alpha-beta filter
+whose motion model between two camera frames is the measured acceleration (rotated into the wall
+frame with the camera's attitude, gravity removed along the wall frame's -y, which must be
+vertical) and whose correction is the vision position, with a third gain learning the
+accelerometer's bias in the wall frame.  A walker's 1.5-2 Hz bob and changes of speed then do
+not lag as a constant-velocity extrapolation does, and the double integration only spans the
+latency (an uncorrected bias of 0.05 m/s^2 moves the picture by 0.1 mm over 67 ms).  Without
+accelerometer samples, or when they stall, the predictor's own velocity is used.
 
 Conventions: times in s on the camera frames' clock (gyro times are mapped with the estimated
 offset), rates in rad/s, rotations 3x3.

@@ -227,3 +227,86 @@ def test_too_far_to_extrapolate_falls_back():
     fusion.poll()
     assert fusion.rotation(0.95, 1.0 + 0.039) is not None
     assert fusion.rotation(0.95, 1.0 + 0.05) is None and fusion.counts["too old"] == 1
+
+
+class BobTrajectory:
+    """Walking along the wall with a vertical bob (6 mm at 1.8 Hz) and a slow speed change."""
+
+    def __init__(self):
+        self.base = WobbleTrajectory(seed=6)
+
+    def wall3d_from_projector3d(self, t_s):
+        m = self.base.wall3d_from_projector3d(t_s)
+        m[:3, 3] = [
+            400.0 * math.sin(0.4 * t_s) / 0.4,
+            1000.0 + 6.0 * math.sin(2 * math.pi * 1.8 * t_s),
+            2000.0,
+        ]
+        return m
+
+
+def test_accelerometer_predicts_the_translation():
+    traj = BobTrajectory()
+    clock = Clock()
+    imu = SimImu(traj, RIG, rate_hz=400, clock=clock, seed=6)
+    fusion = GyroFusion(imu, alignment=true_alignment(imu), realign_every_s=0, background=False)
+    rng = np.random.default_rng(0)
+    errs, cv_errs, prev = [], [], None
+    for k in range(0, 120):
+        t = k / FPS
+        clock.now = t + PROCESS_S
+        m = camera_pose(traj, t)
+        m[:3, 3] += rng.normal(0, 0.2, 3)  # vision's position noise, mm
+        fusion.add_vision_pose(t, m)
+        dp = fusion.translation(t, t + LATENCY_S)
+        truth = camera_pose(traj, t + LATENCY_S)[:3, 3] - camera_pose(traj, t)[:3, 3]
+        if k > 30:
+            assert dp is not None and fusion.translation_state == "accel"
+            errs.append(np.linalg.norm(dp - truth))
+            cv_errs.append(np.linalg.norm((m[:3, 3] - prev) * FPS * LATENCY_S - truth))
+        prev = m[:3, 3]
+    assert np.sqrt(np.mean(np.square(errs))) < 0.8  # mm (with 0.2 mm of position noise per axis)
+    assert np.sqrt(np.mean(np.square(errs))) < 0.3 * np.sqrt(np.mean(np.square(cv_errs)))
+    assert fusion.translation(0.5, 0.6) is None  # not the latest pose: the filter cannot say
+
+
+def test_translation_falls_back_on_a_stall_and_without_accelerometer():
+    traj = BobTrajectory()
+    clock = Clock()
+    imu = SimImu(traj, RIG, rate_hz=400, clock=clock, seed=6, dropouts=[(1.0, 1.2)])
+    fusion = GyroFusion(imu, alignment=true_alignment(imu), realign_every_s=0, background=False)
+    states = {}
+    for k in range(0, 60):
+        t = k / FPS
+        clock.now = t + PROCESS_S
+        fusion.add_vision_pose(t, camera_pose(traj, t))
+        dp = fusion.translation(t, t + LATENCY_S)
+        states[round(t, 3)] = dp is not None
+    assert not any(v for t, v in states.items() if 1.0 <= t <= 1.2)
+    assert all(v for t, v in states.items() if 0.2 < t < 0.95 or t > 1.45)
+    omega = np.array([0.0, 0.3, 0.0])
+    gyro_only = GyroFusion(
+        ListSource(clock, spin_samples(omega, 3.0)), alignment=true_alignment(imu), background=False
+    )
+    for k in range(10):
+        clock.now = k / FPS + PROCESS_S
+        gyro_only.add_vision_pose(k / FPS, camera_pose(traj, k / FPS))
+    assert gyro_only.translation(9 / FPS, 9 / FPS + LATENCY_S) is None
+    assert gyro_only.rotation(9 / FPS, 9 / FPS + LATENCY_S) is not None
+
+
+def test_session_takes_the_fusion_as_its_predictors_sources():
+    from mpar_addon.errors import ConfigError
+    from mpar_addon.session import ProjectionSession
+    from mpar_addon.sim.rig import default_layout
+
+    clock = Clock()
+    fusion = GyroFusion(ListSource(clock, []), background=False)
+    s = ProjectionSession(default_layout(), (1920, 1080), RIG.camera)
+    s.set_motion_fusion(fusion)
+    assert s._predictor._rotation_source == fusion.rotation
+    assert s._predictor._translation_source == fusion.translation
+    s.set_motion_fusion(None)
+    assert s._predictor._rotation_source is None
+    with pytest.raises(ConfigError, match="needs the camera's intrinsics"):
+        ProjectionSession(default_layout(), (1920, 1080), None).set_motion_fusion(fusion)
