@@ -310,3 +310,53 @@ def test_session_takes_the_fusion_as_its_predictors_sources():
     assert s._predictor._rotation_source is None
     with pytest.raises(ConfigError, match="needs the camera's intrinsics"):
         ProjectionSession(default_layout(), (1920, 1080), None).set_motion_fusion(fusion)
+
+
+def wall_point_mm(wall3d_from_camera3d: np.ndarray) -> np.ndarray:
+    """Where the camera's optical axis meets the wall (z = 0), mm."""
+    c, d = wall3d_from_camera3d[:3, 3], wall3d_from_camera3d[:3, 2]
+    return (c - d * (c[2] / d[2]))[:2]
+
+
+@pytest.mark.parametrize("fault", ["stall", "disconnect"])
+def test_the_predictor_never_jumps_when_the_sensor_fails(fault):
+    """Closed over the real predictor: before, during and after a 200 ms stall (or for good after a
+    disconnect) every frame is predicted, and the predicted point on the wall moves from frame to
+    frame no more than the rig itself plus the vision-only error."""
+    from mpar_addon.motion.predict import PosePredictor
+
+    traj = BobTrajectory()
+    clock = Clock()
+    faults = {"dropouts": [(3.0, 3.2)]} if fault == "stall" else {"disconnect_at_s": 3.0}
+    imu = SimImu(traj, RIG, rate_hz=400, clock=clock, seed=7, **faults)
+    fusion = GyroFusion(imu, alignment=true_alignment(imu), realign_every_s=0, background=False)
+    pred, vision = PosePredictor(), PosePredictor()
+    pred.set_rotation_source(fusion.rotation)
+    pred.set_translation_source(fusion.translation)
+    rng = np.random.default_rng(7)
+    rows = []
+    for k in range(0, 150):
+        t = k / FPS
+        clock.now = t + PROCESS_S
+        m = camera_pose(traj, t)
+        m[:3, :3] = m[:3, :3] @ matrix_from_rotvec(rng.normal(0, math.radians(0.01), 3))
+        pred.update(t, m)
+        vision.update(t, m)
+        fusion.add_vision_pose(t, m)
+        p = wall_point_mm(pred.predict(t + LATENCY_S))
+        v = wall_point_mm(vision.predict(t + LATENCY_S))
+        truth = wall_point_mm(camera_pose(traj, t + LATENCY_S))
+        rows.append((t, p, v, truth, fusion.state))
+    scored = [r for r in rows if r[0] > 1.5]
+    fused_err = [np.linalg.norm(p - tr) for t, p, v, tr, s in scored if s == "fused"]
+    vision_err = [np.linalg.norm(v - tr) for t, p, v, tr, s in scored]
+    assert any(s.startswith("vision only") for *_, s in scored) and fused_err
+    assert np.sqrt(np.mean(np.square(fused_err))) < 0.5 * np.sqrt(np.mean(np.square(vision_err)))
+    bound = max(vision_err)
+    for (t0, p0, _, tr0, _), (t1, p1, _, tr1, _) in zip(scored, scored[1:], strict=False):
+        step = np.linalg.norm((p1 - p0) - (tr1 - tr0))  # the picture's move beyond the rig's own
+        assert step <= bound + 0.5, (t1, step, bound)
+    if fault == "stall":
+        assert scored[-1][4] == "fused"  # picked up again
+    else:
+        assert scored[-1][4] == "vision only: disconnected"
