@@ -27,6 +27,7 @@ at display time (RMS / p95 / max over frames and seeds, per-seed RMS in brackets
     python bench/bench_imu.py                             # 3 seeds, 150 frames (~20 min here)
     python bench/bench_imu.py --seeds 1 --rates 400 --latencies 67
     python bench/bench_imu.py --online --seeds 1 --frames 450 --warmup 300
+    python bench/bench_imu.py --seeds 0 --faults           # only the sensor-fault run
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_motion import ROOT, SIZE, _summ, run_case  # noqa: E402
 
 from mpar_addon.evaluate import covered_tag_region, grid_in_polygon, wall_errors_mm  # noqa: E402
+from mpar_addon.geometry import apply_homography  # noqa: E402
 from mpar_addon.motion.fusion import GyroFusion  # noqa: E402
 from mpar_addon.motion.imu_align import (
     estimate_alignment,
@@ -96,7 +98,14 @@ def calibrate(fusion: GyroFusion, imu: SimImu, traj, rig, seed: int, clock: Cloc
 
 
 def run_imu_case(
-    latency_s: float, rate_hz: float, seed: int, frames: int, warmup: int, output_s: float, online: bool
+    latency_s: float,
+    rate_hz: float,
+    seed: int,
+    frames: int,
+    warmup: int,
+    output_s: float,
+    online: bool,
+    faults: dict | None = None,
 ) -> dict:
     layout = default_layout()
     traj = make_trajectory("handheld", layout, seed=seed)
@@ -104,7 +113,7 @@ def run_imu_case(
     clock = Clock()
     imu = SimImu(
         traj, src.rig, rate_hz=rate_hz, imu_from_camera3d=MOUNT, time_offset_s=OFFSET_S,
-        seed=seed, clock=clock, t_start_s=0.0 if online else -CALIB_S,
+        seed=seed, clock=clock, t_start_s=0.0 if online else -CALIB_S, **(faults or {}),
     )  # fmt: skip
     fusion = GyroFusion(imu, background=False)
     if not online:
@@ -112,23 +121,37 @@ def run_imu_case(
     overlay = load_overlay(ROOT / "samples" / "pipes_overlay.json")
     session = ProjectionSession(layout, SIZE, src.rig.camera, overlay, SessionConfig())
     session.set_motion_fusion(fusion)
-    drawn, motion = {}, {}
+    drawn, motion, state_of = {}, {}, {}
     for k, f in enumerate(src):
         clock.now = f.timestamp_s + latency_s - output_s
         r = session.step(f.image, f.timestamp_s)
         src.observe_output(r.projector_frame)
         if r.diag.state == "fresh":
             drawn[k] = r.diag.display_projector_from_wall
+        state_of[k] = r.diag.motion
         if k >= warmup:
             motion[r.diag.motion] = motion.get(r.diag.motion, 0) + 1
-    errs = []
+    errs, frames_out, prev = [], [], None
     for k, start in src.displayed():
         if k < warmup or k not in drawn:
+            prev = None
             continue
         true_h = projector_from_wall_at(src.rig, traj.wall3d_from_projector3d(start))
         region = covered_tag_region(layout, true_h, SIZE)
-        if region is not None:
-            errs.append(wall_errors_mm(drawn[k], true_h, grid_in_polygon(region, 40.0)))
+        if region is None:
+            prev = None
+            continue
+        pts = grid_in_polygon(region, 40.0)
+        errs.append(wall_errors_mm(drawn[k], true_h, pts))
+        # where the content lands minus where it belongs (mm, wall), on a fixed set of points
+        probe = region.mean(axis=0)[None, :] + np.array([[0.0, 0.0], [300.0, 0.0], [0.0, 200.0]])
+        landed = apply_homography(np.linalg.inv(true_h), apply_homography(drawn[k], probe))
+        vec = landed - probe
+        jump = None if prev is None else float(np.max(np.linalg.norm(vec - prev, axis=1)))
+        frames_out.append(
+            (src.timestamp_s(k), state_of.get(k, ""), float(np.sqrt(np.mean(errs[-1] ** 2))), jump)
+        )
+        prev = vec
     a = fusion.alignment
     align = None
     if a is not None:
@@ -136,7 +159,13 @@ def run_imu_case(
             math.degrees(float(np.linalg.norm(rotvec_from_matrix(a.imu_from_camera3d.T @ MOUNT)))),
             (a.time_offset_s - OFFSET_S) * 1e3,
         )
-    return {"errs": errs, "motion": motion, "align": align, "counts": dict(fusion.counts)}
+    return {
+        "errs": errs,
+        "motion": motion,
+        "align": align,
+        "counts": dict(fusion.counts),
+        "frames": frames_out,
+    }
 
 
 def main() -> None:
@@ -151,6 +180,7 @@ def main() -> None:
     )
     ap.add_argument("--online", action="store_true", help="align from the session's poses only")
     ap.add_argument("--skip-vision", action="store_true")
+    ap.add_argument("--faults", action="store_true", help="also: a 200 ms stall and a disconnect")
     args = ap.parse_args()
     cv2.setNumThreads(2)
     print(
@@ -158,6 +188,7 @@ def main() -> None:
         f"--rates {args.rates} --latencies {args.latencies} --output-ms {args.output_ms:g}"
         + (" --online" if args.online else "")
         + (" --skip-vision" if args.skip_vision else "")
+        + (" --faults" if args.faults else "")
     )
     seeds = list(range(args.seeds))
     t_all = time.perf_counter()
@@ -165,7 +196,7 @@ def main() -> None:
         "\nmotion-to-photon error on the wall, hand-held sweep (mm; RMS / p95 / max; per-seed RMS);"
         f" prediction computed {args.output_ms:g} ms before display:"
     )
-    for lat_ms in (float(x) for x in args.latencies.split(",")):
+    for lat_ms in (float(x) for x in args.latencies.split(",")) if seeds else ():
         lat = lat_ms / 1e3
         if not args.skip_vision:
             res = [run_case("handheld", lat, s, args.frames, args.warmup)["rows"]["mpar"] for s in seeds]
@@ -195,6 +226,35 @@ def main() -> None:
                 f"  alignment error: {aligns}; scored frames: {states}"
             )
             sys.stdout.flush()
+    if args.faults:
+        print(
+            "\nsensor faults (67 ms, 400 Hz, seed 0): a 200 ms stall from t = 2.5 s, a disconnect at"
+            " t = 4.0 s; per frame: motion state, RMS error (mm), jump = change of the error from the"
+            " previous frame (mm, max over 3 wall points)"
+        )
+        faults = {"dropouts": [(2.5, 2.7)], "disconnect_at_s": 4.0}
+        r = run_imu_case(
+            0.067, 400.0, 0, max(args.frames, 150), args.warmup, args.output_ms / 1e3, args.online, faults
+        )
+        phases = {"fused": [], "vision only": []}
+        jumps = {"steady": [], "switch": []}
+        prev_state = None
+        for _t, state, rms, jump in r["frames"]:
+            phases["fused" if state == "fused" else "vision only"].append(rms)
+            if jump is not None:
+                jumps["switch" if prev_state is not None and state != prev_state else "steady"].append(jump)
+            prev_state = state
+        for name, v in phases.items():
+            if v:
+                print(
+                    f"  {name:12s} {len(v):3d} frames, RMS {np.sqrt(np.mean(np.square(v))):.2f} mm, max {max(v):.2f} mm"
+                )
+        for name, v in jumps.items():
+            if v:
+                print(
+                    f"  jump at {name:6s} frames: max {max(v):.2f} mm, median {np.median(v):.2f} mm ({len(v)} frames)"
+                )
+        print(f"  states: {r['motion']}; fusion counts: {r['counts']}")
     print(f"\n(total {time.perf_counter() - t_all:.0f} s)")
 
 
