@@ -183,9 +183,13 @@ class GyroFusion:
         while self._poses and self._poses[0][0] < t_s - self.window_s:
             self._poses.popleft()
         self.poll()
-        self._maybe_align(float(t_s))
-        if m.shape == (4, 4):
-            self._update_velocity(float(t_s), m)
+        try:
+            self._maybe_align(float(t_s))
+            if m.shape == (4, 4):
+                self._update_velocity(float(t_s), m)
+        except (ValueError, np.linalg.LinAlgError):  # never into the loop: vision goes on
+            self.counts["error"] += 1
+            self._vel = None
 
     def _maybe_align(self, t_s: float) -> None:
         if self._job is not None and self._job.is_alive():
@@ -262,13 +266,7 @@ class GyroFusion:
         # the samples from just before t0 on, and the history the extrapolation models
         # (camera clock = sensor clock - offset)
         t_sensor0 = t0 + a.time_offset_s
-        t_oldest = min(t_sensor0, self._gyro[-1][0] - self.ar_history_s)
-        recent = []
-        for item in reversed(self._gyro):  # newest first: only the samples needed are touched
-            recent.append(item)
-            if item[0] <= t_oldest:
-                break
-        recent.reverse()
+        recent = self._samples_between(min(t_sensor0, self._gyro[-1][0] - self.ar_history_s))
         tc_all = np.array([x[0] for x in recent]) - a.time_offset_s
         w_all = a.camera_rates(np.array([x[1] for x in recent]))
         i0 = max(int(np.searchsorted(tc_all, t0, side="right")) - 1, 0)
@@ -354,6 +352,8 @@ class GyroFusion:
         return t, acc
 
     def _samples_between(self, t_sensor0: float) -> list:
+        """The samples from the last one at or before sensor time ``t_sensor0`` to the newest
+        (walked from the newest end: only the samples needed are touched)."""
         out = []
         for item in reversed(self._gyro):
             out.append(item)
@@ -410,6 +410,16 @@ class GyroFusion:
         v["t"], v["r"] = t_s, wall3d_from_camera3d[:3, :3]
 
     def translation(self, t0_s: float, t1_s: float) -> np.ndarray | None:
+        """The camera centre's displacement (3,) in wall mm from ``t0_s`` to ``t1_s``, or ``None``
+        (see :meth:`_translation`)."""
+        try:
+            return self._translation(float(t0_s), float(t1_s))
+        except (ValueError, np.linalg.LinAlgError):  # never into the loop: vision goes on
+            self.counts["error"] += 1
+            self.translation_state = "vision"
+            return None
+
+    def _translation(self, t0_s: float, t1_s: float) -> np.ndarray | None:
         """The camera centre's displacement (3,) in wall mm from ``t0_s`` (the latest pose given
         to :meth:`add_vision_pose`) to ``t1_s``: the filtered velocity times the horizon plus the
         measured acceleration, double-integrated up to the last sample and held beyond it; or
