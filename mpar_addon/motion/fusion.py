@@ -49,7 +49,7 @@ import threading
 
 import numpy as np
 
-from .imu_align import ImuAlignment, estimate_alignment, matrix_from_rotvec, visual_rates
+from .imu_align import ImuAlignment, estimate_alignment, gyro_interval_means, matrix_from_rotvec, visual_rates
 from .sources import MotionSource
 
 GRAVITY_M_S2 = 9.81
@@ -301,12 +301,18 @@ class GyroFusion:
         ts, ws = tc[span], w[span]
         if p <= 0 or ts[-1] - ts[0] < 4 * p * dt or np.max(np.diff(ts)) > self.max_gap_s:
             return fallback
-        grid = np.arange(t_last - (ts[-1] - ts[0]), t_last + 0.5 * dt, dt)
-        grid = grid[(grid >= ts[0]) & (grid <= t_last + 1e-12)]
-        x = np.stack([np.interp(grid, ts, ws[:, i]) for i in range(3)], axis=1)
+        # the rates averaged over consecutive ar_step_s bins ending at the last sample (an
+        # average, not a point sample: at 1 kHz single samples carry 2.5x the noise of 400 Hz)
+        n_bins = int((ts[-1] - ts[0]) / dt)
+        centres = t_last - dt / 2.0 - dt * np.arange(n_bins)[::-1]
+        x = gyro_interval_means(ts, ws, centres - dt / 2.0, centres + dt / 2.0)
+        ok = np.all(np.isfinite(x), axis=1)
+        centres, x = centres[ok], x[ok]
+        if len(x) < 3 * p:
+            return fallback
         mu = x.mean(axis=0)
         x0 = x - mu
-        n_steps = int(math.ceil((t1 - t_last) / dt - 1e-9))
+        n_steps = int(math.ceil((t1 - centres[-1]) / dt - 1e-9))
         # one least-squares fit per axis: x[n] = sum_j c_j x[n - p + j]
         rows = np.lib.stride_tricks.sliding_window_view(x0[:-1], p, axis=0)  # (M, 3, p)
         y = x0[p:]
@@ -329,7 +335,7 @@ class GyroFusion:
                 pred[k, i] = hist[-1]
             if np.any(np.abs(pred[:, i]) > 2.0 * peak[i] + 1e-9):
                 return fallback  # an unstable model: hold the rate instead
-        tt = t_last + dt * np.arange(0, n_steps + 1)
+        tt = centres[-1] + dt * np.arange(0, n_steps + 1)
         vals = np.vstack([x[-1], pred + mu])
         inc = np.zeros(3)
         for i in range(3):
