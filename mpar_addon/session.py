@@ -376,8 +376,8 @@ class ProjectionSession:
     def set_motion_fusion(self, fusion) -> None:
         """Gyro-aided prediction: ``fusion`` (:class:`mpar_addon.motion.fusion.GyroFusion`, or
         ``None`` to stop) is given every measured camera pose and becomes the predictor's rotation
-        source, falling back to vision alone whenever it cannot cover an interval.  Needs the
-        camera's intrinsics (the pose predictor)."""
+        and translation source, which fall back to vision alone whenever the sensor cannot cover
+        an interval.  Needs the camera's intrinsics (the pose predictor)."""
         if fusion is not None and not isinstance(self._predictor, PosePredictor):
             raise ConfigError("a motion sensor needs the camera's intrinsics (the 6-DoF pose predictor)")
         self._fusion = fusion

@@ -34,7 +34,9 @@ body-frame rates from ``t0_s`` to ``t1_s``, after the camera-IMU alignment, give
 when it cannot cover the interval (samples missing, sensor stalled); the filter's own angular
 velocity is then used.  With a source set, :meth:`PosePredictor.predict` takes the rotation from
 the latest measurement's time to the target time from it; translation is still extrapolated from
-vision.
+vision, unless :meth:`PosePredictor.set_translation_source` gives a callable
+``fn(t0_s, t1_s) -> (3,) | None`` returning the camera centre's displacement in wall mm (an
+accelerometer-aided velocity; ``None``: the filter's own velocity).
 
 Conventions: times in seconds on the camera frames' clock; rotation vectors in radians.
 """
@@ -219,6 +221,10 @@ class PosePredictor:
         dp = self._translation_source(self._t, self._t + h) if self._translation_source is not None else None
         if dp is None:
             dp = self._v * h if self._n >= 2 else np.zeros(3)
+        else:
+            dp = np.asarray(dp, dtype=np.float64)
+            if dp.shape != (3,):
+                raise ValueError(f"translation source must return (3,), got {dp.shape}")
         r0, p0 = out[:3, :3], out[:3, 3]
         r1, p1 = r0 @ inc_r, p0 + dp
         g = still_gain(_wall_displacement_mm(r0, p0, r1, p1), self.still_mm)
