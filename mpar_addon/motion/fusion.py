@@ -19,13 +19,15 @@ it) are extrapolated, from the latest rates.  :class:`GyroFusion` does this:
   the last second of rates (hand tremor is narrow-band: a straight-line extension of a 7-10 Hz
   tremor over 30-50 ms overshoots it by about its own amplitude).
 
-:meth:`GyroFusion.rotation` returns ``None`` (the predictor then uses vision alone) while the
-alignment has not converged, when the source is stalled (no sample for 100 ms) or disconnected,
-when samples are missing in the interval (a gap longer than ``max_gap_s``), or when more than
-``max_extrapolation_s`` would have to be extrapolated; :meth:`GyroFusion.diagnostics` says
-which, and counts each.  Both predictions start from the same measured pose, so a fallback
-changes only the extrapolated part: the picture moves by the difference between the two
-predictions (the vision-only error, a few mm), with no re-registration, hold or blank.
+:meth:`GyroFusion.rotation` falls back to vision while the alignment has not converged (it
+returns ``None``: the predictor's own filter), when the source is stalled (no sample for
+100 ms) or disconnected, when samples are missing in the interval (a gap longer than
+``max_gap_s``), or when more than ``max_extrapolation_s`` would have to be extrapolated;
+:meth:`GyroFusion.diagnostics` says which (``"vision only: stalled"``...) and counts each.  The
+fallback never jumps: it extrapolates at an angular velocity that starts from the gyro's last
+smoothed rate and is then corrected by the vision rotations (the vision-only predictor's
+alpha-beta filter), instead of switching to a lagging vision estimate; when the gyro comes back
+its rotation is blended in over ``ramp_s`` (0.2 s).  Translation likewise (below).
 
 Translation: :meth:`GyroFusion.translation` (the predictor's translation source) predicts the
 camera centre's move from a velocity filtered with the accelerometer: an alpha-beta filter
@@ -49,7 +51,14 @@ import threading
 
 import numpy as np
 
-from .imu_align import ImuAlignment, estimate_alignment, gyro_interval_means, matrix_from_rotvec, visual_rates
+from .imu_align import (
+    ImuAlignment,
+    estimate_alignment,
+    gyro_interval_means,
+    matrix_from_rotvec,
+    rotvec_from_matrix,
+    visual_rates,
+)
 from .sources import MotionSource
 
 GRAVITY_M_S2 = 9.81
@@ -111,6 +120,8 @@ class GyroFusion:
         use_accel: predict translation with the accelerometer (:meth:`translation`).
         accel_gains: ``(alpha, beta, gamma)`` of the velocity filter: position, velocity and
             accelerometer-bias gains.
+        ramp_s: when the sensor comes back, its terms are blended in over this long (s).
+        fallback_rate_s: the rate a stall continues with is the gyro's mean over this last span.
     """
 
     def __init__(
@@ -130,6 +141,8 @@ class GyroFusion:
         background: bool = True,
         use_accel: bool = True,
         accel_gains: tuple[float, float, float] = (0.5, 0.1, 0.005),
+        ramp_s: float = 0.2,
+        fallback_rate_s: float = 0.12,
     ):
         self.source = source
         self.alignment = alignment if alignment is not None and alignment.converged else None
@@ -158,6 +171,12 @@ class GyroFusion:
         self.use_accel = bool(use_accel)
         self.accel_gains = tuple(float(g) for g in accel_gains)
         self._vel: dict | None = None  # the accelerometer-aided velocity filter's state
+        self._rate: dict | None = None  # the fallback's angular-velocity filter (see _update_rate)
+        self.ramp_s = float(ramp_s)
+        self.fallback_rate_s = float(fallback_rate_s)
+        self.fallback_gains = (0.6, 0.12)  # the vision-only predictor's defaults
+        self._fused_since: float | None = None
+        self._accel_since: float | None = None
         self.translation_state = "vision"
 
     # -- inputs
@@ -185,6 +204,7 @@ class GyroFusion:
         self.poll()
         try:
             self._maybe_align(float(t_s))
+            self._update_rate(float(t_s), m[:3, :3])
             if m.shape == (4, 4):
                 self._update_velocity(float(t_s), m)
         except (ValueError, np.linalg.LinAlgError):  # never into the loop: vision goes on
@@ -237,6 +257,7 @@ class GyroFusion:
         """``camera0_from_camera1`` (3x3) between camera-clock times ``t0_s`` and ``t1_s``, or
         ``None`` when the gyro cannot cover the interval (see the module docstring)."""
         self.poll()
+        t0, t1 = float(t0_s), float(t1_s)
         with self._lock:
             a = self.alignment
         st = self.source.stats()
@@ -249,16 +270,69 @@ class GyroFusion:
             reason = "stalled"
         else:
             try:
-                r, reason = self._integrate(a, float(t0_s), float(t1_s))
+                r, reason = self._integrate(a, t0, t1)
             except (ValueError, np.linalg.LinAlgError):  # never into the loop: vision goes on
                 r, reason = None, "error"
             if r is not None:
                 self.state = "fused"
                 self.counts["fused"] += 1
-                return r
+                fallback = self._rate_increment(t0, t1)
+                if self._fused_since is None:
+                    # blend only from a fallback that ran long enough to be what was shown
+                    warm = self._rate is not None and self._rate["n"] >= 10
+                    self._fused_since = t0 if warm and fallback is not None else -math.inf
+                w = self._ramp(t0, self._fused_since)
+                if fallback is None or w >= 1.0:
+                    return r
+                # back from a fallback: slide from the rate filter's rotation to the gyro's
+                return fallback @ matrix_from_rotvec(w * rotvec_from_matrix(fallback.T @ r))
+        self._fused_since = None
         self.state = f"vision only: {reason}"
         self.counts[reason] += 1
-        return None
+        return None if a is None else self._rate_increment(t0, t1)
+
+    def _rate_increment(self, t0: float, t1: float) -> np.ndarray | None:
+        """The rotation over ``[t0, t1]`` at the rate filter's angular velocity (``None`` when it
+        does not hold the pose at ``t0``)."""
+        f = self._rate
+        if f is None or abs(f["t"] - t0) > 1e-6:
+            return None
+        return matrix_from_rotvec(f["w"] * (t1 - t0))
+
+    def _update_rate(self, t_s: float, wall_from_camera: np.ndarray) -> None:
+        """The angular velocity the fallback extrapolates with: while the gyro covers the frames,
+        its rate averaged over the last ``fallback_rate_s`` (about one tremor period: the tremor
+        averages out, the aim's turning stays); without the gyro, the same alpha-beta correction
+        from the vision rotations as the vision-only predictor's, starting from that rate, so a
+        stall continues from the motion the gyro last saw instead of a lagging vision estimate."""
+        a, f = self.alignment, self._rate
+        if f is None or not (0.0 < t_s - f["t"] <= 0.25):
+            self._rate = {"t": t_s, "r": wall_from_camera.copy(), "w": np.zeros(3), "n": 0}
+            return
+        dt = t_s - f["t"]
+        w = None
+        st = self.source.stats()
+        if a is not None and not st.get("stalled") and not st.get("disconnected") and self._gyro:
+            items = self._samples_between(t_s - self.fallback_rate_s + a.time_offset_s)
+            tc = np.array([x[0] for x in items]) - a.time_offset_s
+            if (
+                len(tc) > 1
+                and tc[0] <= t_s - self.fallback_rate_s + self.max_gap_s
+                and tc[-1] >= t_s - self.max_gap_s
+            ):
+                if np.max(np.diff(tc)) <= self.max_gap_s:
+                    w = a.camera_rates(np.array([x[1] for x in items]))[
+                        tc >= t_s - self.fallback_rate_s
+                    ].mean(axis=0)
+        if w is not None:
+            f.update(t=t_s, r=wall_from_camera.copy(), w=w, n=0)
+            return
+        r_pred = f["r"] @ matrix_from_rotvec(f["w"] * dt)
+        res = rotvec_from_matrix(r_pred.T @ wall_from_camera)
+        alpha, beta = self.fallback_gains
+        f["r"] = r_pred @ matrix_from_rotvec(alpha * res)
+        f["w"] = f["w"] + (beta / dt) * res
+        f["t"], f["n"] = t_s, f["n"] + 1
 
     def _integrate(self, a: ImuAlignment, t0: float, t1: float) -> tuple[np.ndarray | None, str]:
         if not self._gyro:
@@ -390,29 +464,29 @@ class GyroFusion:
             return
         dt = t_s - v["t"]
         items = self._samples_between(v["t"] + a.time_offset_s)
-        if len(items) < 2 or any(x[2] is None for x in items):
-            self._vel = None
-            return
-        ts, acc = self._accel_wall(a, items, v["r"])
-        if (
-            ts[0] > v["t"] + self.max_gap_s
-            or ts[-1] < t_s - self.max_gap_s
-            or np.max(np.diff(ts)) > self.max_gap_s
-        ):
-            self._vel = None  # the accelerometer does not cover the interval: start over
-            return
-        acc = acc - v["b"]
+        covered = len(items) >= 2 and all(x[2] is not None for x in items)
+        if covered:
+            ts, acc = self._accel_wall(a, items, v["r"])
+            covered = not (
+                ts[0] > v["t"] + self.max_gap_s
+                or ts[-1] < t_s - self.max_gap_s
+                or np.max(np.diff(ts)) > self.max_gap_s
+            )
         if v["v"] is None:  # the second pose: the first velocity is the finite difference
             v.update(t=t_s, p=p_meas.copy(), v=(p_meas - v["p"]) / dt, r=wall3d_from_camera3d[:3, :3])
             return
-        dv, dp = _double_integral(ts, acc, v["t"], t_s)
+        if covered:
+            dv, dp = _double_integral(ts, acc - v["b"], v["t"], t_s)
+        else:  # the accelerometer missed the interval: carry on at constant velocity, vision corrects
+            dv, dp = np.zeros(3), np.zeros(3)
         p_pred = v["p"] + v["v"] * dt + dp
         v_pred = v["v"] + dv
         res = p_meas - p_pred
         alpha, beta, gamma = self.accel_gains
         v["p"] = p_pred + alpha * res
         v["v"] = v_pred + (beta / dt) * res
-        v["b"] = v["b"] - (gamma / (dt * dt)) * res
+        if covered:
+            v["b"] = v["b"] - (gamma / (dt * dt)) * res
         v["t"], v["r"] = t_s, wall3d_from_camera3d[:3, :3]
 
     def translation(self, t0_s: float, t1_s: float) -> np.ndarray | None:
@@ -428,23 +502,23 @@ class GyroFusion:
     def _translation(self, t0_s: float, t1_s: float) -> np.ndarray | None:
         """The camera centre's displacement (3,) in wall mm from ``t0_s`` (the latest pose given
         to :meth:`add_vision_pose`) to ``t1_s``: the filtered velocity times the horizon plus the
-        measured acceleration, double-integrated up to the last sample and held beyond it; or
-        ``None`` (the predictor then uses its own velocity) when the filter is not running, the
-        accelerometer stalled, or the interval is not covered."""
+        measured acceleration, double-integrated up to the last sample and held beyond it (blended
+        in over ``ramp_s`` when the accelerometer comes back).  Without accelerometer coverage
+        (stalled, gap) the filtered velocity alone, which vision keeps correcting; ``None`` (the
+        predictor then uses its own velocity) before the filter runs."""
         v = self._vel
         a = self.alignment
         t0, t1 = float(t0_s), float(t1_s)
         if v is None or v["v"] is None or a is None or abs(v["t"] - t0) > 1e-6:
             self.translation_state = "vision"
             return None
+        coast = v["v"] * (t1 - t0)  # the filtered velocity alone (vision-corrected)
         st = self.source.stats()
-        if st.get("stalled") or st.get("disconnected"):
-            self.translation_state = "vision"
-            return None
-        items = self._samples_between(t0 + a.time_offset_s)
+        items = (
+            [] if st.get("stalled") or st.get("disconnected") else self._samples_between(t0 + a.time_offset_s)
+        )
         if len(items) < 2 or any(x[2] is None for x in items):
-            self.translation_state = "vision"
-            return None
+            return self._coast(coast, t0)
         ts, acc = self._accel_wall(a, items, v["r"])
         acc = acc - v["b"]
         t_last = float(ts[-1])
@@ -453,18 +527,29 @@ class GyroFusion:
             or t1 - t_last > self.max_extrapolation_s
             or np.max(np.diff(ts)) > self.max_gap_s
         ):
-            self.translation_state = "vision"
-            return None
+            return self._coast(coast, t0)
         end = min(t1, t_last)
-        dp = v["v"] * (t1 - t0)
+        dp = np.zeros(3)
         if end > t0:
             dv, dpi = _double_integral(ts, acc, t0, end)
-            dp = dp + dpi + dv * (t1 - end)
+            dp = dpi + dv * (t1 - end)
         if t1 > end:  # beyond the last sample: the recent acceleration held
             a_hold = acc[ts >= t_last - self.rate_window_s].mean(axis=0)
             dp = dp + 0.5 * a_hold * (t1 - end) ** 2
+        if self._accel_since is None:
+            self._accel_since = t0 if self.translation_state == "velocity" else -math.inf
+        w = self._ramp(t0, self._accel_since)
         self.translation_state = "accel"
-        return dp
+        return coast + w * dp
+
+    def _coast(self, coast: np.ndarray, t0: float) -> np.ndarray:
+        self._accel_since = None
+        self.translation_state = "velocity"
+        return coast
+
+    def _ramp(self, t0: float, since: float) -> float:
+        """The weight of a sensor's term that came back at ``since``: 0 -> 1 over ``ramp_s``."""
+        return 1.0 if self.ramp_s <= 0 else min(1.0, max(0.0, (t0 - since) / self.ramp_s))
 
     # -- reporting
 

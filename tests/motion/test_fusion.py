@@ -42,7 +42,7 @@ def angle_deg(r):
 
 def run(fusion, clock, traj, seconds, t_start=0.0, rot_noise_deg=0.02, seed=0):
     """The loop: a pose from each camera frame, then the rotation to its display time.
-    Returns per frame (t_k, rotation or None, true rotation)."""
+    Returns per frame (t_k, rotation or None, true rotation, the fusion's state)."""
     rng = np.random.default_rng(seed)
     out = []
     for k in range(int(t_start * FPS), int((t_start + seconds) * FPS)):
@@ -53,7 +53,7 @@ def run(fusion, clock, traj, seconds, t_start=0.0, rot_noise_deg=0.02, seed=0):
         fusion.add_vision_pose(t, m)
         r = fusion.rotation(t, t + LATENCY_S)
         truth = camera_pose(traj, t)[:3, :3].T @ camera_pose(traj, t + LATENCY_S)[:3, :3]
-        out.append((t, r, truth))
+        out.append((t, r, truth, fusion.state))
     return out
 
 
@@ -81,11 +81,11 @@ def test_known_alignment_predicts_the_rotation_to_display_time():
     )
     fusion = GyroFusion(imu, alignment=true_alignment(imu), realign_every_s=0, background=False)
     out = run(fusion, clock, traj, 4.0)
-    assert all(r is not None for _, r, _ in out[3:])
+    assert all(r is not None for _, r, _, _ in out[3:])
     # 67 ms ahead with data up to 16 ms after the capture: the rest is extrapolated, once a
     # second of history exists by the rate model (which follows the tremor)
-    errs = [angle_deg(r.T @ truth) for t, r, truth in out if t > 1.5]
-    moved = [angle_deg(truth) for t, _, truth in out if t > 1.5]
+    errs = [angle_deg(r.T @ truth) for t, r, truth, _ in out if t > 1.5]
+    moved = [angle_deg(truth) for t, _, truth, _ in out if t > 1.5]
     assert np.sqrt(np.mean(np.square(errs))) < 0.06 * np.sqrt(np.mean(np.square(moved)))
     assert max(errs) < 0.08  # 2.8 mm at 2 m
     assert fusion.diagnostics()["state"] == "fused"
@@ -105,12 +105,12 @@ def test_online_alignment_then_fusion():
     )
     fusion = GyroFusion(imu, background=False, min_align_s=6.0)
     out = run(fusion, clock, traj, 16.0)
-    assert out[30][1] is None  # 1 s in: still aligning, vision only
+    assert out[30][1] is None and out[30][3] == "vision only: aligning"  # the predictor's own
     assert fusion.counts["aligning"] > 150
     assert fusion.alignment is not None and fusion.alignment.converged
     assert abs(fusion.alignment.time_offset_s + 0.008) < 0.002
     assert angle_deg(fusion.alignment.imu_from_camera3d.T @ rotation_xyz(2, 3, -1)) < 0.3
-    late = [angle_deg(r.T @ truth) for t, r, truth in out if t > 14.0]
+    late = [angle_deg(r.T @ truth) for t, r, truth, _ in out if t > 14.0]
     assert np.sqrt(np.mean(np.square(late))) < 0.03  # 1 mm at 2 m
     d = fusion.diagnostics()
     assert d["state"] == "fused" and abs(d["alignment"]["time_offset_ms"] + 8.0) < 2.0
@@ -122,10 +122,14 @@ def test_a_stall_falls_back_to_vision_and_comes_back():
     imu = SimImu(traj, RIG, rate_hz=400, clock=clock, dropouts=[(2.0, 2.2)], seed=3)
     fusion = GyroFusion(imu, alignment=true_alignment(imu), realign_every_s=0, background=False)
     out = run(fusion, clock, traj, 3.0)
-    gone = [t for t, r, _ in out if r is None]
+    gone = [t for t, r, _, state in out if state != "fused"]
     # frames whose interval reaches into the stall cannot be covered; afterwards the gyro is back
     assert gone and min(gone) >= 1.9 and max(gone) <= 2.25
-    assert all(r is not None for t, r, _ in out if t > 2.3 or 0.2 < t < 1.9)
+    assert all(state == "fused" for t, _, _, state in out if t > 2.3 or 0.2 < t < 1.9)
+    # meanwhile the rotation continues at the rate the gyro last saw, corrected by vision
+    assert all(r is not None for t, r, _, _ in out if t > 0.2)
+    during = [angle_deg(r.T @ truth) for t, r, truth, s in out if s != "fused"]
+    assert max(during) < 0.2
     assert fusion.counts["stalled"] + fusion.counts["gap"] + fusion.counts["too old"] == len(gone)
     assert fusion.counts["stalled"] > 0
     assert fusion.diagnostics()["state"] == "fused"
@@ -137,7 +141,7 @@ def test_a_disconnect_falls_back_for_good_and_says_so():
     imu = SimImu(traj, RIG, rate_hz=400, clock=clock, disconnect_at_s=1.0, seed=4)
     fusion = GyroFusion(imu, alignment=true_alignment(imu), realign_every_s=0, background=False)
     out = run(fusion, clock, traj, 2.0)
-    assert all(r is None for t, r, _ in out if t > 1.0)
+    assert all(s == "vision only: disconnected" for t, _, _, s in out if t > 1.0)
     assert fusion.diagnostics()["state"] == "vision only: disconnected"
     assert fusion.diagnostics()["source"]["disconnected"]
 
@@ -188,7 +192,7 @@ def test_bad_samples_are_dropped_counted_and_harmless(fault):
         background=False,
     )
     out = run(fusion, clock, traj, 2.5, rot_noise_deg=0.0)
-    errs = [angle_deg(r.T @ truth) for t, r, truth in out if r is not None]
+    errs = [angle_deg(r.T @ truth) for t, r, truth, s in out if s == "fused"]
     assert len(errs) == len(out)  # every frame fused
     assert max(errs) < 1e-3  # the bad samples never reached the integration
     st = src.stats()
@@ -208,8 +212,8 @@ def test_a_gap_in_the_interval_falls_back():
         background=False,
     )
     out = run(fusion, clock, SpinTrajectory(RIG, omega), 1.5, rot_noise_deg=0.0)
-    gone = [t for t, r, _ in out if r is None]
-    assert gone and all(0.9 < t < 1.05 for t in gone[1:])
+    gone = [t for t, _, _, s in out if s != "fused"]
+    assert gone and all(0.9 < t < 1.05 for t in gone)
     assert fusion.counts["gap"] > 0
 
 
@@ -281,9 +285,10 @@ def test_translation_falls_back_on_a_stall_and_without_accelerometer():
         clock.now = t + PROCESS_S
         fusion.add_vision_pose(t, camera_pose(traj, t))
         dp = fusion.translation(t, t + LATENCY_S)
-        states[round(t, 3)] = dp is not None
-    assert not any(v for t, v in states.items() if 1.0 <= t <= 1.2)
-    assert all(v for t, v in states.items() if 0.2 < t < 0.95 or t > 1.45)
+        assert dp is not None or k < 2
+        states[round(t, 3)] = fusion.translation_state
+    assert all(v == "velocity" for t, v in states.items() if 1.0 <= t < 1.19)
+    assert all(v == "accel" for t, v in states.items() if 0.2 < t < 0.95 or t > 1.45)
     omega = np.array([0.0, 0.3, 0.0])
     gyro_only = GyroFusion(
         ListSource(clock, spin_samples(omega, 3.0)), alignment=true_alignment(imu), background=False
@@ -291,7 +296,9 @@ def test_translation_falls_back_on_a_stall_and_without_accelerometer():
     for k in range(10):
         clock.now = k / FPS + PROCESS_S
         gyro_only.add_vision_pose(k / FPS, camera_pose(traj, k / FPS))
-    assert gyro_only.translation(9 / FPS, 9 / FPS + LATENCY_S) is None
+    assert gyro_only.translation_state != "accel"
+    gyro_only.translation(9 / FPS, 9 / FPS + LATENCY_S)
+    assert gyro_only.translation_state == "velocity"
     assert gyro_only.rotation(9 / FPS, 9 / FPS + LATENCY_S) is not None
 
 
@@ -353,7 +360,7 @@ def test_the_predictor_never_jumps_when_the_sensor_fails(fault):
     assert any(s.startswith("vision only") for *_, s in scored) and fused_err
     assert np.sqrt(np.mean(np.square(fused_err))) < 0.5 * np.sqrt(np.mean(np.square(vision_err)))
     bound = max(vision_err)
-    for (t0, p0, _, tr0, _), (t1, p1, _, tr1, _) in zip(scored, scored[1:], strict=False):
+    for (_, p0, _, tr0, _), (t1, p1, _, tr1, _) in zip(scored, scored[1:], strict=False):
         step = np.linalg.norm((p1 - p0) - (tr1 - tr0))  # the picture's move beyond the rig's own
         assert step <= bound + 0.5, (t1, step, bound)
     if fault == "stall":
