@@ -121,7 +121,8 @@ class GyroFusion:
         accel_gains: ``(alpha, beta, gamma)`` of the velocity filter: position, velocity and
             accelerometer-bias gains.
         ramp_s: when the sensor comes back, its terms are blended in over this long (s).
-        fallback_rate_s: the rate a stall continues with is the gyro's mean over this last span.
+        fallback_rate_s: the rate a stall continues with is a line fitted to the gyro over this
+            last span, taken at its end.
     """
 
     def __init__(
@@ -142,7 +143,7 @@ class GyroFusion:
         use_accel: bool = True,
         accel_gains: tuple[float, float, float] = (0.5, 0.1, 0.005),
         ramp_s: float = 0.2,
-        fallback_rate_s: float = 0.12,
+        fallback_rate_s: float = 0.25,
     ):
         self.source = source
         self.alignment = alignment if alignment is not None and alignment.converged else None
@@ -301,8 +302,8 @@ class GyroFusion:
 
     def _update_rate(self, t_s: float, wall_from_camera: np.ndarray) -> None:
         """The angular velocity the fallback extrapolates with: while the gyro covers the frames,
-        its rate averaged over the last ``fallback_rate_s`` (about one tremor period: the tremor
-        averages out, the aim's turning stays); without the gyro, the same alpha-beta correction
+        a line fitted to its rates over the last ``fallback_rate_s`` (a few tremor periods: the
+        tremor averages out, the aim's turning stays), taken at the frame's time; without the gyro, the same alpha-beta correction
         from the vision rotations as the vision-only predictor's, starting from that rate, so a
         stall continues from the motion the gyro last saw instead of a lagging vision estimate."""
         a, f = self.alignment, self._rate
@@ -321,9 +322,13 @@ class GyroFusion:
                 and tc[-1] >= t_s - self.max_gap_s
             ):
                 if np.max(np.diff(tc)) <= self.max_gap_s:
-                    w = a.camera_rates(np.array([x[1] for x in items]))[
-                        tc >= t_s - self.fallback_rate_s
-                    ].mean(axis=0)
+                    # a straight line through the last fallback_rate_s of rates, taken at its end:
+                    # the tremor averages out, and the aim's turning is not a half-window late
+                    rates = a.camera_rates(np.array([x[1] for x in items]))
+                    keep = tc >= t_s - self.fallback_rate_s
+                    tk, rk = tc[keep] - t_s, rates[keep]
+                    design = np.stack([np.ones_like(tk), tk], axis=1)
+                    w = np.linalg.lstsq(design, rk, rcond=None)[0][0]
         if w is not None:
             f.update(t=t_s, r=wall_from_camera.copy(), w=w, n=0)
             return
@@ -373,7 +378,10 @@ class GyroFusion:
         p, dt = self.ar_order, self.ar_step_s
         span = tc >= t_last - self.ar_history_s
         ts, ws = tc[span], w[span]
-        if p <= 0 or ts[-1] - ts[0] < 4 * p * dt or np.max(np.diff(ts)) > self.max_gap_s:
+        gaps = np.nonzero(np.diff(ts) > self.max_gap_s)[0]
+        if len(gaps):  # the model is fitted on the stretch since the last gap
+            ts, ws = ts[gaps[-1] + 1 :], ws[gaps[-1] + 1 :]
+        if p <= 0 or len(ts) < 2 or ts[-1] - ts[0] < 3 * p * dt:
             return fallback
         # the rates averaged over consecutive ar_step_s bins ending at the last sample (an
         # average, not a point sample: at 1 kHz single samples carry 2.5x the noise of 400 Hz)
@@ -382,7 +390,7 @@ class GyroFusion:
         x = gyro_interval_means(ts, ws, centres - dt / 2.0, centres + dt / 2.0)
         ok = np.all(np.isfinite(x), axis=1)
         centres, x = centres[ok], x[ok]
-        if len(x) < 3 * p:
+        if len(x) < 2 * p:
             return fallback
         mu = x.mean(axis=0)
         x0 = x - mu
