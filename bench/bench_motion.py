@@ -111,8 +111,8 @@ def run_case(
     return {
         "rows": rows,
         "jitter": jitter,
-        "latency_est_s": session._latency()[0],
-        "latency_source": session._latency()[1],
+        "latency_est_s": session.latency[0],
+        "latency_source": session.latency[1],
         "steps_ms": steps,
         "states": states,
     }
@@ -156,7 +156,9 @@ def main() -> None:
     )
     for name in args.trajectories.split(","):
         for lat in LATENCIES_S:
-            res = [run_case(name, lat, s, args.frames, args.warmup) for s in seeds]
+            # at zero latency there is nothing to predict: today's session (the zero-latency figure)
+            opts = {"predict": False} if lat == 0 else None
+            res = [run_case(name, lat, s, args.frames, args.warmup, session_options=opts) for s in seeds]
             cells = []
             for row in ("none", "mpar", "floor"):
                 s = _summ([e for r in res for e in r["rows"][row]])

@@ -123,7 +123,7 @@ class SessionConfig:
     display_latency_s: float | None = None
     predict: bool = True
     predict_alpha: float = 0.6
-    predict_beta: float = 0.12
+    predict_beta: float = 0.4
     predict_still_mm: float = 0.6
     camera_exposure_s: float | None = None
     latency_probe_every: int = 30
@@ -406,6 +406,21 @@ class ProjectionSession:
                 )
             polys.append(a)
         self._dark_mm = polys
+
+    def set_rotation_source(self, fn) -> None:
+        """Take the rig's rotation between a camera frame and its display time from ``fn(t0_s,
+        t1_s) -> camera0_from_camera1`` (3x3, or ``None`` when it cannot cover the interval; a gyro
+        aligned with the camera, times on the camera frames' clock), or from vision again with
+        ``None`` (see :mod:`mpar_addon.motion.predict`).  Needs the camera's intrinsics."""
+        if not isinstance(self._predictor, PosePredictor):
+            raise ConfigError("a rotation source needs the camera's intrinsics (the 6-DoF pose prediction)")
+        self._predictor.set_rotation_source(fn)
+
+    @property
+    def latency(self) -> tuple[float | None, str]:
+        """The display latency in use (s, or ``None`` before it is measured) and its source:
+        ``"fixed"``, ``"measured"`` or ``"unmeasured"``."""
+        return self._latency()
 
     @property
     def overlay(self) -> Overlay:

@@ -306,3 +306,105 @@ def test_bad_distortion_is_refused():
     for bad in ([0.1, 0.2], [np.nan, 0, 0, 0, 0], [1e9, 0, 0, 0, 0]):
         with pytest.raises(ConfigError):
             ProjectionSession(layout, SIZE, cam, camera_distortion=bad)
+
+
+# -- display time: latency setting, prediction, latency self-measurement --------------------------
+
+
+@pytest.mark.parametrize("bad", [0, 0.0, -0.05, 1.5, float("nan"), "fast", True])
+def test_bad_display_latency_is_refused_naming_the_key(bad):
+    with pytest.raises(ConfigError, match="display_latency_s") as e:
+        SessionConfig(display_latency_s=bad)
+    assert "Traceback" not in str(e.value)
+    with pytest.raises(ConfigError, match="display_latency_s"):
+        SessionConfig.from_dict({"display_latency_s": bad})
+
+
+def test_good_display_latency_and_predictor_settings():
+    assert SessionConfig(display_latency_s=0.067).display_latency_s == 0.067
+    assert SessionConfig(display_latency_s=1.0).display_latency_s == 1.0
+    assert SessionConfig().display_latency_s is None  # measured
+    with pytest.raises(ConfigError, match="alpha"):
+        SessionConfig(predict_alpha=1.5)
+    with pytest.raises(ConfigError, match="camera_exposure_s"):
+        SessionConfig(camera_exposure_s=-1)
+    with pytest.raises(ConfigError, match="latency_probe_every"):
+        SessionConfig(latency_probe_every=2)
+
+
+def _square_rig_poses(rig, t_values, v_mm_s=(300.0, 80.0), roll_rad_s=0.3):
+    """Projector poses whose camera faces the wall squarely and moves along it while turning
+    about its own axis: the wall's depth and tilt seen from the rig stay constant, so
+    camera_from_projector does too and the prediction must be exact."""
+    from mpar_addon.motion.predict import matrix_from_rotvec
+    from mpar_addon.rig import rigid
+
+    base = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])
+    out = []
+    for t in t_values:
+        cam = rigid(
+            base @ matrix_from_rotvec([0, 0, roll_rad_s * t]),
+            [1500 + v_mm_s[0] * t, 1000 + v_mm_s[1] * t, 2000],
+        )
+        out.append(cam @ np.linalg.inv(rig.projector_from_camera3d))
+    return out
+
+
+def test_prediction_composes_exactly_at_zero_noise(rig):
+    layout, sim = rig
+    s = ProjectionSession(
+        layout, SIZE, sim.rig.camera, None, SessionConfig(display_latency_s=0.067, predict_still_mm=0.0)
+    )
+    ts = np.arange(0, 200) / 30
+    poses = _square_rig_poses(sim.rig, list(ts) + [ts[-1] + 0.067])
+    for t, pose in zip(ts, poses, strict=False):
+        tr = sim.truth(pose)
+        drawn = s._predicted(tr.camera_from_wall, tr.camera_from_projector, tr.projector_from_wall, t, 0.067)
+    want = sim.truth(poses[-1]).projector_from_wall
+    pts = grid_in_polygon(covered_tag_region(layout, want, SIZE), 40.0)
+    assert wall_errors_mm(drawn, want, pts).max() < 1e-3
+    assert wall_errors_mm(tr.projector_from_wall, want, pts).mean() > 15  # it did move ~20 mm
+
+
+def _timed_run(traj_name, latency_s, frames, options=None, jitter_s=0.0):
+    from mpar_addon.sim.timing import TimedSimSource, projector_from_wall_at
+    from mpar_addon.sim.trajectories import make_trajectory
+
+    layout = default_layout()
+    traj = make_trajectory(traj_name, layout, seed=1)
+    src = TimedSimSource(traj, frames=frames, latency_s=latency_s, jitter_s=jitter_s, seed=1)
+    s = ProjectionSession(layout, SIZE, src.rig.camera, line_overlay(), SessionConfig(**(options or {})))
+    diags = {}
+    for f in src:
+        r = s.step(f.image, f.timestamp_s)
+        src.observe_output(r.projector_frame)
+        diags[len(diags)] = r.diag
+    errs = {"drawn": [], "measured": []}
+    for k, start in src.displayed():
+        d = diags[k]
+        if k < 40 or d.state != "fresh":
+            continue
+        true_h = projector_from_wall_at(src.rig, traj.wall3d_from_projector3d(start))
+        pts = grid_in_polygon(covered_tag_region(layout, true_h, SIZE), 60.0)
+        errs["drawn"].append(wall_errors_mm(d.display_projector_from_wall, true_h, pts))
+        errs["measured"].append(wall_errors_mm(d.projector_from_wall, true_h, pts))
+    return s, diags, {k: np.sqrt(np.mean(np.concatenate(v) ** 2)) for k, v in errs.items()}
+
+
+def test_moving_rig_measures_its_latency_and_predicts_to_display_time():
+    s, diags, rms = _timed_run("handheld", 2 / 30, 70, jitter_s=0.003)
+    last = diags[len(diags) - 1]
+    assert last.latency_source == "measured" and abs(last.latency_s - 2 / 30) < 0.004
+    assert last.as_dict()["latency_s"] == last.latency_s
+    assert abs(last.display_time_s - (69 / 30 + last.latency_s)) < 1e-9
+    assert rms["measured"] > 10 and rms["drawn"] < 0.5 * rms["measured"]
+
+
+def test_still_rig_prediction_adds_no_jitter():
+    s, diags, rms = _timed_run("still", 2 / 30, 50, {"display_latency_s": 2 / 30})
+    fresh = [d for k, d in diags.items() if k >= 10 and d.state == "fresh"]
+    assert len(fresh) > 30 and all(d.latency_source == "fixed" for d in fresh)
+    pts = np.array([[1500.0, 800.0], [2500.0, 800.0], [2000.0, 1200.0]])
+    moved = [wall_errors_mm(d.display_projector_from_wall, d.projector_from_wall, pts).max() for d in fresh]
+    assert max(moved) < 0.01  # the drawn pose is the measured one: noise is not extrapolated
+    assert rms["drawn"] < 0.3

@@ -233,3 +233,31 @@ def _contiguous_halfwidth(values: np.ndarray, centre: float) -> float:
     while hi < len(values) - 1 and values[hi + 1] - values[hi] <= 1.5 * _GRID_STEP_S:
         hi += 1
     return max(centre - values[lo], values[hi] - centre)
+
+
+def measure_loop_latency(session, source, sink=None, max_frames: int = 300, min_probes: int = 6, clock=None):
+    """Run the loop until the session has measured its latency on ``min_probes`` probes (site
+    set-up: the worker prints the result), at most ``max_frames`` frames.
+
+    ``session``: a :class:`~mpar_addon.session.ProjectionSession` whose ``display_latency_s`` is
+    ``None``; ``source``: ``read() -> Frame | None`` (and ``observe_output`` when closed-loop, as
+    the simulators); ``sink``: ``push(frame, meta)`` or ``None``.  Returns ``(latency_s or None,
+    probes used, frames run)``.
+    """
+    meter = session._latency_meter
+    if meter is None:
+        raise ValueError("the session's latency is fixed (display_latency_s): nothing to measure")
+    frames = 0
+    while frames < max_frames:
+        f = source.read()
+        if f is None:
+            break
+        r = session.step(f.image, f.timestamp_s)
+        frames += 1
+        if hasattr(source, "observe_output"):
+            source.observe_output(r.projector_frame)
+        if sink is not None:
+            sink.push(r.projector_frame, r.diag.as_dict())
+        if meter.latency_s is not None and meter.probes_used >= min_probes:
+            break
+    return meter.latency_s, meter.probes_used, frames

@@ -117,7 +117,7 @@ class PosePredictor:
     """
 
     def __init__(
-        self, alpha: float = 0.6, beta: float = 0.12, still_mm: float = 0.6, max_horizon_s: float = 0.25
+        self, alpha: float = 0.6, beta: float = 0.4, still_mm: float = 0.6, max_horizon_s: float = 0.25
     ):
         _check_gains(alpha, beta, still_mm)
         self.alpha, self.beta, self.still_mm = float(alpha), float(beta), float(still_mm)
@@ -234,7 +234,7 @@ class PointPredictor:
     """
 
     def __init__(
-        self, alpha: float = 0.6, beta: float = 0.12, still_mm: float = 0.6, max_horizon_s: float = 0.25
+        self, alpha: float = 0.6, beta: float = 0.4, still_mm: float = 0.6, max_horizon_s: float = 0.25
     ):
         _check_gains(alpha, beta, still_mm)
         self.alpha, self.beta, self.still_mm = float(alpha), float(beta), float(still_mm)

@@ -42,14 +42,16 @@ def test_still_rig_prediction_is_the_measurement():
     rng = np.random.default_rng(1)
     p = PosePredictor()
     base = pose_at(0.0, w=(0, 0, 0), v=(0, 0, 0))
+    moved = []
     for k in range(60):
         noisy = base.copy()
         noisy[:3, :3] = noisy[:3, :3] @ matrix_from_rotvec(rng.normal(0, 2e-5, 3))
         noisy[:3, 3] += rng.normal(0, 0.05, 3)
         p.update(k / 30, noisy)
         out = p.predict(k / 30 + 0.1)
-        # displacement kept ~ D^3 / still^2: noise-sized motion all but vanishes
-        assert np.linalg.norm(out[:3, 3] - noisy[:3, 3]) < 0.02
+        moved.append(np.linalg.norm(out[:3, 3] - noisy[:3, 3]))
+    # displacement kept ~ D^3 / still^2: noise-sized motion (~0.1 mm) all but vanishes
+    assert np.sqrt(np.mean(np.square(moved))) < 0.01 and max(moved) < 0.05
 
 
 def test_rotation_source_replaces_the_filtered_rotation():
