@@ -4,7 +4,9 @@ import pytest
 from mpar_addon.motion.latency import LatencyMeter
 
 
-def simulate(latency_s, exposure_s=0.012, jitter_s=0.0, assumed_exposure_s="true", frames=200, seed=0, fps=30.0):
+def simulate(
+    latency_s, exposure_s=0.012, jitter_s=0.0, assumed_exposure_s="true", frames=200, seed=0, fps=30.0
+):
     """A loop with a known latency: output i (from camera frame i) is shown from t_i + latency +
     jitter; a camera frame's tile contrast is the share of its exposure the tile was shown."""
     rng = np.random.default_rng(seed)
