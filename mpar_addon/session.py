@@ -55,10 +55,7 @@ from .registration import (
 from .rig import (
     Intrinsics,
     distort_px,
-    invert_rigid,
     lens_distortion,
-    plane_homography,
-    pose_from_homography,
     undistort_px,
 )
 from .tags import CELLS_BLACK, TagLayout
@@ -304,6 +301,7 @@ class ProjectionSession:
         if self.camera_distortion is not None and camera_intrinsics is None:
             raise ConfigError("camera distortion needs the camera's intrinsics")
         self._K = camera_intrinsics.K if camera_intrinsics is not None else None
+        self._K_inv = np.linalg.inv(self._K) if self._K is not None else None
         w, h = (int(v) for v in projector_size)
         if w <= 0 or h <= 0:
             raise ConfigError(f"projector size must be positive, got {projector_size}")
@@ -594,21 +592,39 @@ class ProjectionSession:
             return projector_from_wall
         try:
             if isinstance(self._predictor, PosePredictor):
-                wall3d_from_camera3d = invert_rigid(pose_from_homography(self.intrinsics, camera_from_wall))
-                self._predictor.update(t_s, wall3d_from_camera3d)
+                self._predictor.update(t_s, self._camera_pose(camera_from_wall))
                 if latency_s is None or not self._predictor.ready:
                     return projector_from_wall
                 pred = self._predictor.predict(t_s + latency_s)
-                cw = plane_homography(self.intrinsics, invert_rigid(pred))
+                r_t = pred[:3, :3].T  # camera_from_wall3d's rotation: K [r1 r2 t] of the pose
+                cw = self._K @ np.column_stack((r_t[:, 0], r_t[:, 1], -r_t @ pred[:3, 3]))
             else:
                 self._predictor.update(t_s, apply_homography(np.linalg.inv(camera_from_wall), self._cam_quad))
                 if latency_s is None or not self._predictor.ready:
                     return projector_from_wall
                 cw = _homography_4pt(self._predictor.predict(t_s + latency_s), self._cam_quad)
-            out = normalize_homography(np.linalg.solve(camera_from_projector, cw))
-        except (GeometryError, np.linalg.LinAlgError):
+            out = np.linalg.solve(camera_from_projector, cw)
+            out /= out[2, 2]
+        except (GeometryError, np.linalg.LinAlgError, ZeroDivisionError, FloatingPointError):
             return projector_from_wall
         return out if np.all(np.isfinite(out)) and self._plausible(out) else projector_from_wall
+
+    def _camera_pose(self, camera_from_wall: np.ndarray) -> np.ndarray:
+        """``wall3d_from_camera3d`` (4x4 mm) of a pose-constrained ``camera_from_wall`` (exactly
+        ``K [r1 r2 t]``, so no re-orthogonalisation is needed)."""
+        b = self._K_inv @ camera_from_wall
+        b *= 2.0 / (math.hypot(*b[:, 0]) + math.hypot(*b[:, 1]))
+        if b[2, 2] < 0:
+            b = -b
+        r1, r2, t = b[:, 0], b[:, 1], b[:, 2]
+        r3 = np.array(
+            [r1[1] * r2[2] - r1[2] * r2[1], r1[2] * r2[0] - r1[0] * r2[2], r1[0] * r2[1] - r1[1] * r2[0]]
+        )
+        r = np.column_stack((r1, r2, r3))
+        out = np.eye(4)
+        out[:3, :3] = r.T
+        out[:3, 3] = -r.T @ t
+        return out
 
     def _tile_contrast(self, tile_id: int) -> float | None:
         """A projected marker's contrast in this camera frame (linear light, its white quiet zone

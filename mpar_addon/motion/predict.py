@@ -44,6 +44,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+import cv2
 import numpy as np
 
 from ..errors import ConfigError
@@ -60,32 +61,25 @@ _RAYS = np.array([[0.0, 0.0, 1.0], [0.4, 0.0, 1.0], [0.0, 0.3, 1.0]])
 
 def matrix_from_rotvec(rotvec: np.ndarray) -> np.ndarray:
     """3x3 rotation from a rotation vector ``(3,)`` (radians, axis times angle)."""
-    v = np.asarray(rotvec, dtype=np.float64)
-    th = math.sqrt(float(v @ v))
-    if th < 1e-12:
-        return np.eye(3) + _skew(v)
-    k = v / th
-    kx = _skew(k)
-    return np.eye(3) + math.sin(th) * kx + (1.0 - math.cos(th)) * (kx @ kx)
+    return cv2.Rodrigues(np.asarray(rotvec, dtype=np.float64).reshape(3, 1))[0]
 
 
 def rotvec_from_matrix(rotation: np.ndarray) -> np.ndarray:
-    """Rotation vector ``(3,)`` (radians) of a 3x3 rotation (angle below pi)."""
+    """Rotation vector ``(3,)`` (radians, angle in [0, pi]) of a 3x3 rotation.
+
+    Not ``cv2.Rodrigues``: it returns zero for angles below ~1e-5 rad, which would put a
+    deadband into the filter's residuals (a limit cycle of ~1e-4 rad/s in the rate)."""
     r = np.asarray(rotation, dtype=np.float64)
-    c = max(-1.0, min(1.0, (float(np.trace(r)) - 1.0) / 2.0))
-    th = math.acos(c)
     w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    if th < 1e-6:
+    c = max(-1.0, min(1.0, (r[0, 0] + r[1, 1] + r[2, 2] - 1.0) / 2.0))
+    th = math.acos(c)
+    if th < 1e-4:  # sin(th) ~ th: the antisymmetric part is the vector (error ~th^3)
         return w / 2.0
     if th > math.pi - 1e-4:  # near pi the antisymmetric part vanishes: use the symmetric one
         b = (r + np.eye(3)) / 2.0
         axis = b[int(np.argmax(np.diag(b)))]
         return th * axis / np.linalg.norm(axis)
     return w * (th / (2.0 * math.sin(th)))
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def _check_gains(alpha: float, beta: float, still_mm: float) -> None:

@@ -27,6 +27,8 @@ def test_rotvec_round_trip():
         v *= rng.uniform(0, 3.1) / np.linalg.norm(v)  # angles below pi
         assert np.allclose(rotvec_from_matrix(matrix_from_rotvec(v)), v, atol=1e-9)
     assert np.allclose(rotvec_from_matrix(np.eye(3)), 0)
+    tiny = np.array([3e-7, -1e-6, 2e-6])  # below cv2.Rodrigues' cut-off: must not vanish
+    assert np.allclose(rotvec_from_matrix(matrix_from_rotvec(tiny)), tiny, rtol=1e-6, atol=1e-15)
 
 
 def test_constant_velocity_is_predicted_exactly():
