@@ -408,3 +408,20 @@ def test_still_rig_prediction_adds_no_jitter():
     moved = [wall_errors_mm(d.display_projector_from_wall, d.projector_from_wall, pts).max() for d in fresh]
     assert max(moved) < 0.01  # the drawn pose is the measured one: noise is not extrapolated
     assert rms["drawn"] < 0.3
+
+
+def test_scene_file_with_a_bad_latency_names_the_file_and_the_key(tmp_path):
+    import json
+
+    from mpar_addon.scene import load_scene
+
+    doc = {"mpar_scene": 1, "layout": default_layout().to_dict(), "session": {"display_latency_s": 1.5}}
+    p = tmp_path / "wall.json"
+    p.write_text(json.dumps(doc))
+    with pytest.raises(
+        ConfigError, match=r"wall\.json.*display_latency_s must be a number of seconds in \(0, 1\]"
+    ):
+        load_scene(p)
+    doc["session"]["display_latency_s"] = 0.08
+    p.write_text(json.dumps(doc))
+    assert load_scene(p).session_config().display_latency_s == 0.08
