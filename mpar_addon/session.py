@@ -543,7 +543,11 @@ class ProjectionSession:
         leave_out = None
         if self._latency_meter is not None:
             leave_out = self._latency_meter.plan(
-                t_now, [t.id for t in self.markers.tiles], self._tile_contrast, may_probe=state == "fresh"
+                t_now,
+                [t.id for t in self.markers.tiles],
+                self._tile_contrast,
+                may_probe=state == "fresh" and fcp.count >= self.config.min_markers + 3,
+                eligible=lambda: self._spare_markers(fcp),
             )
         canvas, display = self._render(drawn, leave_out)
         stage["draw"] += _ms(t0)
@@ -624,6 +628,21 @@ class ProjectionSession:
         out = np.eye(4)
         out[:3, :3] = r.T
         out[:3, 3] = -r.T @ t
+        return out
+
+    def _spare_markers(self, fcp: PlaneFit) -> set[int]:
+        """Markers seen in this frame that a latency probe may blink: without one of them the
+        others still cover 1.5 times ``min_marker_coverage`` of the picture."""
+        pts = fcp.src_points
+        ids = fcp.ids_used
+        if pts is None or len(pts) != 4 * len(ids):
+            return set()
+        need = 1.5 * self.config.min_marker_coverage
+        out = set()
+        for i, tid in enumerate(ids):
+            rest = np.delete(pts, slice(4 * i, 4 * i + 4), axis=0)
+            if _hull_fraction(rest, self.projector_size) >= need:
+                out.add(int(tid))
         return out
 
     def _tile_contrast(self, tile_id: int) -> float | None:

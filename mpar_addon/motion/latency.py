@@ -102,10 +102,12 @@ class LatencyMeter:
         tile_ids: list[int],
         contrast_of: Callable[[int], float | None] | None = None,
         may_probe: bool = True,
+        eligible: Callable[[], set[int]] | None = None,
     ) -> int | None:
         """The output frame computed from the camera frame stamped ``t_capture_s`` is about to be
         drawn with ``tile_ids``; returns the tile to leave out of it, or ``None``.  A new probe
-        takes its tile's contrast in that camera frame (shown throughout it) from ``contrast_of``."""
+        takes its tile's contrast in that camera frame (shown throughout it) from ``contrast_of``,
+        and only a tile in ``eligible()`` (e.g. one the registration can spare) when given."""
         i = self._n_out
         self._n_out += 1
         self._out_t.append(float(t_capture_s))
@@ -127,7 +129,10 @@ class LatencyMeter:
         if i - self._last_probe_out < every or any(p.first_out + p.n_out > i for p in self._active):
             return None
         busy = {p.tile_id for p in self._active}
-        steady = sorted(t for t, since in self._tile_since.items() if i - since >= 4 and t not in busy)
+        allowed = eligible() if eligible is not None else set(self._tile_since)
+        steady = sorted(
+            t for t, since in self._tile_since.items() if i - since >= 4 and t not in busy and t in allowed
+        )
         if not steady:
             return None
         tid = steady[self._next_tile % len(steady)]
