@@ -122,6 +122,52 @@ def _summ(chunks: list[np.ndarray]) -> dict:
     return summarize(np.concatenate(chunks)) if chunks else summarize(np.zeros(0))
 
 
+def bench_cost(frames: int) -> dict:
+    """Step cost with and without prediction: three closed loops (one per setting, each on its
+    own simulated rig) advanced frame by frame in turn, so the machine's load hits them alike;
+    only the session step is timed."""
+    layout = default_layout()
+    overlay = load_overlay(ROOT / "samples" / "pipes_overlay.json")
+    runs = {
+        "no prediction, latency fixed": {"predict": False, "display_latency_s": 2 / 30},
+        "prediction, latency fixed": {"display_latency_s": 2 / 30},
+        "prediction, latency measured": {},
+    }
+    loops = {}
+    for k, v in runs.items():
+        src = TimedSimSource(
+            make_trajectory("handheld", layout, seed=0), frames=frames, latency_s=2 / 30, seed=0
+        )
+        loops[k] = (src, ProjectionSession(layout, SIZE, src.rig.camera, overlay, SessionConfig(**v)))
+    steps = {k: [] for k in runs}
+    pred = {k: [] for k in runs}
+    states = {k: 0 for k in runs}
+    ref = [warp_ref_ms()]
+    for i in range(frames):
+        for k in list(runs)[i % 3 :] + list(runs)[: i % 3]:
+            src, session = loops[k]
+            f = src.read()
+            t = time.perf_counter()
+            r = session.step(f.image, f.timestamp_s)
+            steps[k].append((time.perf_counter() - t) * 1e3)
+            src.observe_output(r.projector_frame)
+            pred[k].append(r.diag.stage_ms.get("predict", 0.0))
+            states[k] += r.diag.state == "fresh"
+        if i % 40 == 39:
+            ref.append(warp_ref_ms())
+    out = {
+        k: {
+            "step_ms": float(np.median(steps[k][10:])),
+            "predict_ms": float(np.median(pred[k][10:])),
+            "predict_p95_ms": float(np.percentile(pred[k][10:], 95)),
+            "fresh": states[k],
+        }
+        for k in runs
+    }
+    out["warp_ref_ms"] = float(np.median(ref))
+    return out
+
+
 def warp_ref_ms() -> float:
     src = np.random.default_rng(0).integers(0, 255, (1080, 1920, 3), dtype=np.uint8)
     h = np.array([[1.01, 0.02, 3.0], [0.01, 0.99, -2.0], [1e-5, 2e-5, 1.0]])
@@ -139,6 +185,8 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=150)
     ap.add_argument("--warmup", type=int, default=45)
     ap.add_argument("--trajectories", default="handheld,robot")
+    ap.add_argument("--skip-table", action="store_true", help="skip the trajectory x latency table")
+    ap.add_argument("--skip-still", action="store_true")
     ap.add_argument("--skip-latency", action="store_true")
     ap.add_argument("--skip-cost", action="store_true")
     args = ap.parse_args()
@@ -146,10 +194,23 @@ def main() -> None:
     print(
         f"command: python bench/bench_motion.py --seeds {args.seeds} --frames {args.frames} "
         f"--warmup {args.warmup} --trajectories {args.trajectories}"
+        + "".join(f" --skip-{k}" for k in ("table", "still", "latency", "cost") if getattr(args, f"skip_{k}"))
     )
     seeds = list(range(args.seeds))
     t_all = time.perf_counter()
 
+    if not args.skip_table:
+        bench_table(args, seeds)
+    if not args.skip_still:
+        bench_still(args, seeds)
+    if not args.skip_latency:
+        bench_latency(args, seeds)
+    if not args.skip_cost:
+        bench_cost_print(args)
+    print(f"\n(total {time.perf_counter() - t_all:.0f} s)")
+
+
+def bench_table(args, seeds) -> None:
     print("\nmotion-to-photon error on the wall (mm; RMS / p95 / max over frames and seeds; per-seed RMS):")
     print(
         f"  {'trajectory':10s} {'latency':>8s}  {'no prediction':>22s}  {'MPAR (vision)':>22s}  {'true-pose CV floor':>22s}  latency measured"
@@ -173,6 +234,8 @@ def main() -> None:
             )
             sys.stdout.flush()
 
+
+def bench_still(args, seeds) -> None:
     print("\nstill rig (67 ms latency): error and content motion between consecutive frames (mm):")
     for pred in (False, True):
         res = [
@@ -186,41 +249,34 @@ def main() -> None:
             f"frame-to-frame content motion RMS {j['rms_mm']:.4f}, p95 {j['p95_mm']:.4f}, max {j['max_mm']:.4f}"
         )
 
-    if not args.skip_latency:
-        print("\nself-measured latency, +-3 ms jitter (hand-held sweep; truth -> measured, error):")
-        for lat in (1 / 30, 2 / 30, 0.1, 0.05):
-            out = []
-            for s in seeds:
-                r = run_case("handheld", lat, s, args.frames, args.frames, jitter_s=0.003)
-                est = r["latency_est_s"]
-                out.append(
-                    "not measured" if est is None else f"{est * 1e3:.1f} ms ({(est - lat) * 1e3:+.1f})"
-                )
-            print(f"  {lat * 1e3:5.1f} ms -> {', '.join(out)}")
-            sys.stdout.flush()
 
-    if not args.skip_cost:
+def bench_latency(args, seeds) -> None:
+    print("\nself-measured latency, +-3 ms jitter (hand-held sweep; truth -> measured, error):")
+    for lat in (1 / 30, 2 / 30, 0.1, 0.05, 0.045):
+        out = []
+        for s in seeds:
+            r = run_case("handheld", lat, s, args.frames, args.frames, jitter_s=0.003)
+            est = r["latency_est_s"]
+            out.append("not measured" if est is None else f"{est * 1e3:.1f} ms ({(est - lat) * 1e3:+.1f})")
+        print(f"  {lat * 1e3:5.1f} ms -> {', '.join(out)}")
+        sys.stdout.flush()
+
+
+def bench_cost_print(args) -> None:
+    cost = bench_cost(args.frames)
+    print(
+        "\nstep cost (hand-held, 67 ms; the same recorded frames replayed through the three sessions "
+        "in turn; medians; ratio to one 1920x1080x3 warpPerspective in the same run):"
+    )
+    base = cost["no prediction, latency fixed"]["step_ms"]
+    ref = cost.pop("warp_ref_ms")
+    for label, c in cost.items():
         print(
-            "\nstep cost (hand-held, 67 ms; median ms; ratio to a 1920x1080x3 warpPerspective in the same run):"
+            f"  {label:30s} step {c['step_ms']:6.2f} ms = {c['step_ms'] / ref:.3f} warps "
+            f"(+{c['step_ms'] - base:+.2f} ms); prediction + probes {c['predict_ms']:.3f} ms = "
+            f"{c['predict_ms'] / ref:.3f} warps (p95 {c['predict_p95_ms']:.3f} ms); fresh {c['fresh']}/{args.frames}"
         )
-        ref0 = warp_ref_ms()
-        runs = {
-            "no prediction, latency fixed": {"predict": False, "display_latency_s": 2 / 30},
-            "prediction, latency fixed": {"display_latency_s": 2 / 30},
-            "prediction, latency measured": {},
-        }
-        med = {}
-        for label, opts in runs.items():
-            r = run_case("handheld", 2 / 30, 0, args.frames, args.frames, session_options=opts)
-            med[label] = float(np.median(r["steps_ms"][10:]))
-        ref = float(np.median([ref0, warp_ref_ms()]))
-        base = med["no prediction, latency fixed"]
-        for label, m in med.items():
-            print(
-                f"  {label:30s} {m:6.2f} ms  step / warp {m / ref:.3f}  (+{m - base:.2f} ms, +{(m - base) / ref:.3f} warps)"
-            )
-        print(f"  reference warpPerspective: {ref:.2f} ms")
-    print(f"\n(total {time.perf_counter() - t_all:.0f} s)")
+    print(f"  reference warpPerspective: {ref:.2f} ms")
 
 
 if __name__ == "__main__":

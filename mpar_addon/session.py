@@ -358,6 +358,7 @@ class ProjectionSession:
         )
         self._last_drawn: np.ndarray | None = None
         self._probe_cp: np.ndarray | None = None  # this frame's camera_from_projector, for probes
+        self._probe_pts: dict = {}  # tile -> its probe points (projector px)
         # without intrinsics the predictor follows the wall points seen at these camera pixels
         cw_, ch_ = camera_intrinsics.size if camera_intrinsics is not None else (1280, 720)
         self._cam_quad = np.array(
@@ -496,6 +497,7 @@ class ProjectionSession:
             age = t_now - self._last_good_t
             state = "held" if self._last_good is not None and age <= self.config.hold_s else "blank"
         pose = self._last_good if state != "blank" else None
+        t_pred = time.perf_counter()
         latency_s, latency_source = self._latency()
         if state == "fresh":
             drawn = self._predicted(fcw.dst_from_src, fcp.dst_from_src, projector_from_wall, t_now, latency_s)
@@ -508,6 +510,7 @@ class ProjectionSession:
         if self._latency_meter is not None:
             self._probe_cp = None if fcp is None else fcp.dst_from_src
             self._latency_meter.observe(t_now, self._tile_contrast)
+        stage["predict"] = _ms(t_pred)  # prediction and latency probes (part of "draw" below)
         diag = Diagnostics(
             state=state,
             projector_from_wall=None if pose is None else pose.copy(),
@@ -542,6 +545,7 @@ class ProjectionSession:
             self.markers.select(self._rough, self.layout, avoid_mm=self._dark_mm)
         leave_out = None
         if self._latency_meter is not None:
+            t_pred = time.perf_counter()
             leave_out = self._latency_meter.plan(
                 t_now,
                 [t.id for t in self.markers.tiles],
@@ -549,6 +553,7 @@ class ProjectionSession:
                 may_probe=state == "fresh" and fcp.count >= self.config.min_markers + 3,
                 eligible=lambda: self._spare_markers(fcp),
             )
+            stage["predict"] += _ms(t_pred)
         canvas, display = self._render(drawn, leave_out)
         stage["draw"] += _ms(t0)
         self.frame_index += 1
@@ -652,14 +657,22 @@ class ProjectionSession:
         tile = self.markers.tile_for(tile_id)
         if cp is None or linear is None or tile is None:
             return None
-        cam = self.distort_px(apply_homography(cp, _probe_points(tile)))
-        h, w = linear.shape
-        ij = np.rint(cam).astype(np.int64) if np.all(np.isfinite(cam)) else None
-        if ij is None or ij.min() < 0 or np.any(ij[:, 0] >= w) or np.any(ij[:, 1] >= h):
+        pts = self._probe_pts.get(tile)
+        if pts is None:
+            pts = self._probe_pts[tile] = _probe_points(tile)
+        hom = pts @ cp[:, :2].T + cp[:, 2]
+        if np.any(hom[:, 2] <= 0):
             return None
-        v = linear[ij[:, 1], ij[:, 0]].astype(np.float64)
+        cam = hom[:, :2] / hom[:, 2:]
+        if self.camera_distortion is not None:
+            cam = self.distort_px(cam)
+        h, w = linear.shape
+        ij = np.rint(cam).astype(np.int64)
+        if ij.min() < 0 or ij[:, 0].max() >= w or ij[:, 1].max() >= h:
+            return None
+        v = linear[ij[:, 1], ij[:, 0]]
         n = len(v) // 2
-        return float(v[n:].mean() - v[:n].mean())
+        return float(v[n:].mean()) - float(v[:n].mean())
 
     def _estimate(self, dets: Detections) -> tuple[tuple[PlaneFit, PlaneFit, np.ndarray] | None, str]:
         cfg = self.config

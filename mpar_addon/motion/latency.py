@@ -111,6 +111,8 @@ class LatencyMeter:
         i = self._n_out
         self._n_out += 1
         self._out_t.append(float(t_capture_s))
+        if len(self._out_t) > 4096:  # probes look back a few frames only; keep indices valid
+            self._trim()
         shown = set(tile_ids)
         for tid in list(self._tile_since):
             if tid not in shown:
@@ -144,6 +146,15 @@ class LatencyMeter:
         self._last_probe_out = i
         return tid
 
+    def _trim(self) -> None:
+        drop = len(self._out_t) - 1024
+        self._out_t = self._out_t[drop:]
+        self._n_out -= drop
+        self._last_probe_out -= drop
+        for p in self._active + self._done:
+            p.first_out -= drop
+        self._tile_since = {k: v - drop for k, v in self._tile_since.items()}
+
     def abort(self) -> None:
         """The loop was broken (no frame, a stage failed): drop the probes in flight."""
         self._active = []
@@ -155,12 +166,9 @@ class LatencyMeter:
         return self.blink_frames + int(math.ceil(self.max_latency_s / dt)) + 3
 
     def _frame_interval(self) -> float:
-        t = self._out_t[-16:]
-        if len(t) < 2:
-            return 1.0 / 30.0
-        d = np.diff(t)
-        d = d[d > 0]
-        return float(np.median(d)) if d.size else 1.0 / 30.0
+        t = self._out_t[-17:]
+        d = sorted(b - a for a, b in zip(t, t[1:], strict=False) if b > a)  # plain floats: cheap per frame
+        return d[len(d) // 2] if d else 1.0 / 30.0
 
     def _finish(self) -> None:
         n_win = self._window_frames()
@@ -194,7 +202,7 @@ class LatencyMeter:
         v = c / float(np.median(ref))
         k0 = p.first_out
         k1 = k0 + p.n_out
-        if k1 >= len(self._out_t):
+        if k0 < 0 or k1 >= len(self._out_t):
             return None
         off0 = self._out_t[k0] + self._grid  # (G,) the tile goes off
         off1 = self._out_t[k1] + self._grid  # and comes back
