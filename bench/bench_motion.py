@@ -65,9 +65,11 @@ def run_case(
     jitter_s: float = 0.0,
     session_options: dict | None = None,
     exposure_s: float = 0.012,
+    rotation_source=None,
 ) -> dict:
     """One closed-loop run; per scored frame the errors (mm) of the three rows, and the session's
-    latency estimate at the end."""
+    latency estimate at the end.  ``rotation_source(trajectory, rig) -> fn(t0_s, t1_s)``, when
+    given, plugs a rotation-rate sensor (a simulated gyro) into the session's prediction."""
     layout = default_layout()
     traj = make_trajectory(trajectory, layout, seed=seed)
     src = TimedSimSource(
@@ -76,6 +78,8 @@ def run_case(
     overlay = load_overlay(ROOT / "samples" / "pipes_overlay.json")
     cfg = SessionConfig(**(session_options or {}))
     session = ProjectionSession(layout, SIZE, src.rig.camera, overlay, cfg)
+    if rotation_source is not None:
+        session.set_rotation_source(rotation_source(traj, src.rig))
     drawn, measured, steps = {}, {}, []
     states: dict[str, int] = {}
     for f in src:
