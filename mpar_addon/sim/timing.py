@@ -15,10 +15,10 @@ Time model (seconds, on the camera frames' clock):
   and :meth:`TimedSimSource.truth_at`.
 
 Rendering is :class:`MotionRenderer`, a cheaper variant of :class:`~mpar_addon.sim.rig.SimRig`
-(same scene, same photometry and noise): grey (the session works in grey), one sample per camera
+(same scene, same photometry and noise; no lens distortion): grey (the session works in grey), one sample per camera
 pixel with bilinear texture lookups instead of 3x supersampling, the pixel's area folded into
-the blur; one exposure sample costs ~15 ms instead of ~400 ms, so a frame of several samples
-stays cheap.  A latency shorter than half the exposure cannot be rendered causally (the frame
+the blur; one exposure sample costs a few tens of ms instead of several hundred, so a frame of
+several samples stays affordable.  A latency shorter than half the exposure cannot be rendered causally (the frame
 would be shown during the exposure it was computed from): the camera then sees the frames
 computed so far.
 """
