@@ -62,7 +62,7 @@ class HandHeldTrajectory:
         walk_mm_s: float = 400.0,
         wobble_deg: float = 3.0,
         tremor_deg: float = 0.05,
-        bob_mm: float = 6.0,
+        bob_mm: float = 2.0,
     ):
         layout = layout or default_layout()
         self.rig = rig or RigModel.default()
