@@ -65,9 +65,11 @@ def run_case(
     jitter_s: float = 0.0,
     session_options: dict | None = None,
     exposure_s: float = 0.012,
+    rotation_source=None,
 ) -> dict:
     """One closed-loop run; per scored frame the errors (mm) of the three rows, and the session's
-    latency estimate at the end."""
+    latency estimate at the end.  ``rotation_source(trajectory, rig) -> fn(t0_s, t1_s)``, when
+    given, plugs a rotation-rate sensor (a simulated gyro) into the session's prediction."""
     layout = default_layout()
     traj = make_trajectory(trajectory, layout, seed=seed)
     src = TimedSimSource(
@@ -76,6 +78,8 @@ def run_case(
     overlay = load_overlay(ROOT / "samples" / "pipes_overlay.json")
     cfg = SessionConfig(**(session_options or {}))
     session = ProjectionSession(layout, SIZE, src.rig.camera, overlay, cfg)
+    if rotation_source is not None:
+        session.set_rotation_source(rotation_source(traj, src.rig))
     drawn, measured, steps = {}, {}, []
     states: dict[str, int] = {}
     for f in src:
@@ -111,8 +115,8 @@ def run_case(
     return {
         "rows": rows,
         "jitter": jitter,
-        "latency_est_s": session._latency()[0],
-        "latency_source": session._latency()[1],
+        "latency_est_s": session.latency[0],
+        "latency_source": session.latency[1],
         "steps_ms": steps,
         "states": states,
     }
@@ -120,6 +124,52 @@ def run_case(
 
 def _summ(chunks: list[np.ndarray]) -> dict:
     return summarize(np.concatenate(chunks)) if chunks else summarize(np.zeros(0))
+
+
+def bench_cost(frames: int) -> dict:
+    """Step cost with and without prediction: three closed loops (one per setting, each on its
+    own simulated rig) advanced frame by frame in turn, so the machine's load hits them alike;
+    only the session step is timed."""
+    layout = default_layout()
+    overlay = load_overlay(ROOT / "samples" / "pipes_overlay.json")
+    runs = {
+        "no prediction, latency fixed": {"predict": False, "display_latency_s": 2 / 30},
+        "prediction, latency fixed": {"display_latency_s": 2 / 30},
+        "prediction, latency measured": {},
+    }
+    loops = {}
+    for k, v in runs.items():
+        src = TimedSimSource(
+            make_trajectory("handheld", layout, seed=0), frames=frames, latency_s=2 / 30, seed=0
+        )
+        loops[k] = (src, ProjectionSession(layout, SIZE, src.rig.camera, overlay, SessionConfig(**v)))
+    steps = {k: [] for k in runs}
+    pred = {k: [] for k in runs}
+    states = {k: 0 for k in runs}
+    ref = [warp_ref_ms()]
+    for i in range(frames):
+        for k in list(runs)[i % 3 :] + list(runs)[: i % 3]:
+            src, session = loops[k]
+            f = src.read()
+            t = time.perf_counter()
+            r = session.step(f.image, f.timestamp_s)
+            steps[k].append((time.perf_counter() - t) * 1e3)
+            src.observe_output(r.projector_frame)
+            pred[k].append(r.diag.stage_ms.get("predict", 0.0))
+            states[k] += r.diag.state == "fresh"
+        if i % 40 == 39:
+            ref.append(warp_ref_ms())
+    out = {
+        k: {
+            "step_ms": float(np.median(steps[k][10:])),
+            "predict_ms": float(np.median(pred[k][10:])),
+            "predict_p95_ms": float(np.percentile(pred[k][10:], 95)),
+            "fresh": states[k],
+        }
+        for k in runs
+    }
+    out["warp_ref_ms"] = float(np.median(ref))
+    return out
 
 
 def warp_ref_ms() -> float:
@@ -139,6 +189,8 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=150)
     ap.add_argument("--warmup", type=int, default=45)
     ap.add_argument("--trajectories", default="handheld,robot")
+    ap.add_argument("--skip-table", action="store_true", help="skip the trajectory x latency table")
+    ap.add_argument("--skip-still", action="store_true")
     ap.add_argument("--skip-latency", action="store_true")
     ap.add_argument("--skip-cost", action="store_true")
     args = ap.parse_args()
@@ -146,17 +198,32 @@ def main() -> None:
     print(
         f"command: python bench/bench_motion.py --seeds {args.seeds} --frames {args.frames} "
         f"--warmup {args.warmup} --trajectories {args.trajectories}"
+        + "".join(f" --skip-{k}" for k in ("table", "still", "latency", "cost") if getattr(args, f"skip_{k}"))
     )
     seeds = list(range(args.seeds))
     t_all = time.perf_counter()
 
+    if not args.skip_table:
+        bench_table(args, seeds)
+    if not args.skip_still:
+        bench_still(args, seeds)
+    if not args.skip_latency:
+        bench_latency(args, seeds)
+    if not args.skip_cost:
+        bench_cost_print(args)
+    print(f"\n(total {time.perf_counter() - t_all:.0f} s)")
+
+
+def bench_table(args, seeds) -> None:
     print("\nmotion-to-photon error on the wall (mm; RMS / p95 / max over frames and seeds; per-seed RMS):")
     print(
         f"  {'trajectory':10s} {'latency':>8s}  {'no prediction':>22s}  {'MPAR (vision)':>22s}  {'true-pose CV floor':>22s}  latency measured"
     )
     for name in args.trajectories.split(","):
         for lat in LATENCIES_S:
-            res = [run_case(name, lat, s, args.frames, args.warmup) for s in seeds]
+            # at zero latency there is nothing to predict: today's session (the zero-latency figure)
+            opts = {"predict": False} if lat == 0 else None
+            res = [run_case(name, lat, s, args.frames, args.warmup, session_options=opts) for s in seeds]
             cells = []
             for row in ("none", "mpar", "floor"):
                 s = _summ([e for r in res for e in r["rows"][row]])
@@ -171,6 +238,8 @@ def main() -> None:
             )
             sys.stdout.flush()
 
+
+def bench_still(args, seeds) -> None:
     print("\nstill rig (67 ms latency): error and content motion between consecutive frames (mm):")
     for pred in (False, True):
         res = [
@@ -184,41 +253,34 @@ def main() -> None:
             f"frame-to-frame content motion RMS {j['rms_mm']:.4f}, p95 {j['p95_mm']:.4f}, max {j['max_mm']:.4f}"
         )
 
-    if not args.skip_latency:
-        print("\nself-measured latency, +-3 ms jitter (hand-held sweep; truth -> measured, error):")
-        for lat in (1 / 30, 2 / 30, 0.1, 0.05):
-            out = []
-            for s in seeds:
-                r = run_case("handheld", lat, s, args.frames, args.frames, jitter_s=0.003)
-                est = r["latency_est_s"]
-                out.append(
-                    "not measured" if est is None else f"{est * 1e3:.1f} ms ({(est - lat) * 1e3:+.1f})"
-                )
-            print(f"  {lat * 1e3:5.1f} ms -> {', '.join(out)}")
-            sys.stdout.flush()
 
-    if not args.skip_cost:
+def bench_latency(args, seeds) -> None:
+    print("\nself-measured latency, +-3 ms jitter (hand-held sweep; truth -> measured, error):")
+    for lat in (1 / 30, 2 / 30, 0.1, 0.05, 0.045):
+        out = []
+        for s in seeds:
+            r = run_case("handheld", lat, s, args.frames, args.frames, jitter_s=0.003)
+            est = r["latency_est_s"]
+            out.append("not measured" if est is None else f"{est * 1e3:.1f} ms ({(est - lat) * 1e3:+.1f})")
+        print(f"  {lat * 1e3:5.1f} ms -> {', '.join(out)}")
+        sys.stdout.flush()
+
+
+def bench_cost_print(args) -> None:
+    cost = bench_cost(args.frames)
+    print(
+        "\nstep cost (hand-held, 67 ms; the same recorded frames replayed through the three sessions "
+        "in turn; medians; ratio to one 1920x1080x3 warpPerspective in the same run):"
+    )
+    base = cost["no prediction, latency fixed"]["step_ms"]
+    ref = cost.pop("warp_ref_ms")
+    for label, c in cost.items():
         print(
-            "\nstep cost (hand-held, 67 ms; median ms; ratio to a 1920x1080x3 warpPerspective in the same run):"
+            f"  {label:30s} step {c['step_ms']:6.2f} ms = {c['step_ms'] / ref:.3f} warps "
+            f"(+{c['step_ms'] - base:+.2f} ms); prediction + probes {c['predict_ms']:.3f} ms = "
+            f"{c['predict_ms'] / ref:.3f} warps (p95 {c['predict_p95_ms']:.3f} ms); fresh {c['fresh']}/{args.frames}"
         )
-        ref0 = warp_ref_ms()
-        runs = {
-            "no prediction, latency fixed": {"predict": False, "display_latency_s": 2 / 30},
-            "prediction, latency fixed": {"display_latency_s": 2 / 30},
-            "prediction, latency measured": {},
-        }
-        med = {}
-        for label, opts in runs.items():
-            r = run_case("handheld", 2 / 30, 0, args.frames, args.frames, session_options=opts)
-            med[label] = float(np.median(r["steps_ms"][10:]))
-        ref = float(np.median([ref0, warp_ref_ms()]))
-        base = med["no prediction, latency fixed"]
-        for label, m in med.items():
-            print(
-                f"  {label:30s} {m:6.2f} ms  step / warp {m / ref:.3f}  (+{m - base:.2f} ms, +{(m - base) / ref:.3f} warps)"
-            )
-        print(f"  reference warpPerspective: {ref:.2f} ms")
-    print(f"\n(total {time.perf_counter() - t_all:.0f} s)")
+    print(f"  reference warpPerspective: {ref:.2f} ms")
 
 
 if __name__ == "__main__":

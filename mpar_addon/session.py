@@ -55,10 +55,7 @@ from .registration import (
 from .rig import (
     Intrinsics,
     distort_px,
-    invert_rigid,
     lens_distortion,
-    plane_homography,
-    pose_from_homography,
     undistort_px,
 )
 from .tags import CELLS_BLACK, TagLayout
@@ -123,7 +120,7 @@ class SessionConfig:
     display_latency_s: float | None = None
     predict: bool = True
     predict_alpha: float = 0.6
-    predict_beta: float = 0.12
+    predict_beta: float = 0.4
     predict_still_mm: float = 0.6
     camera_exposure_s: float | None = None
     latency_probe_every: int = 30
@@ -308,6 +305,7 @@ class ProjectionSession:
         if self.camera_distortion is not None and camera_intrinsics is None:
             raise ConfigError("camera distortion needs the camera's intrinsics")
         self._K = camera_intrinsics.K if camera_intrinsics is not None else None
+        self._K_inv = np.linalg.inv(self._K) if self._K is not None else None
         w, h = (int(v) for v in projector_size)
         if w <= 0 or h <= 0:
             raise ConfigError(f"projector size must be positive, got {projector_size}")
@@ -365,6 +363,7 @@ class ProjectionSession:
         self._last_drawn: np.ndarray | None = None
         self._fusion = None  # a motion sensor's fusion (set_motion_fusion), or None
         self._probe_cp: np.ndarray | None = None  # this frame's camera_from_projector, for probes
+        self._probe_pts: dict = {}  # tile -> its probe points (projector px)
         # without intrinsics the predictor follows the wall points seen at these camera pixels
         cw_, ch_ = camera_intrinsics.size if camera_intrinsics is not None else (1280, 720)
         self._cam_quad = np.array(
@@ -422,6 +421,21 @@ class ProjectionSession:
                 )
             polys.append(a)
         self._dark_mm = polys
+
+    def set_rotation_source(self, fn) -> None:
+        """Take the rig's rotation between a camera frame and its display time from ``fn(t0_s,
+        t1_s) -> camera0_from_camera1`` (3x3, or ``None`` when it cannot cover the interval; a gyro
+        aligned with the camera, times on the camera frames' clock), or from vision again with
+        ``None`` (see :mod:`mpar_addon.motion.predict`).  Needs the camera's intrinsics."""
+        if not isinstance(self._predictor, PosePredictor):
+            raise ConfigError("a rotation source needs the camera's intrinsics (the 6-DoF pose prediction)")
+        self._predictor.set_rotation_source(fn)
+
+    @property
+    def latency(self) -> tuple[float | None, str]:
+        """The display latency in use (s, or ``None`` before it is measured) and its source:
+        ``"fixed"``, ``"measured"`` or ``"unmeasured"``."""
+        return self._latency()
 
     @property
     def overlay(self) -> Overlay:
@@ -499,6 +513,7 @@ class ProjectionSession:
             age = t_now - self._last_good_t
             state = "held" if self._last_good is not None and age <= self.config.hold_s else "blank"
         pose = self._last_good if state != "blank" else None
+        t_pred = time.perf_counter()
         latency_s, latency_source = self._latency()
         if state == "fresh":
             drawn = self._predicted(fcw.dst_from_src, fcp.dst_from_src, projector_from_wall, t_now, latency_s)
@@ -511,6 +526,7 @@ class ProjectionSession:
         if self._latency_meter is not None:
             self._probe_cp = None if fcp is None else fcp.dst_from_src
             self._latency_meter.observe(t_now, self._tile_contrast)
+        stage["predict"] = _ms(t_pred)  # prediction and latency probes (part of "draw" below)
         diag = Diagnostics(
             state=state,
             projector_from_wall=None if pose is None else pose.copy(),
@@ -546,9 +562,15 @@ class ProjectionSession:
             self.markers.select(self._rough, self.layout, avoid_mm=self._dark_mm)
         leave_out = None
         if self._latency_meter is not None:
+            t_pred = time.perf_counter()
             leave_out = self._latency_meter.plan(
-                t_now, [t.id for t in self.markers.tiles], self._tile_contrast, may_probe=state == "fresh"
+                t_now,
+                [t.id for t in self.markers.tiles],
+                self._tile_contrast,
+                may_probe=state == "fresh" and fcp.count >= self.config.min_markers + 3,
+                eligible=lambda: self._spare_markers(fcp),
             )
+            stage["predict"] += _ms(t_pred)
         canvas, display = self._render(drawn, leave_out)
         stage["draw"] += _ms(t0)
         self.frame_index += 1
@@ -596,23 +618,57 @@ class ProjectionSession:
             return projector_from_wall
         try:
             if isinstance(self._predictor, PosePredictor):
-                wall3d_from_camera3d = invert_rigid(pose_from_homography(self.intrinsics, camera_from_wall))
+                wall3d_from_camera3d = self._camera_pose(camera_from_wall)
                 self._predictor.update(t_s, wall3d_from_camera3d)
                 if self._fusion is not None:
                     self._fusion.add_vision_pose(t_s, wall3d_from_camera3d)
                 if latency_s is None or not self._predictor.ready:
                     return projector_from_wall
                 pred = self._predictor.predict(t_s + latency_s)
-                cw = plane_homography(self.intrinsics, invert_rigid(pred))
+                r_t = pred[:3, :3].T  # camera_from_wall3d's rotation: K [r1 r2 t] of the pose
+                cw = self._K @ np.column_stack((r_t[:, 0], r_t[:, 1], -r_t @ pred[:3, 3]))
             else:
                 self._predictor.update(t_s, apply_homography(np.linalg.inv(camera_from_wall), self._cam_quad))
                 if latency_s is None or not self._predictor.ready:
                     return projector_from_wall
                 cw = _homography_4pt(self._predictor.predict(t_s + latency_s), self._cam_quad)
-            out = normalize_homography(np.linalg.solve(camera_from_projector, cw))
-        except (GeometryError, np.linalg.LinAlgError):
+            out = np.linalg.solve(camera_from_projector, cw)
+            out /= out[2, 2]
+        except (GeometryError, np.linalg.LinAlgError, ZeroDivisionError, FloatingPointError):
             return projector_from_wall
         return out if np.all(np.isfinite(out)) and self._plausible(out) else projector_from_wall
+
+    def _camera_pose(self, camera_from_wall: np.ndarray) -> np.ndarray:
+        """``wall3d_from_camera3d`` (4x4 mm) of a pose-constrained ``camera_from_wall`` (exactly
+        ``K [r1 r2 t]``, so no re-orthogonalisation is needed)."""
+        b = self._K_inv @ camera_from_wall
+        b *= 2.0 / (math.hypot(*b[:, 0]) + math.hypot(*b[:, 1]))
+        if b[2, 2] < 0:
+            b = -b
+        r1, r2, t = b[:, 0], b[:, 1], b[:, 2]
+        r3 = np.array(
+            [r1[1] * r2[2] - r1[2] * r2[1], r1[2] * r2[0] - r1[0] * r2[2], r1[0] * r2[1] - r1[1] * r2[0]]
+        )
+        r = np.column_stack((r1, r2, r3))
+        out = np.eye(4)
+        out[:3, :3] = r.T
+        out[:3, 3] = -r.T @ t
+        return out
+
+    def _spare_markers(self, fcp: PlaneFit) -> set[int]:
+        """Markers seen in this frame that a latency probe may blink: without one of them the
+        others still cover 1.5 times ``min_marker_coverage`` of the picture."""
+        pts = fcp.src_points
+        ids = fcp.ids_used
+        if pts is None or len(pts) != 4 * len(ids):
+            return set()
+        need = 1.5 * self.config.min_marker_coverage
+        out = set()
+        for i, tid in enumerate(ids):
+            rest = np.delete(pts, slice(4 * i, 4 * i + 4), axis=0)
+            if _hull_fraction(rest, self.projector_size) >= need:
+                out.add(int(tid))
+        return out
 
     def _tile_contrast(self, tile_id: int) -> float | None:
         """A projected marker's contrast in this camera frame (linear light, its white quiet zone
@@ -621,14 +677,22 @@ class ProjectionSession:
         tile = self.markers.tile_for(tile_id)
         if cp is None or linear is None or tile is None:
             return None
-        cam = self.distort_px(apply_homography(cp, _probe_points(tile)))
-        h, w = linear.shape
-        ij = np.rint(cam).astype(np.int64) if np.all(np.isfinite(cam)) else None
-        if ij is None or ij.min() < 0 or np.any(ij[:, 0] >= w) or np.any(ij[:, 1] >= h):
+        pts = self._probe_pts.get(tile)
+        if pts is None:
+            pts = self._probe_pts[tile] = _probe_points(tile)
+        hom = pts @ cp[:, :2].T + cp[:, 2]
+        if np.any(hom[:, 2] <= 0):
             return None
-        v = linear[ij[:, 1], ij[:, 0]].astype(np.float64)
+        cam = hom[:, :2] / hom[:, 2:]
+        if self.camera_distortion is not None:
+            cam = self.distort_px(cam)
+        h, w = linear.shape
+        ij = np.rint(cam).astype(np.int64)
+        if ij.min() < 0 or ij[:, 0].max() >= w or ij[:, 1].max() >= h:
+            return None
+        v = linear[ij[:, 1], ij[:, 0]]
         n = len(v) // 2
-        return float(v[n:].mean() - v[:n].mean())
+        return float(v[n:].mean()) - float(v[:n].mean())
 
     def _estimate(self, dets: Detections) -> tuple[tuple[PlaneFit, PlaneFit, np.ndarray] | None, str]:
         cfg = self.config

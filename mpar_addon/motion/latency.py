@@ -102,13 +102,17 @@ class LatencyMeter:
         tile_ids: list[int],
         contrast_of: Callable[[int], float | None] | None = None,
         may_probe: bool = True,
+        eligible: Callable[[], set[int]] | None = None,
     ) -> int | None:
         """The output frame computed from the camera frame stamped ``t_capture_s`` is about to be
         drawn with ``tile_ids``; returns the tile to leave out of it, or ``None``.  A new probe
-        takes its tile's contrast in that camera frame (shown throughout it) from ``contrast_of``."""
+        takes its tile's contrast in that camera frame (shown throughout it) from ``contrast_of``,
+        and only a tile in ``eligible()`` (e.g. one the registration can spare) when given."""
         i = self._n_out
         self._n_out += 1
         self._out_t.append(float(t_capture_s))
+        if len(self._out_t) > 4096:  # probes look back a few frames only; keep indices valid
+            self._trim()
         shown = set(tile_ids)
         for tid in list(self._tile_since):
             if tid not in shown:
@@ -127,7 +131,10 @@ class LatencyMeter:
         if i - self._last_probe_out < every or any(p.first_out + p.n_out > i for p in self._active):
             return None
         busy = {p.tile_id for p in self._active}
-        steady = sorted(t for t, since in self._tile_since.items() if i - since >= 4 and t not in busy)
+        allowed = eligible() if eligible is not None else set(self._tile_since)
+        steady = sorted(
+            t for t, since in self._tile_since.items() if i - since >= 4 and t not in busy and t in allowed
+        )
         if not steady:
             return None
         tid = steady[self._next_tile % len(steady)]
@@ -138,6 +145,15 @@ class LatencyMeter:
         self._active.append(probe)
         self._last_probe_out = i
         return tid
+
+    def _trim(self) -> None:
+        drop = len(self._out_t) - 1024
+        self._out_t = self._out_t[drop:]
+        self._n_out -= drop
+        self._last_probe_out -= drop
+        for p in self._active + self._done:
+            p.first_out -= drop
+        self._tile_since = {k: v - drop for k, v in self._tile_since.items()}
 
     def abort(self) -> None:
         """The loop was broken (no frame, a stage failed): drop the probes in flight."""
@@ -150,12 +166,9 @@ class LatencyMeter:
         return self.blink_frames + int(math.ceil(self.max_latency_s / dt)) + 3
 
     def _frame_interval(self) -> float:
-        t = self._out_t[-16:]
-        if len(t) < 2:
-            return 1.0 / 30.0
-        d = np.diff(t)
-        d = d[d > 0]
-        return float(np.median(d)) if d.size else 1.0 / 30.0
+        t = self._out_t[-17:]
+        d = sorted(b - a for a, b in zip(t, t[1:], strict=False) if b > a)  # plain floats: cheap per frame
+        return d[len(d) // 2] if d else 1.0 / 30.0
 
     def _finish(self) -> None:
         n_win = self._window_frames()
@@ -189,7 +202,7 @@ class LatencyMeter:
         v = c / float(np.median(ref))
         k0 = p.first_out
         k1 = k0 + p.n_out
-        if k1 >= len(self._out_t):
+        if k0 < 0 or k1 >= len(self._out_t):
             return None
         off0 = self._out_t[k0] + self._grid  # (G,) the tile goes off
         off1 = self._out_t[k1] + self._grid  # and comes back
@@ -233,3 +246,31 @@ def _contiguous_halfwidth(values: np.ndarray, centre: float) -> float:
     while hi < len(values) - 1 and values[hi + 1] - values[hi] <= 1.5 * _GRID_STEP_S:
         hi += 1
     return max(centre - values[lo], values[hi] - centre)
+
+
+def measure_loop_latency(session, source, sink=None, max_frames: int = 300, min_probes: int = 6, clock=None):
+    """Run the loop until the session has measured its latency on ``min_probes`` probes (site
+    set-up: the worker prints the result), at most ``max_frames`` frames.
+
+    ``session``: a :class:`~mpar_addon.session.ProjectionSession` whose ``display_latency_s`` is
+    ``None``; ``source``: ``read() -> Frame | None`` (and ``observe_output`` when closed-loop, as
+    the simulators); ``sink``: ``push(frame, meta)`` or ``None``.  Returns ``(latency_s or None,
+    probes used, frames run)``.
+    """
+    meter = session._latency_meter
+    if meter is None:
+        raise ValueError("the session's latency is fixed (display_latency_s): nothing to measure")
+    frames = 0
+    while frames < max_frames:
+        f = source.read()
+        if f is None:
+            break
+        r = session.step(f.image, f.timestamp_s)
+        frames += 1
+        if hasattr(source, "observe_output"):
+            source.observe_output(r.projector_frame)
+        if sink is not None:
+            sink.push(r.projector_frame, r.diag.as_dict())
+        if meter.latency_s is not None and meter.probes_used >= min_probes:
+            break
+    return meter.latency_s, meter.probes_used, frames
