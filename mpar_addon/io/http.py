@@ -34,8 +34,12 @@ Endpoints (nothing else is served; no path from a request ever touches the file 
 Security model: binds 127.0.0.1 by default and then checks the ``Host`` header (a DNS-rebinding
 page cannot read the stream).  Another address needs ``allow_remote=True`` and then always a
 token (random, 128 bits, unless given) that every request must carry as ``?token=``; compare is
-constant-time.  Stream clients are limited (``max_clients``, then 503), total connections too;
-sockets time out (slow or stuck clients are dropped, ``socket_timeout_s``).  Packing and JPEG
+constant-time.  A gate thread (:class:`_Gate`) reads each request whole before a handler thread
+is spent on it: the request within ``request_timeout_s`` (else 408), the token checked on the
+request line, pending connections capped per pool and per client address with the oldest pushed
+out.  Stream clients are limited (``max_clients``, then 503; the page's ``?sid=`` keeps its
+slot across reconnects), handler threads too; a stream client that does not read is dropped
+(``socket_timeout_s``).  ``POST /paint`` is refused from another origin.  Packing and JPEG
 encoding run on the sink's own thread, newest frame only, and only for the kind of stream someone
 watches (JPEG at most ``max_fps`` times a second); every client thread sends the newest frame of
 its kind and skips what it missed, so a slow client never blocks ``push``.
@@ -52,17 +56,20 @@ import hmac
 import ipaddress
 import json
 import logging
+import math
 import secrets
 import select
+import selectors
 import socket
 import struct
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
+from io import BytesIO
 from typing import Any
 from urllib.parse import parse_qs, urlencode, urlsplit
 
@@ -83,6 +90,13 @@ BOUNDARY = "mparframe"
 VECTOR_CONTENT_TYPE = "application/x-mpar-display"
 _MAX_BODY = 64 * 1024
 _FRESH_S = 2.0  # a new client gets the last frame only if it is this recent
+_MAX_LINE = 65536  # the request line, as the stdlib's limit (longer: 414)
+_MAX_HEAD = 128 * 1024  # request line and headers together (longer: 431)
+_MAX_PENDING = 64  # connections whose request is not complete yet, per pool (see _Gate)
+_MAX_PENDING_PER_ADDR = 16  # ... and per client address within a pool
+_LINGER_S = 1.0  # after an answer from the gate, the client's unread bytes are drained this long
+_RESERVE_S = 10.0  # a page's stream slot stays its own this long after its stream ended
+_MAX_REPORTS = 4096  # paint reports in one POST
 
 MODES = HTTP_MODES  # what the page at / can show
 
@@ -285,37 +299,319 @@ class _Encoded:
     patches: tuple[tuple[int, bytes], ...] = ()  # vector: raster patches the frame uses
 
 
+def _reply_bytes(code: int, reason: str, extra: str = "") -> bytes:
+    return (
+        f"HTTP/1.0 {code} {reason}\r\nContent-Length: 0\r\nConnection: close\r\n"
+        f"Cache-Control: no-store\r\n{extra}\r\n"
+    ).encode()
+
+
+def _content_length(head: bytes) -> int | None:
+    """The ``Content-Length`` of a request head when it is a plain, small number, else ``None``."""
+    for line in head.split(b"\n")[1:]:
+        name, sep, value = line.partition(b":")
+        if sep and name.strip().lower() == b"content-length":
+            v = value.strip()
+            return int(v) if v.isdigit() and len(v) <= 6 else None
+    return None
+
+
+@dataclass
+class _Pending:
+    """A connection whose request is not complete yet (see :class:`_Gate`)."""
+
+    sock: socket.socket
+    addr: str
+    deadline_s: float
+    buf: bytearray
+    pool: str = "open"  # "open": no valid token seen yet (or none required); "authed": token seen
+    line_done: bool = False
+    linger_until_s: float | None = None  # answered: drain what the client still sends, then close
+
+
+class _Gate:
+    """Reads every connection's request (line, headers, a small body) before a thread is spent on it.
+
+    One thread, non-blocking sockets and a selector: a connection that sends slowly costs a few
+    hundred bytes here and no handler thread, so slow clients cannot use up the handler pool.
+
+    * The whole request must arrive within ``request_timeout_s`` of the accept, else 408.
+    * The token (when one is required) is checked as soon as the request line is complete: a
+      wrong or missing one gets 403 at once, before any header is waited for.
+    * Pending connections sit in two pools, ``open`` (no token seen) and ``authed`` (the request
+      line carried the token), each capped at :data:`_MAX_PENDING` and at
+      :data:`_MAX_PENDING_PER_ADDR` per client address.  A new connection over a cap evicts the
+      *oldest* pending one of its pool (of its address first): a request that arrives whole, as
+      the page's do, always gets in, and unauthenticated connections never take the place of a
+      token holder's.
+    * A complete request goes to a handler thread (:meth:`_Server.dispatch`) with its bytes.
+    """
+
+    def __init__(self, server: _Server, request_timeout_s: float) -> None:
+        self._server = server
+        self._timeout_s = float(request_timeout_s)
+        self._sel = selectors.DefaultSelector()
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._sel.register(self._wake_r, selectors.EVENT_READ, None)
+        self._lock = threading.Lock()
+        self._new: deque[tuple[socket.socket, str, float]] = deque()
+        self._pending: dict[socket.socket, _Pending] = {}  # insertion order = accept order
+        self._stop = False
+        self.counts = {"timed_out": 0, "evicted": 0, "refused_token": 0, "too_large": 0, "dispatched": 0}
+        self._thread = threading.Thread(target=self._run, name="mpar-http-gate", daemon=True)
+        self._thread.start()
+
+    def admit(self, sock: socket.socket, addr: str) -> None:
+        """Take a newly accepted connection (called on the accept thread)."""
+        with self._lock:
+            self._new.append((sock, addr, time.monotonic()))
+        try:
+            self._wake_w.send(b"x")
+        except OSError:
+            pass
+
+    def pending(self) -> dict[str, int]:
+        with self._lock:
+            pools = [p.pool for p in self._pending.values() if p.linger_until_s is None]
+        return {"open": pools.count("open"), "authed": pools.count("authed")}
+
+    def close(self) -> None:
+        self._stop = True
+        try:
+            self._wake_w.send(b"x")
+        except OSError:
+            pass
+        self._thread.join(2.0)
+        with self._lock:
+            left = list(self._pending.values())
+            self._pending.clear()
+            new = list(self._new)
+            self._new.clear()
+        for p in left:
+            self._close(p.sock)
+        for sock, _addr, _t in new:
+            self._close(sock)
+        self._sel.close()
+        self._wake_r.close()
+        self._wake_w.close()
+
+    # -- the gate's thread -----------------------------------------------------------------------
+    def _run(self) -> None:
+        while not self._stop:
+            now = time.monotonic()
+            with self._lock:
+                due = [p.linger_until_s or p.deadline_s for p in self._pending.values()]
+            timeout = max(0.0, min([0.25, *(d - now for d in due)]))
+            for key, _events in self._sel.select(timeout):
+                if key.fileobj is self._wake_r:
+                    try:
+                        while self._wake_r.recv(4096):
+                            pass
+                    except OSError:
+                        pass
+                    continue
+                try:
+                    self._read(key.data)
+                except Exception as exc:  # noqa: BLE001 - one bad connection must not stop the gate
+                    log.debug("http sink: gate dropped %s: %r", key.data.addr, exc)
+                    self._forget(key.data)
+                    self._close(key.data.sock)
+            self._take_new()
+            self._expire(time.monotonic())
+
+    def _take_new(self) -> None:
+        while True:
+            with self._lock:
+                if not self._new:
+                    return
+                sock, addr, t = self._new.popleft()
+            p = _Pending(sock, addr, t + self._timeout_s, bytearray())
+            try:
+                sock.setblocking(False)
+                self._sel.register(sock, selectors.EVENT_READ, p)
+            except (OSError, ValueError):
+                self._close(sock)
+                continue
+            self._make_room("open", addr)
+            with self._lock:
+                self._pending[sock] = p
+
+    def _make_room(self, pool: str, addr: str) -> None:
+        """Evict the oldest pending connections of ``pool`` (``addr``'s first) over the caps."""
+        with self._lock:
+            live = [p for p in self._pending.values() if p.pool == pool and p.linger_until_s is None]
+        mine = [p for p in live if p.addr == addr]
+        victims = mine[: max(0, len(mine) - _MAX_PENDING_PER_ADDR + 1)]
+        rest = [p for p in live if p not in victims]
+        victims += rest[: max(0, len(rest) - _MAX_PENDING + 1)]
+        for p in victims:
+            self.counts["evicted"] += 1
+            self._answer(p, 503, "Service Unavailable", "Retry-After: 1\r\n")
+
+    def _expire(self, now: float) -> None:
+        with self._lock:
+            items = list(self._pending.values())
+        for p in items:
+            if p.linger_until_s is not None:
+                if now >= p.linger_until_s:
+                    self._forget(p)
+                    self._close(p.sock)
+            elif now >= p.deadline_s:
+                self.counts["timed_out"] += 1
+                self._answer(p, 408, "Request Timeout")
+
+    def _read(self, p: _Pending) -> None:
+        try:
+            data = p.sock.recv(65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            data = b""
+        if not data:
+            self._forget(p)
+            self._close(p.sock)
+            return
+        if p.linger_until_s is not None:
+            return  # answered already: what the client still sends is read and dropped
+        p.buf += data
+        if not p.line_done:
+            end = p.buf.find(b"\n")
+            if end < 0:
+                if len(p.buf) > _MAX_LINE:
+                    self.counts["too_large"] += 1
+                    self._answer(p, 414, "Request-URI Too Long")
+                return
+            if end > _MAX_LINE:
+                self.counts["too_large"] += 1
+                self._answer(p, 414, "Request-URI Too Long")
+                return
+            p.line_done = True
+            if not self._token_ok(bytes(p.buf[:end])):
+                self.counts["refused_token"] += 1
+                self._answer(p, 403, "Forbidden")
+                return
+            if self._server.sink.token is not None:
+                self._make_room("authed", p.addr)
+                p.pool = "authed"
+        head_end = self._head_end(p.buf)
+        if head_end < 0:
+            if len(p.buf) > _MAX_HEAD:
+                self.counts["too_large"] += 1
+                self._answer(p, 431, "Request Header Fields Too Large")
+            return
+        length = _content_length(bytes(p.buf[:head_end]))
+        if length is not None and length <= _MAX_BODY and len(p.buf) < head_end + length:
+            return  # the body is still coming (a bad or too long one is for the handler to refuse)
+        self._forget(p)
+        try:
+            p.sock.setblocking(True)
+        except OSError:
+            self._close(p.sock)
+            return
+        self.counts["dispatched"] += 1
+        self._server.dispatch(p.sock, p.addr, bytes(p.buf))
+
+    @staticmethod
+    def _head_end(buf: bytearray) -> int:
+        """The index just past the blank line ending the headers, or -1 (CRLF or bare LF lines)."""
+        ends = [i + n for i, n in ((buf.find(b"\r\n\r\n"), 4), (buf.find(b"\n\n"), 2)) if i >= 0]
+        return min(ends, default=-1)
+
+    def _token_ok(self, line: bytes) -> bool:
+        token = self._server.sink.token
+        if token is None:
+            return True
+        words = line.split()
+        if len(words) < 2:
+            return False
+        try:
+            query = parse_qs(urlsplit(words[1].decode("latin-1")).query, max_num_fields=8)
+        except ValueError:
+            return False
+        given = (query.get("token") or [""])[0]
+        return hmac.compare_digest(given.encode(), token.encode())
+
+    def _answer(self, p: _Pending, code: int, reason: str, extra: str = "") -> None:
+        """Send a short answer, stop reading requests from ``p``, and drain it before closing."""
+        try:
+            p.sock.send(_reply_bytes(code, reason, extra))
+            p.sock.shutdown(socket.SHUT_WR)
+        except OSError:
+            self._forget(p)
+            self._close(p.sock)
+            return
+        p.linger_until_s = time.monotonic() + _LINGER_S
+        p.buf = bytearray()
+
+    def _forget(self, p: _Pending) -> None:
+        with self._lock:
+            self._pending.pop(p.sock, None)
+        try:
+            self._sel.unregister(p.sock)
+        except (KeyError, ValueError, OSError):
+            pass
+
+    @staticmethod
+    def _close(sock: socket.socket) -> None:
+        try:
+            sock.close()
+        except OSError:
+            pass
+
+
 class _Server(ThreadingHTTPServer):
     daemon_threads = True
     allow_reuse_address = True
-    request_queue_size = 16
+    request_queue_size = 64
 
     def __init__(self, address: tuple[str, int], sink: HttpSink, family: socket.AddressFamily) -> None:
         self.address_family = family
         self.sink = sink
+        self._heads: dict[socket.socket, bytes] = {}
+        self._heads_lock = threading.Lock()
         super().__init__(address, _Handler)
+        self.gate = _Gate(self, sink.request_timeout_s)
 
     def process_request(self, request: Any, client_address: Any) -> None:
+        # Called on the accept thread: the gate reads the request, then calls dispatch.
+        self.gate.admit(request, str(client_address[0]))
+
+    def dispatch(self, request: socket.socket, addr: str, data: bytes) -> None:
+        """Hand a complete request (``data``: its bytes) to a handler thread."""
         if not self.sink._conn_acquire():
             try:
-                request.sendall(
-                    b"HTTP/1.0 503 Service Unavailable\r\nRetry-After: 2\r\nContent-Length: 0\r\n\r\n"
-                )
+                request.sendall(_reply_bytes(503, "Service Unavailable", "Retry-After: 2\r\n"))
             except OSError:
                 pass
             self.shutdown_request(request)
             return
+        with self._heads_lock:
+            self._heads[request] = data
         try:
-            super().process_request(request, client_address)
+            super().process_request(request, (addr, 0))
         except BaseException:
+            with self._heads_lock:
+                self._heads.pop(request, None)
             self.sink._conn_release()
             raise
+
+    def take_head(self, request: socket.socket) -> bytes:
+        with self._heads_lock:
+            return self._heads.pop(request, b"")
 
     def process_request_thread(self, request: Any, client_address: Any) -> None:
         try:
             super().process_request_thread(request, client_address)
         finally:
             self.sink._conn_release()
+
+    def server_close(self) -> None:
+        gate = getattr(self, "gate", None)  # None when the bind in __init__ failed
+        if gate is not None:
+            gate.close()
+        super().server_close()
 
     def handle_error(self, request: Any, client_address: Any) -> None:
         import sys
@@ -335,6 +631,8 @@ class _Handler(BaseHTTPRequestHandler):
     def setup(self) -> None:
         self.timeout = self.server.sink.socket_timeout_s
         super().setup()
+        # The gate read the whole request already (line, headers, a small body): parse that.
+        self.rfile = BytesIO(self.server.take_head(self.request))
 
     def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - stdlib signature
         log.debug("http sink: %s %s", self.address_string(), format % args)
@@ -392,9 +690,9 @@ class _Handler(BaseHTTPRequestHandler):
                 },
             )
         elif path == "/stream":
-            self._stream("mjpeg")
+            self._stream("mjpeg", query)
         elif path == "/vector":
-            self._stream("vector")
+            self._stream("vector", query)
         elif path == "/clock":
             self._send_bytes(json.dumps({"t": time.monotonic()}).encode(), "application/json")
         elif path == "/favicon.ico":  # browsers ask for it; an empty answer keeps their console clean
@@ -410,33 +708,49 @@ class _Handler(BaseHTTPRequestHandler):
         if routed[0] != "/paint":
             self.send_error(HTTPStatus.NOT_FOUND, "not found")
             return
+        # A browser names the page that sends a POST: only the sink's own page may report paints
+        # (a cross-origin "simple" text/plain POST needs no preflight, so CORS alone does not stop it).
+        origin = self.headers.get("Origin")
+        if origin is not None and not self._same_origin(origin):
+            self.send_error(HTTPStatus.FORBIDDEN, "cross-origin POST refused")
+            return
+        if (self.headers.get("Sec-Fetch-Site") or "same-origin") not in ("same-origin", "none"):
+            self.send_error(HTTPStatus.FORBIDDEN, "cross-site POST refused")
+            return
         length_text = self.headers.get("Content-Length")
         if length_text is None:
             self.send_error(HTTPStatus.LENGTH_REQUIRED, "Content-Length required")
             return
-        try:
-            length = int(length_text)
-        except ValueError:
+        length_text = length_text.strip()
+        if not length_text.isdigit() or not length_text.isascii() or len(length_text) > 12:
             self.send_error(HTTPStatus.BAD_REQUEST, "bad Content-Length")
             return
-        if length < 0:
-            self.send_error(HTTPStatus.BAD_REQUEST, "bad Content-Length")
-            return
+        length = int(length_text)
         if length > _MAX_BODY:
             self.send_error(HTTPStatus.REQUEST_ENTITY_TOO_LARGE, "body too large")
             return
+        ctype = self.headers.get("Content-Type")
+        if ctype is not None and ctype.split(";")[0].strip().lower() != "application/json":
+            self.send_error(HTTPStatus.UNSUPPORTED_MEDIA_TYPE, "Content-Type must be application/json")
+            return
         body = self.rfile.read(length)
-        try:
-            data = json.loads(body)
-            reports = data["reports"]
-            parsed = [(int(seq), float(t)) for seq, t in reports]
-        except (ValueError, TypeError, KeyError):
+        parsed = _paint_reports(body)
+        if parsed is None:
             self.send_error(HTTPStatus.BAD_REQUEST, 'expected {"reports": [[seq, t_paint_s], ...]}')
             return
         self.server.sink._on_paint(parsed)
         self.send_response(HTTPStatus.NO_CONTENT)
         self.send_header("Cache-Control", "no-store")
         self.end_headers()
+
+    def _same_origin(self, origin: str) -> bool:
+        """``True`` if ``origin`` (an ``Origin`` header) is this server as the client reached it."""
+        host = (self.headers.get("Host") or "").strip().lower()
+        try:
+            parts = urlsplit(origin.strip())
+        except ValueError:
+            return False
+        return bool(host) and parts.scheme == "http" and parts.netloc.lower() == host and not parts.path
 
     # -- responses -----------------------------------------------------------------------------
     def _send_bytes(self, data: bytes, ctype: str, extra: dict[str, str] | None = None) -> None:
@@ -450,9 +764,13 @@ class _Handler(BaseHTTPRequestHandler):
         self.end_headers()
         self.wfile.write(data)
 
-    def _stream(self, kind: str) -> None:
+    def _stream(self, kind: str, query: dict[str, list[str]]) -> None:
         sink = self.server.sink
-        if not sink._stream_acquire(self.connection, kind):
+        sid = (query.get("sid") or [""])[0]
+        if sid and not (len(sid) <= 64 and sid.replace("-", "").replace("_", "").isalnum() and sid.isascii()):
+            self.send_error(HTTPStatus.BAD_REQUEST, "sid must be up to 64 letters, digits, - or _")
+            return
+        if not sink._stream_acquire(self.connection, kind, sid or None):
             self.send_response(HTTPStatus.SERVICE_UNAVAILABLE, "too many stream clients")
             self.send_header("Retry-After", "2")
             self.send_header("Content-Length", "0")
@@ -528,8 +846,10 @@ class HttpSink(ThreadedSink):
         max_fps: the MJPEG encoder starts a frame no sooner than ``1 / max_fps`` after the previous
             start (newest frame wins, nothing is queued): no projector shows more than its refresh
             rate, and a 1080p encode takes ~10 ms of a core.  0 = no cap.
-        socket_timeout_s: a client that does not read (or send its request) for this long is
-            dropped.
+        socket_timeout_s: a stream client that does not read for this long is dropped.
+        request_timeout_s: the whole request (line, headers, body) must arrive within this long
+            of the connection's accept, else 408 (slow clients cannot hold the server; see
+            :class:`_Gate`).
         copy: copy frames on push (the caller may then reuse its buffer).
     """
 
@@ -547,6 +867,7 @@ class HttpSink(ThreadedSink):
         jpeg_quality: int = 85,
         max_fps: float = 60.0,
         socket_timeout_s: float = 5.0,
+        request_timeout_s: float = 3.0,
         copy: bool = True,
     ) -> None:
         super().__init__(copy=copy, drop=True)
@@ -569,6 +890,13 @@ class HttpSink(ThreadedSink):
         self.max_clients = int(max_clients)
         self.max_fps = float(max_fps)
         self.socket_timeout_s = float(socket_timeout_s)
+        if not (isinstance(request_timeout_s, int | float) and 0.1 <= request_timeout_s <= 60.0):
+            raise SinkError(
+                f"http sink: request_timeout_s must be within 0.1..60 s, got {request_timeout_s!r}"
+            )
+        self.request_timeout_s = float(request_timeout_s)
+        self._reserved: dict[str, float] = {}  # page id -> until when its stream slot stays its own
+        self._stream_sid: dict[socket.socket, str] = {}
         self._params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
         self._min_encode_period_s = 1.0 / self.max_fps if self.max_fps > 0 else 0.0
         self._last_encode_start = -1e9
@@ -658,6 +986,8 @@ class HttpSink(ThreadedSink):
             vector_encode_ms=self.vector_encode_time.summary(),
             send_latency=self.send_latency.summary(),
             paint_latency=self.paint_latency.summary(),
+            pending=self._server.gate.pending(),
+            gate=dict(self._server.gate.counts),
             url=self.url,
         )
         return out
@@ -788,15 +1118,38 @@ class HttpSink(ThreadedSink):
         with self._frame_cond:
             self._connections -= 1
 
-    def _stream_acquire(self, sock: socket.socket, kind: str) -> bool:
+    def _stream_acquire(self, sock: socket.socket, kind: str, sid: str | None = None) -> bool:
+        """Take a stream slot.  ``sid`` is the page's own id (``?sid=``): a page that reconnects
+        takes over the slot its old stream holds (that stream is ended), and a slot a page's
+        stream held stays that page's for :data:`_RESERVE_S` after it ended, so the page's
+        reconnect gets in even when other clients wait for slots."""
+        old: socket.socket | None = None
         with self._frame_cond:
-            if self._closing or len(self._streams) >= self.max_clients:
+            now = time.monotonic()
+            self._reserved = {k: t for k, t in self._reserved.items() if t > now}
+            if sid is not None:
+                old = next((s for s, i in self._stream_sid.items() if i == sid), None)
+            held = len(self._streams) - (old is not None)
+            reserved = sum(1 for k in self._reserved if k != sid and k not in self._stream_sid.values())
+            if self._closing or held + reserved >= self.max_clients:
                 return False
+            if old is not None:
+                self._streams.pop(old, None)
+                self._stream_sid.pop(old, None)
+            if sid is not None:
+                self._reserved.pop(sid, None)
             first = kind not in self._streams.values()
             self._streams[sock] = kind
+            if sid is not None:
+                self._stream_sid[sock] = sid
             self._clients_served += 1
             raw = self._last_raw
             latest = self._latest[kind]
+        if old is not None:  # the page's previous stream: end it, its thread sees the error
+            try:
+                old.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
         # Nobody watched this kind, so the newest frame was not encoded for it: do it now.
         if first and raw is not None and time.monotonic() - raw[1]["t_push_s"] < _FRESH_S:
             usable = raw[0] is not None or (kind == "vector" and raw[1].get("display") is not None)
@@ -807,6 +1160,9 @@ class HttpSink(ThreadedSink):
     def _stream_release(self, sock: socket.socket) -> None:
         with self._frame_cond:
             self._streams.pop(sock, None)
+            sid = self._stream_sid.pop(sock, None)
+            if sid is not None and not self._closing:
+                self._reserved[sid] = time.monotonic() + _RESERVE_S
             self._frame_cond.notify_all()
 
     def _initial_seq(self, kind: str = "mjpeg") -> int:
@@ -857,6 +1213,29 @@ class HttpSink(ThreadedSink):
         if ":" in self.host:
             names.add(f"[{self.host.lower()}]")
         return names | {f"{n}:{self.port}" for n in names}
+
+
+def _paint_reports(body: bytes) -> list[tuple[int, float]] | None:
+    """The ``[(seq, t_paint_s), ...]`` of a ``POST /paint`` body, or ``None`` if it is malformed
+    (not JSON, nested too deep, a number out of range, not finite, the wrong shape)."""
+    try:
+        data = json.loads(body, parse_constant=lambda name: None)
+    except (ValueError, RecursionError, UnicodeDecodeError):
+        return None
+    reports = data.get("reports") if isinstance(data, dict) else None
+    if not isinstance(reports, list) or len(reports) > _MAX_REPORTS:
+        return None
+    out = []
+    for r in reports:
+        if not (isinstance(r, list) and len(r) == 2):
+            return None
+        seq, t = r
+        if isinstance(seq, bool) or not isinstance(seq, int) or not 0 <= seq < 2**63:
+            return None
+        if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
+            return None
+        out.append((seq, float(t)))
+    return out
 
 
 def _capture_time(meta: dict[str, Any]) -> float | None:

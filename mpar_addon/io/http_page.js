@@ -6,6 +6,8 @@
   const token = P.get("token") || "";
   const holdMs = Number(P.get("hold")) || 2000;
   const q = token ? "?token=" + encodeURIComponent(token) : "";
+  // This page's id on its stream: a reconnect takes over the slot its old stream held.
+  const sid = Array.from(crypto.getRandomValues(new Uint8Array(12)), (b) => b.toString(16).padStart(2, "0")).join("");
   // "vector": the page draws the worker's display list itself; "mjpeg": it shows JPEG frames.
   const mode = (P.get("mode") || document.documentElement.dataset.mode || "vector") === "mjpeg" ? "mjpeg" : "vector";
   const canvas = document.getElementById("c");
@@ -78,7 +80,7 @@
   }
 
   async function openStream(path) {
-    const r = await fetch(path + q, { cache: "no-store" });
+    const r = await fetch(path + (q ? q + "&" : "?") + "sid=" + sid, { cache: "no-store" });
     if (!r.ok) throw new Error(path + " HTTP " + r.status);
     S.state = "streaming"; S.connects++; backoff = 250;
     return r.body.getReader();

@@ -242,12 +242,16 @@ def test_silent_client_is_dropped_and_does_not_block(sink: HttpSink) -> None:
         assert status_of(raw_request(sink.port, b"GET / HTTP/1.0\r\n\r\n")) == 200
         idle.settimeout(5)
         t0 = time.monotonic()
+        data = b""
         try:
-            data = idle.recv(100)
+            while chunk := idle.recv(100):
+                data += chunk
         except ConnectionResetError:
-            data = b""
-        assert data == b""  # the server hung up on it after socket_timeout_s (2 s here)
+            pass
+        # the server answered 408 and hung up when its request deadline (3 s from accept) passed
+        assert status_of(data) == 408
         assert time.monotonic() - t0 < 4.5
+    assert sink.stats()["gate"]["timed_out"] == 1
 
 
 # -- security ----------------------------------------------------------------------------------
