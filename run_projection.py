@@ -10,7 +10,9 @@
 With no scene, the built-in demo (samples/demo_scene.json, the demo IFC model) runs on the simulated rig and prints
 the registration error on the wall against the simulator's ground truth, the frame rate and the
 per-stage milliseconds.  Any problem with the inputs ends the run with one line on stderr and
-exit status 2 (also under ``blender -b``, which would otherwise exit 0).
+exit status 2 (also under ``blender -b``, which would otherwise exit 0); frames an output could
+not write end it with one line naming them and exit status 3.  Under plain Python the arguments
+on both sides of a ``--`` are the worker's; under Blender only those after it.
 
 While it runs, a one-line status (fps, capture -> output latency, registration quality, tags
 seen, held/blank) is written on stderr every ``--status-interval`` seconds (in place on a
@@ -45,13 +47,20 @@ from mpar_addon.worker.site_config import (  # noqa: E402
 
 
 def script_argv(argv: list[str]) -> list[str]:
-    """The worker's own arguments: after ``--`` when there is one (Blender passes its own before)."""
-    if "--" in argv:
-        return argv[argv.index("--") + 1 :]
-    # `blender -b --python run_projection.py` with no `--`: nothing is ours
+    """The worker's own arguments.
+
+    Under Blender (``argv[0]`` is Blender), only what follows ``--`` (Blender reads what is
+    before); with no ``--`` nothing is ours.  Under plain Python everything after the script is
+    ours, on both sides of a ``--`` (a Blender command line run with Python keeps its meaning:
+    ``python run_projection.py scene.json -- --frames 2`` is ``scene.json --frames 2``).
+    """
     if argv and Path(argv[0]).name.lower().startswith("blender"):
-        return []
-    return argv[1:]
+        return argv[argv.index("--") + 1 :] if "--" in argv else []
+    rest = list(argv[1:])
+    if "--" in rest:
+        i = rest.index("--")
+        rest = rest[:i] + rest[i + 1 :]
+    return rest
 
 
 def build_parser() -> argparse.ArgumentParser:

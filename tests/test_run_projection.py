@@ -1,8 +1,10 @@
 """The worker's command line: argument handling (plain Python and after Blender's `--`), bad input."""
 
 import json
+import os
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -137,3 +139,85 @@ def test_http_mode_choices_are_the_sinks_modes():
     assert tuple(action.choices) == tuple(MODES) == ("vector", "mjpeg")
     with pytest.raises(SystemExit):
         parser.parse_args(["--http-mode", "h264"])
+
+
+# -- arguments on both sides of `--`, output folders, frames that could not be written ----------
+def test_plain_python_keeps_the_arguments_before_double_dash():
+    assert run_projection.script_argv(["run_projection.py", "s.json", "--", "--frames", "2"]) == [
+        "s.json",
+        "--frames",
+        "2",
+    ]
+    assert run_projection.script_argv(["blender.exe", "-b", "--python", "r.py", "--", "--frames", "2"]) == [
+        "--frames",
+        "2",
+    ]
+
+
+def test_nonexistent_scene_before_double_dash_is_not_ignored(root):
+    r = run(root, "/nonexistent.json", "--", "--frames", "2")
+    assert r.returncode == 2, r.stdout
+    lines = [line for line in r.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "scene file not found: /nonexistent.json" in lines[0], r.stderr
+    assert "frames:" not in r.stdout  # the demo did not run
+
+
+def test_a_folder_holding_another_run_gets_a_new_run_folder(root, tmp_path):
+    out = tmp_path / "frames"
+    first = run(root, "--frames", "3", "--sink", str(out), "--no-progress")
+    assert first.returncode == 0, first.stderr
+    before = sorted(p.name for p in out.iterdir())
+    second = run(root, "--frames", "2", "--sink", str(out), "--no-progress")
+    assert second.returncode == 0, second.stderr
+    assert sorted(p.name for p in out.iterdir()) == before  # the first run is untouched
+    new = tmp_path / "frames-2"
+    assert (
+        len(list(new.glob("frame_*.png"))) == 2 and len((new / "frames.jsonl").read_text().splitlines()) == 2
+    )
+    assert f"frames written to {new}/: 2 of 2" in second.stdout
+
+
+def test_frames_that_cannot_be_written_are_counted_and_the_exit_status_says_so(root, tmp_path):
+    out = tmp_path / "frames"
+    proc = subprocess.Popen(
+        [PY, str(root / "run_projection.py"), "--frames", "60", "--sink", str(out), "--no-progress"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=root,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while len(list(out.glob("frame_*.png"))) < 3 and time.monotonic() < deadline:
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.02)
+        # Mid-run the folder becomes a regular file: every later write really fails (ENOTDIR /
+        # EEXIST from the kernel), as a lost disk would.
+        out.rename(tmp_path / "moved")
+        out.write_text("not a folder")
+        stdout, stderr = proc.communicate(timeout=300)
+    finally:
+        proc.kill()
+    written = len(list((tmp_path / "moved").glob("frame_*.png")))
+    assert proc.returncode == 3, stderr
+    assert "Traceback" not in stderr
+    last = stderr.strip().splitlines()[-1]
+    assert last.startswith("run_projection: error: folder sink: ") and "could not be written to" in last
+    lost = int(last.split("folder sink: ")[1].split(" of ")[0])
+    assert lost >= 1 and written + lost <= 60
+    assert f"{lost} could not be written" in stdout
+
+
+def test_window_sink_without_a_display_fails_in_one_line(root):
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "SDL_VIDEODRIVER")}
+    r = subprocess.run(
+        [PY, str(root / "run_projection.py"), "--sink", "window", "--frames", "2", "--no-progress"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=root,
+        env=env,
+    )
+    assert r.returncode == 2
+    lines = [line for line in r.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "window sink: no display available" in lines[0], r.stderr

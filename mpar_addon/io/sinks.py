@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import difflib
 import json
+import logging
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -47,6 +48,8 @@ from ..errors import SinkError
 from ..fileio import atomic_write_image
 from .options import HTTP_MODES, HTTP_OPTIONS, HTTP_SPEC, filter_kwargs
 from .sink_base import LatencyStats, Sink, ThreadedSink, check_frame
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "NullSink",
@@ -108,12 +111,25 @@ class NullSink:
 _JSON_SCALARS = (str, int, float, bool, type(None))
 
 
+_IMAGE_EXTS = (".png", ".jpg", ".jpeg")
+_MAX_LOST_LISTED = 20  # lost frame numbers kept for the report
+
+
 class FolderSink(ThreadedSink):
     """Writes frames as numbered image files (``frame_000000.png``, ...), each written atomically.
 
     Frame numbers are ``meta["seq"]`` (or the push count), so gaps show dropped frames.  Beside
     the images, ``frames.jsonl`` gets one line per written frame with the JSON-scalar meta and
     the write time; it is flushed per line and closed by :meth:`close`.
+
+    A folder that already holds a run (``frames.jsonl`` or ``<prefix>*`` images) is never mixed
+    with this one: the frames go to a new run folder beside it, ``PATH-2``, ``PATH-3``, ... (the
+    first that holds no run), named by :attr:`folder` and ``stats()["folder"]``.
+
+    A frame that cannot be written (full disk, the folder gone) is counted
+    (``stats()["write_failed"]``, its number in ``stats()["lost_frames"]``, the first
+    :data:`_MAX_LOST_LISTED`) and logged in ``frames.jsonl`` with its error; the worker reports
+    them and exits with status 3.
     """
 
     kind = "folder"
@@ -131,45 +147,110 @@ class FolderSink(ThreadedSink):
     ) -> None:
         super().__init__(copy=copy, drop=drop)
         ext = ext if ext.startswith(".") else "." + ext
-        if ext.lower() not in (".png", ".jpg", ".jpeg"):
+        if ext.lower() not in _IMAGE_EXTS:
             raise SinkError(f"folder sink: unsupported image type '{ext}' (use .png or .jpg)")
-        self.folder = Path(folder)
-        if self.folder.exists() and not self.folder.is_dir():
-            raise SinkError(f"folder sink: '{self.folder}' is not a folder")
+        self._prefix = prefix
+        self.requested_folder = Path(folder)
+        self.folder = self._run_folder(self.requested_folder)
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise SinkError(f"folder sink: cannot create '{self.folder}': {exc.strerror or exc}") from exc
         self._ext = ext.lower()
         self._params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if self._ext != ".png" else []
-        self._prefix = prefix
         self._log = None
+        self._write_failed = 0
+        self._lost: list[int] = []
+        self._write_error: str | None = None
         if log_meta:
             try:
-                self._log = open(self.folder / "frames.jsonl", "a", encoding="utf-8")  # noqa: SIM115
+                self._log = open(self.folder / "frames.jsonl", "w", encoding="utf-8")  # noqa: SIM115
             except OSError as exc:
                 raise SinkError(f"folder sink: cannot write in '{self.folder}': {exc.strerror}") from exc
         self.last_path: Path | None = None
         self._start_thread(f"mpar-folder-sink:{self.folder.name}")
 
+    def _holds_run(self, folder: Path) -> bool:
+        """``True`` if ``folder`` holds a run's files (``frames.jsonl`` or numbered frames)."""
+        try:
+            for i, p in enumerate(folder.iterdir()):
+                if p.name == "frames.jsonl" or (
+                    p.name.startswith(self._prefix) and p.suffix.lower() in _IMAGE_EXTS
+                ):
+                    return True
+                if i > 100_000:  # a huge folder of other things: treat it as taken
+                    return True
+        except (FileNotFoundError, NotADirectoryError):
+            return False  # nothing there yet (creating it says what is wrong, if anything)
+        except OSError as exc:
+            raise SinkError(f"folder sink: cannot read '{folder}': {exc.strerror or exc}") from exc
+        return False
+
+    def _run_folder(self, folder: Path) -> Path:
+        """``folder`` itself, or the first ``folder-N`` (N >= 2) that holds no run."""
+        for n in range(1, 10_000):
+            candidate = folder if n == 1 else folder.with_name(f"{folder.name}-{n}")
+            if candidate.exists() and not candidate.is_dir():
+                if n == 1:
+                    raise SinkError(f"folder sink: '{folder}' is not a folder")
+                continue
+            if not self._holds_run(candidate):
+                if n > 1:
+                    log.info("folder sink: %s holds another run; writing to %s", folder, candidate)
+                return candidate
+        raise SinkError(f"folder sink: '{folder}' and 9,999 run folders beside it hold runs already")
+
     def path_for(self, seq: int) -> Path:
         """The file a frame numbered ``seq`` is written to."""
         return self.folder / f"{self._prefix}{seq:06d}{self._ext}"
 
+    def stats(self) -> dict[str, Any]:
+        out = super().stats()
+        with self._lock:
+            out.update(
+                folder=str(self.folder),
+                write_failed=self._write_failed,
+                lost_frames=list(self._lost),
+                write_error=self._write_error,
+            )
+        return out
+
     def _output(self, frame_bgr: np.ndarray, meta: dict[str, Any]) -> None:
-        path = self.path_for(int(meta["seq"]))
-        atomic_write_image(path, frame_bgr, self._params)
+        seq = int(meta["seq"])
+        path = self.path_for(seq)
+        try:
+            atomic_write_image(path, frame_bgr, self._params)
+        except OSError as exc:
+            why = exc.strerror or str(exc)
+            with self._lock:
+                self._write_failed += 1
+                if len(self._lost) < _MAX_LOST_LISTED:
+                    self._lost.append(seq)
+                self._write_error = why
+            self._log_line({"seq": seq, "file": path.name, "error": why})
+            # one message for all (the warning is logged when it changes): the count is in stats()
+            raise SinkError(f"frames not written to {self.folder}: {why}") from exc
         t = self._record_output(meta)
         self.last_path = path
-        if self._log is not None:
-            line = {k: v for k, v in meta.items() if isinstance(v, _JSON_SCALARS)}
-            line.update(file=path.name, t_written_s=t)
+        line = {k: v for k, v in meta.items() if isinstance(v, _JSON_SCALARS)}
+        line.update(file=path.name, t_written_s=t)
+        self._log_line(line)
+
+    def _log_line(self, line: dict[str, Any]) -> None:
+        if self._log is None:
+            return
+        try:
             self._log.write(json.dumps(line) + "\n")
             self._log.flush()
+        except OSError:
+            pass  # the frames' own count says what was lost; the log is the same disk
 
     def _thread_stop(self) -> None:
         if self._log is not None:
-            self._log.close()
+            try:
+                self._log.close()
+            except OSError:
+                pass
 
 
 class TeeSink:

@@ -96,9 +96,24 @@ def _sdl_display_names(pygame: Any, count: int) -> list[str]:
     return [f"display {i}" for i in range(count)]
 
 
+_HEADLESS_DRIVERS = ("offscreen", "dummy", "evdev")
+
+
 def _init_display(pygame: Any, driver: str | None) -> None:
     """Initialise SDL video, with ``driver`` if given (the environment is restored after)."""
     previous = os.environ.get("SDL_VIDEODRIVER")
+    if (
+        not (driver or previous)
+        and sys.platform.startswith("linux")
+        and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+        and not glob.glob("/dev/dri/card*")
+    ):
+        # Nothing SDL could show a window on (no X, no Wayland, no KMS device): say so at once,
+        # before SDL tries each driver and prints its own complaints.
+        raise SinkError(
+            "window sink: no display available (DISPLAY and WAYLAND_DISPLAY are not set and there "
+            'is no /dev/dri/card* for KMS; window.driver = "offscreen" in the site file to run without one)'
+        )
     if driver:
         os.environ["SDL_VIDEODRIVER"] = driver
     try:
@@ -111,6 +126,22 @@ def _init_display(pygame: Any, driver: str | None) -> None:
         ):
             hint = "; DISPLAY is not set"
         raise SinkError(f"window sink: no display available{which} ({exc}{hint})") from exc
+    else:
+        # With no display SDL falls back to a driver that shows nothing ("offscreen", "dummy"):
+        # the worker would then "project" into nothing, so that is refused unless asked for.
+        got = (pygame.display.get_driver() or "").lower()
+        asked = (driver or previous or "").lower()
+        if got in _HEADLESS_DRIVERS and got != asked:
+            pygame.display.quit()
+            hint = ""
+            if sys.platform.startswith("linux") and not (
+                os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+            ):
+                hint = "; DISPLAY is not set"
+            raise SinkError(
+                f"window sink: no display available (SDL fell back to its '{got}' driver, which shows "
+                f'nothing{hint}; window.driver = "{got}" in the site file to want that)'
+            )
     finally:
         if driver:
             if previous is None:

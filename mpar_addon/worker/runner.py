@@ -166,10 +166,10 @@ def run(st: Settings) -> dict[str, Any]:
             status_interval_s=st.status_interval_s,
         )
     finally:
-        sink_stats = _sink_stats(sink)
         try:
-            sink.close()
+            sink.close()  # first: the pending frame is output, so the counts are final
         finally:
+            sink_stats = _sink_stats(sink)
             source.close()
     if not res.got_any and not (res.stopped_by_signal or res.quit_requested):
         raise SourceError(f"source {st.source!r} opened but gave no frames")
@@ -202,6 +202,7 @@ def summarize_loop(res: LoopResult, sink_stats: dict[str, Any]) -> dict[str, Any
         "frames_skipped": res.frames_skipped,
         "frames_refused": res.frames_rejected,
         "no_camera_pushes": res.no_camera_pushes,
+        "outputs": outputs_of(sink_stats),
     }
     if res.errors_mm:
         summary["registration_error_mm"] = summarize(np.concatenate(res.errors_mm))
@@ -223,6 +224,37 @@ def _latency_summary(stats: dict) -> dict[str, Any]:
             entry.update(paint_median_ms=paint["median_ms"], paint_p95_ms=paint["p95_ms"], paint_n=paint["n"])
         out[str(s.get("kind", "?"))] = entry
     return out
+
+
+def outputs_of(stats: dict) -> list[dict[str, Any]]:
+    """Per output sink: what it took, output, dropped (superseded) and could not write."""
+    keys = (
+        "kind",
+        "pushed",
+        "output",
+        "dropped",
+        "errors",
+        "folder",
+        "write_failed",
+        "lost_frames",
+        "write_error",
+    )
+    return [{k: s[k] for k in keys if k in s} for s in _leaves_stats(stats)]
+
+
+def lost_frames_message(outputs: list[dict[str, Any]]) -> str | None:
+    """One line naming the frames an output could not write, or ``None`` when none was lost."""
+    parts = []
+    for o in outputs:
+        n = int(o.get("write_failed") or 0)
+        if n:
+            listed = ", ".join(str(x) for x in o.get("lost_frames") or [])
+            more = "" if n <= len(o.get("lost_frames") or []) else ", ..."
+            parts.append(
+                f"{o.get('kind')} sink: {n} of {o.get('pushed', '?')} frames could not be written to "
+                f"{o.get('folder')} ({o.get('write_error')}; frames {listed}{more})"
+            )
+    return "; ".join(parts) if parts else None
 
 
 def _leaves_stats(stats: dict) -> list[dict]:
@@ -260,6 +292,18 @@ def print_summary(s: dict) -> None:
         if lat.get("paint_median_ms") is not None:
             line += f"; -> painted: median {lat['paint_median_ms']:.1f} ms, p95 {lat['paint_p95_ms']:.1f} ms"
         print(line)
+    for o in s.get("outputs", []):
+        if o.get("folder") is not None:
+            line = f"frames written to {o['folder']}/: {o.get('output', 0)} of {o.get('pushed', 0)}"
+            if o.get("dropped"):
+                line += f"; {o['dropped']} superseded by a newer frame before they were written (the sink keeps the newest)"
+            if o.get("write_failed"):
+                line += f"; {o['write_failed']} could not be written ({o.get('write_error')})"
+            print(line)
+        elif o.get("dropped"):
+            print(
+                f"{o.get('kind')} sink: {o['dropped']} frames superseded by a newer one before they were output"
+            )
     extra = [f"{k.replace('_', ' ')} {s[k]}" for k in ("frames_skipped", "frames_refused") if s.get(k)]
     if s.get("stopped_by_signal"):
         extra.append("stopped by a signal")
@@ -273,7 +317,8 @@ def run_cli(args: Any) -> int:
     """The worker as a command: ``args`` are the command line's values (see
     :func:`~mpar_addon.worker.site_config.resolve_settings`, plus ``scan``).  Runs the projection
     (or, with ``scan``, the RF scanner job), prints the summary; returns the exit status: 0, 2 on
-    an :class:`~mpar_addon.errors.MparError` (one line on stderr), 130 when interrupted."""
+    an :class:`~mpar_addon.errors.MparError` (one line on stderr), 3 when an output could not
+    write frames (one line naming them, after the summary), 130 when interrupted."""
     values = dict(args) if isinstance(args, Mapping) else vars(args)
     try:
         settings = resolve_settings(values)
@@ -298,4 +343,8 @@ def run_cli(args: Any) -> int:
 
         atomic_write_json(settings.summary_json, summary)
     sys.stdout.flush()
+    lost = lost_frames_message(summary["outputs"])
+    if lost:
+        print(f"{PROG}: error: {lost}", file=sys.stderr)
+        return 3
     return 0

@@ -4,6 +4,7 @@ picture saved.  Times printed are milliseconds (medians)."""
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -31,9 +32,11 @@ def run_scan(spec: str, settings: Settings | None = None, out_dir: str = "out/sc
     from ..rf import live as rf_live
     from ..rf import pipeline as rf_pipeline
     from ..rf import recording as rf_recording
+    from .runner import PROG, lost_frames_message, outputs_of
 
     st = settings or Settings()
     out = Path(out_dir)
+    lost = None
     if spec == "sim":
         sink_spec = st.sink if st.sink != DEFAULT_SINK else str(out / "projector_frames")
         live, source = rf_live.make_simulated(st.frames or 300, st.seed)
@@ -55,6 +58,7 @@ def run_scan(spec: str, settings: Settings | None = None, out_dir: str = "out/sc
                 sink.close()
             finally:
                 source.close()
+        lost = lost_frames_message(outputs_of(sink.stats()))
         pipeline = live.pipeline
         print(
             f"frames: {res.frames}  (fresh {res.states['fresh']}, held {res.states['held']}, blank {res.states['blank']}); "
@@ -87,4 +91,7 @@ def run_scan(spec: str, settings: Settings | None = None, out_dir: str = "out/sc
     pipeline.write_log(out / "detections.csv", map_image=str(image))
     print("\n".join(pipeline.summary()))
     print(f"fused map, logs and picture in {out}/")
+    if lost:
+        print(f"{PROG}: error: {lost}", file=sys.stderr)
+        return 3
     return 0

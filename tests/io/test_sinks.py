@@ -242,3 +242,37 @@ def test_a_mistyped_sink_is_refused_not_made_a_folder(tmp_path, monkeypatch, spe
     assert not any(tmp_path.iterdir())  # no folder of frames made
     s = open_sink(f"folder:{spec}")  # what to write when a folder of that name is meant
     s.close()
+
+
+def test_folder_sink_counts_every_frame_it_could_not_write(tmp_path: Path) -> None:
+    out = tmp_path / "frames"
+    sink = FolderSink(out, drop=False)
+    frame = np.zeros((24, 32, 3), np.uint8)
+    for k in range(3):
+        assert sink.push(frame, {"seq": k})
+    sink._wait_idle(5.0)
+    out.rename(tmp_path / "moved")
+    out.write_text("the folder is gone")  # a real failure: the kernel refuses every later write
+    for k in range(3, 8):
+        sink.push(frame, {"seq": k})
+    sink.close()
+    st = sink.stats()
+    assert st["write_failed"] == 5 and st["lost_frames"] == [3, 4, 5, 6, 7] and st["output"] == 3
+    assert st["write_error"] and st["errors"] == 5
+    lines = [json.loads(x) for x in (tmp_path / "moved" / "frames.jsonl").read_text().splitlines()]
+    assert [x["seq"] for x in lines if "error" in x] == [3, 4, 5, 6, 7]
+
+
+def test_folder_sink_never_mixes_two_runs(tmp_path: Path) -> None:
+    frame = np.zeros((24, 32, 3), np.uint8)
+    with FolderSink(tmp_path / "f", drop=False) as a:
+        for k in range(4):
+            a.push(frame, {"seq": k})
+    with FolderSink(tmp_path / "f", drop=False) as b:
+        b.push(frame, {"seq": 0})
+    assert b.folder == tmp_path / "f-2" and b.stats()["folder"] == str(tmp_path / "f-2")
+    assert len(list((tmp_path / "f").glob("frame_*"))) == 4 and len(list(b.folder.glob("frame_*"))) == 1
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("unrelated")
+    with FolderSink(tmp_path / "other") as c:  # a folder of other things is used as it is
+        assert c.folder == tmp_path / "other"
