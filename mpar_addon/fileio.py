@@ -6,7 +6,10 @@ A crash mid-write leaves the previous file intact and never a half-written one.
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
+import stat
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -65,18 +68,107 @@ def atomic_write_image(path: str | Path, image: np.ndarray, params: list[int] | 
     return atomic_write_bytes(path, buf.tobytes())
 
 
-def read_json(path: str | Path, what: str = "file"):
-    """Parse a JSON file; any problem is one ``ConfigError`` naming ``what`` and the path."""
+MAX_DOCUMENT_BYTES = 32 * 1024 * 1024  # a scene, overlay, layout or site file; far above any real one
+MAX_DEPTH = 64  # nesting of arrays and objects in such a file (real ones need < 10)
+
+
+def read_limited(path: str | Path, what: str = "file", max_bytes: int = MAX_DOCUMENT_BYTES) -> bytes:
+    """The bytes of a regular file of at most ``max_bytes``; anything else is one ``ConfigError``.
+
+    Devices (``/dev/urandom``, ``/dev/zero``), FIFOs and sockets are refused before a byte is
+    read (opened non-blocking, so a FIFO with no writer does not hang), and a file that grows
+    past the limit while it is read is refused too.
+    """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError:
         raise ConfigError(f"{what} not found: {path}") from None
     except IsADirectoryError:
         raise ConfigError(f"{what} path is a folder, not a file: {path}") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ConfigError(f"cannot read {what} {path}: {e}") from None
+    except OSError as e:
+        raise ConfigError(f"cannot read {what} {path}: {e.strerror or e}") from None
     try:
-        return json.loads(text)
+        st = os.fstat(fd)
+        if stat.S_ISDIR(st.st_mode):
+            raise ConfigError(f"{what} path is a folder, not a file: {path}")
+        if not stat.S_ISREG(st.st_mode):
+            raise ConfigError(f"{what} {path} is not a regular file (a device, FIFO or socket)")
+        if st.st_size > max_bytes:
+            raise ConfigError(f"{what} {path} is too large ({st.st_size} bytes; at most {max_bytes})")
+        os.set_blocking(fd, True)
+        chunks, total = [], 0
+        while True:
+            chunk = os.read(fd, min(1 << 20, max_bytes + 1 - total))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            total += len(chunk)
+            if total > max_bytes:
+                raise ConfigError(f"{what} {path} is too large (more than {max_bytes} bytes)")
+        return b"".join(chunks)
+    except OSError as e:
+        raise ConfigError(f"cannot read {what} {path}: {e.strerror or e}") from None
+    finally:
+        os.close(fd)
+
+
+def _nesting_depth(text: str, limit: int) -> int:
+    """How deep ``[``/``{`` nest in JSON ``text`` (outside strings), stopping past ``limit``."""
+    depth = deepest = 0
+    # Strings can hold brackets: drop them first (a JSON string has no unescaped quote inside).
+    for m in _JSON_TOKEN.finditer(text):
+        c = m.group()
+        if c in "[{":
+            depth += 1
+            if depth > deepest:
+                deepest = depth
+                if deepest > limit:
+                    return deepest
+        elif c in "]}":
+            depth -= 1
+    return deepest
+
+
+_JSON_TOKEN = re.compile(r'"(?:[^"\\]|\\.)*"|[\[\]{}]')
+
+
+def parse_json_text(text: str, where: str, max_depth: int = MAX_DEPTH):
+    """Parse JSON ``text`` strictly: no NaN/Infinity, no number that does not fit a float, at
+    most ``max_depth`` levels; any problem is one ``ConfigError`` starting with ``where``."""
+    depth = _nesting_depth(text, max_depth)
+    if depth > max_depth:
+        raise ConfigError(f"{where}: nested deeper than {max_depth} levels")
+
+    def constant(name: str):
+        raise ValueError(f"{name} is not allowed (numbers must be finite)")
+
+    def floating(s: str) -> float:
+        v = float(s)
+        if not math.isfinite(v):
+            raise ValueError(f"number {s[:40]}{'...' if len(s) > 40 else ''} is out of range")
+        return v
+
+    try:
+        return json.loads(text, parse_constant=constant, parse_float=floating)
     except json.JSONDecodeError as e:
-        raise ConfigError(f"{what} {path} is not valid JSON (line {e.lineno}: {e.msg})") from None
+        raise ConfigError(f"{where} is not valid JSON (line {e.lineno}: {e.msg})") from None
+    except RecursionError:
+        raise ConfigError(f"{where}: nested deeper than {max_depth} levels") from None
+    except ValueError as e:  # a constant, an infinite float, an integer of more than 4300 digits
+        msg = str(e).split(";")[0]
+        if "digits" in msg:
+            msg = "an integer has too many digits"
+        raise ConfigError(f"{where}: {msg}") from None
+
+
+def read_json(path: str | Path, what: str = "file"):
+    """Parse a JSON file strictly (:func:`read_limited`, :func:`parse_json_text`); any problem is
+    one ``ConfigError`` naming ``what`` and the path."""
+    path = Path(path)
+    raw = read_limited(path, what)
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{what} {path} is not UTF-8 text (byte {e.start})") from None
+    return parse_json_text(text, f"{what} {path}")

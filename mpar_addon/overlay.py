@@ -21,8 +21,10 @@ import cv2
 import numpy as np
 
 from .errors import ConfigError, GeometryError
-from .fileio import read_json
+from .fileio import read_json, read_limited
 from .geometry import apply_homography, as_points2
+from .schema import Bool, Either, Int, List, Num, Obj, Rule, Str, check, nullable
+from .tags import MAX_WALL_MM
 
 _SHIFT = 4  # cv2 drawing with 4 fractional bits: 1/16 px vertex precision
 _W_EPS = 1e-6
@@ -594,6 +596,75 @@ def _compile_raster(prim: Raster, m: np.ndarray, w: int, h: int) -> DrawOp | Non
 # ---------------------------------------------------------------------------------------------
 # Files
 
+# The overlay file's schema (mpar_addon.schema): every key of every primitive, typed and ranged.
+_WALL_MM = Num(-MAX_WALL_MM, MAX_WALL_MM)
+_POINT_MM = List(_WALL_MM, length=2)
+_COLOUR = Either((Str(16), List(Int(0, 255), length=3)))
+_LAYER = Str(256)
+_PATH_2D = List(_POINT_MM, min_len=2, max_len=1_000_000)
+_PRIMITIVES = {
+    "polyline": Obj(
+        {
+            "type": Str(16),
+            "points_mm": _PATH_2D,
+            "color": _COLOUR,
+            "width_mm": Num(0, 10_000, lo_open=True),
+            "closed": Bool(),
+            "dashed": Bool(),
+            "layer": _LAYER,
+        },
+        required=("type", "points_mm"),
+    ),
+    "polygon": Obj(
+        {
+            "type": Str(16),
+            "points_mm": List(_POINT_MM, min_len=3, max_len=1_000_000),
+            "color": _COLOUR,
+            "outline": nullable(_COLOUR),
+            "outline_width_mm": Num(0, 10_000),
+            "layer": _LAYER,
+        },
+        required=("type", "points_mm"),
+    ),
+    "text": Obj(
+        {
+            "type": Str(16),
+            "text": Str(10_000),
+            "anchor_mm": _POINT_MM,
+            "height_mm": Num(0, 10_000, lo_open=True),
+            "color": _COLOUR,
+            "layer": _LAYER,
+        },
+        required=("type", "text", "anchor_mm"),
+    ),
+    "raster": Obj(
+        {"type": Str(16), "path": Str(4096, min_len=1), "rect_mm": List(_WALL_MM, length=4), "layer": _LAYER},
+        required=("type", "path", "rect_mm"),
+    ),
+}
+
+
+class _Primitive(Rule):
+    """An overlay primitive: the rule of its ``type``."""
+
+    what = "an object"
+
+    def check(self, value, path: str) -> None:
+        if not isinstance(value, dict):
+            raise self.fail(path, f"expected an object, got {type(value).__name__}")
+        kind = value.get("type")
+        rule = _PRIMITIVES.get(kind) if isinstance(kind, str) else None
+        if rule is None:
+            raise self.fail(path, f"type must be one of {', '.join(_PRIMITIVES)}, got {str(kind)[:40]!r}")
+        rule.check(value, path)
+
+
+OVERLAY = Obj(
+    {"name": Str(256), "primitives": List(_Primitive(), max_len=1_000_000)}, required=("primitives",)
+)
+
+MAX_RASTER_BYTES = 256 * 1024 * 1024
+
 
 def overlay_from_dict(data: dict, base_dir: Path | None = None) -> Overlay:
     """Build an overlay from its JSON form (see ``samples/pipes_overlay.json``)."""
@@ -640,7 +711,8 @@ def overlay_from_dict(data: dict, base_dir: Path | None = None) -> Overlay:
                 path = Path(p["path"])
                 if not path.is_absolute() and base_dir is not None:
                     path = base_dir / path
-                img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+                raw = read_limited(path, f"overlay primitive {i}: raster image", MAX_RASTER_BYTES)
+                img = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR) if raw else None
                 if img is None:
                     raise ConfigError(f"overlay primitive {i}: cannot read raster image {path}")
                 prims.append(Raster(img, tuple(p["rect_mm"]), layer))
@@ -698,5 +770,11 @@ def overlay_to_dict(overlay: Overlay) -> dict:
 
 
 def load_overlay(path: str | Path) -> Overlay:
+    """Read an overlay file strictly (:data:`OVERLAY`; regular files, size and depth limited)."""
     path = Path(path)
-    return overlay_from_dict(read_json(path, "overlay file"), path.parent)
+    data = read_json(path, "overlay file")
+    try:
+        check(data, OVERLAY)
+    except ConfigError as e:
+        raise ConfigError(f"overlay file {path}: {e}") from None
+    return overlay_from_dict(data, path.parent)

@@ -35,10 +35,11 @@ import numpy as np
 
 from .errors import ConfigError, MparError
 from .fileio import atomic_write_json, read_json
-from .overlay import Overlay, load_overlay, overlay_from_dict, overlay_to_dict
+from .overlay import OVERLAY, Overlay, load_overlay, overlay_from_dict, overlay_to_dict
 from .rig import Intrinsics, RigModel, lens_distortion
+from .schema import Anything, Bool, Int, List, Num, Obj, Rule, Str, check, nullable, rule_for_default
 from .session import SessionConfig
-from .tags import TagLayout, load_layout
+from .tags import MAX_WALL_MM, TagLayout
 from .wall import WallFrame
 
 FORMAT_VERSION = 1
@@ -102,6 +103,165 @@ class Scene:
         return d
 
 
+# ---------------------------------------------------------------------------------------------
+# The scene file's schema (mpar_addon.schema): every key, its type and its range
+
+_SIZE_PX = Int(1, 16384)
+_WALL_MM = Num(-MAX_WALL_MM, MAX_WALL_MM)
+_POINT_MM = List(_WALL_MM, length=2)
+
+
+def _field_of_view_ok(d: dict) -> str | None:
+    # A focal length far beyond the image (1e308) sees nothing: the worker would run blank forever.
+    for f, size in (("fx", "width"), ("fy", "height")):
+        if f in d and size in d and d[f] > 60.0 * d[size]:
+            return f"{f} {d[f]:g} px is more than 60 x the image {size} ({d[size]}): a field of view below 1 degree (unit mistake?)"
+    return None
+
+
+INTRINSICS = Obj(
+    {
+        "fx": Num(0, 1e6, lo_open=True),
+        "fy": Num(0, 1e6, lo_open=True),
+        "cx": Num(-16384, 32768),
+        "cy": Num(-16384, 32768),
+        "width": _SIZE_PX,
+        "height": _SIZE_PX,
+    },
+    required=("fx", "fy", "cx", "cy", "width", "height"),
+    extra=_field_of_view_ok,
+)
+DISTORTION = nullable(List(Num(-1e3, 1e3), min_len=4, max_len=14))
+LAYOUT = Obj(
+    {
+        "family": Str(64),
+        "tags": List(
+            Obj(
+                {
+                    "id": Int(0, 1_000_000),
+                    "size_mm": Num(0, MAX_WALL_MM, lo_open=True),
+                    "center_mm": _POINT_MM,
+                    "rotation_deg": Num(-3600, 3600),
+                },
+                required=("id", "size_mm", "center_mm"),
+            ),
+            max_len=10_000,
+        ),
+    },
+    required=("tags",),
+)
+_VEC3 = List(Num(-1e9, 1e9), length=3)
+RIG = Obj(
+    {
+        "camera": INTRINSICS,
+        "projector": INTRINSICS,
+        "projector_from_camera3d": List(List(Num(-1e9, 1e9), length=4), length=4),
+        "camera_distortion": DISTORTION,
+    },
+    required=("camera", "projector", "projector_from_camera3d"),
+)
+IFC = Obj(
+    {
+        "path": Str(4096, min_len=1),
+        "wall_global_id": nullable(Str(256)),
+        "wall_side": Str(8, choices=("auto", "-y", "+y")),
+        "classes": nullable(List(Str(128), max_len=1000)),
+        "systems": nullable(List(Str(256), max_len=1000)),
+        "processes": Int(0, 256),
+        "kernel": nullable(Str(64)),
+        "cull_openings": Bool(),
+        "window_mm": nullable(List(_WALL_MM, length=4)),
+        "resolution_mm": Num(0, 10_000, lo_open=True),
+        "max_depth_mm": nullable(Num(0, MAX_WALL_MM, lo_open=True)),
+        "style": Anything(),  # BimStyle.from_dict checks its own fields
+    },
+    required=("path",),
+)
+
+# The sim block: the simulator's keyword arguments (read from its signature), with these ranges.
+SIM_RANGES: dict[str, Rule] = {
+    "noise_sigma": Num(0, 255),
+    "blur_px": Num(0, 50),
+    "gamma": Num(0.5, 4.0),
+    "ambient": Num(0, 1),
+    "projector_gain": Num(0, 10),
+    "paper_albedo": Num(0, 1),
+    "ink_albedo": Num(0, 1),
+    "supersample": Int(1, 8),
+    "camera_distortion": DISTORTION,
+}
+_SIM_NOT_OPTIONS = ("self", "layout", "rig", "seed")  # given by the worker, not by the file
+
+
+def sim_rule() -> Obj:
+    """The ``sim`` block's rule: the keys of the simulator's constructor
+    (:class:`mpar_addon.sim.rig.SimRig`, by :func:`inspect.signature`), typed by their defaults."""
+    import inspect
+
+    from .sim.rig import SimRig
+
+    params = inspect.signature(SimRig.__init__).parameters
+    return Obj(
+        {
+            name: rule_for_default(p.default, SIM_RANGES, name)
+            for name, p in params.items()
+            if name not in _SIM_NOT_OPTIONS and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+        }
+    )
+
+
+class _Deferred(Rule):
+    """A rule built when first used (the sim block's needs the simulator's module)."""
+
+    def __init__(self, make) -> None:
+        self._make = make
+        self._rule: Rule | None = None
+
+    def check(self, value, path: str) -> None:
+        if self._rule is None:
+            self._rule = self._make()
+        self._rule.check(value, path)
+
+
+class _Session(Rule):
+    """The ``session`` block: checked by :meth:`SessionConfig.from_dict` (its fields, by type)."""
+
+    def check(self, value, path: str) -> None:
+        if value is not None:
+            SessionConfig.from_dict(value)
+
+
+SCENE = Obj(
+    {
+        "mpar_scene": Int(1, 1),
+        "name": Str(256),
+        "layout": LAYOUT,
+        "layout_path": Str(4096, min_len=1),
+        "projector": Obj({"width": _SIZE_PX, "height": _SIZE_PX}, required=("width", "height")),
+        "camera": Obj({"intrinsics": nullable(INTRINSICS), "gamma": Num(0.5, 4.0), "distortion": DISTORTION}),
+        "rig": nullable(RIG),
+        "wall": nullable(
+            Obj(
+                {"origin_m": _VEC3, "x_axis": _VEC3, "normal": _VEC3},
+                required=("origin_m", "x_axis", "normal"),
+            )
+        ),
+        "overlay": OVERLAY,
+        "overlay_path": nullable(Str(4096, min_len=1)),
+        "ifc": nullable(IFC),
+        "observers": nullable(
+            List(
+                Obj({"name": Str(256), "eye_mm": List(_WALL_MM, length=3)}, required=("eye_mm",)),
+                max_len=1000,
+            )
+        ),
+        "session": _Session(),
+        "sim": nullable(_Deferred(sim_rule)),
+    },
+    required=("mpar_scene",),
+)
+
+
 def _need(d: dict, key: str, where: str):
     if key not in d:
         raise ConfigError(f"{where}: missing {key!r}")
@@ -117,6 +277,10 @@ def scene_from_dict(data, base_dir: Path | None = None, where: str = "scene") ->
         raise ConfigError(
             f'{where}: not an MPAR scene (expected "mpar_scene": {FORMAT_VERSION}, got {version!r})'
         )
+    try:
+        check(data, SCENE)
+    except ConfigError as e:
+        raise ConfigError(f"{where}: {e}") from None
     base = base_dir or Path(".")
 
     def resolve(p: str) -> Path:
@@ -127,7 +291,13 @@ def scene_from_dict(data, base_dir: Path | None = None, where: str = "scene") ->
         if "layout" in data:
             layout = TagLayout.from_dict(data["layout"])
         elif "layout_path" in data:
-            layout = load_layout(resolve(data["layout_path"]))
+            layout_file = resolve(data["layout_path"])
+            layout_data = read_json(layout_file, "tag layout file")
+            try:
+                check(layout_data, LAYOUT)
+            except ConfigError as e:
+                raise ConfigError(f"tag layout file {layout_file}: {e}") from None
+            layout = TagLayout.from_dict(layout_data)
         else:
             raise ConfigError("missing 'layout' (or 'layout_path')")
         proj = data.get("projector", {"width": 1920, "height": 1080})

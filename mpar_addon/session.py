@@ -51,11 +51,32 @@ from .registration import (
     verify_codes,
 )
 from .rig import Intrinsics, distort_px, lens_distortion, undistort_px
+from .schema import Int, Num, Obj, Rule, Str, check, rule_for_annotation
 from .tags import TagLayout
 
 
 class OverlayProvider(Protocol):
     def overlay_for(self, eye_mm: np.ndarray | None) -> Overlay: ...
+
+
+# The ranges of SessionConfig's fields in a scene file (the others: their type, finite).
+SESSION_RANGES: dict[str, Rule] = {
+    "hold_s": Num(0, 3600),
+    "marker_mode": Str(16, choices=("tiles", "single")),
+    "marker_cell_px": Int(1, 256),
+    "max_active_markers": Int(1, 1000),
+    "detect_every": Int(1, 10_000),
+    "max_rms_px": Num(0, 1000, lo_open=True),
+    "min_wall_tags": Int(0, 10_000),
+    "min_markers": Int(0, 10_000),
+    "min_marker_coverage": Num(0, 1, hi_open=True),
+    "camera_gamma": Num(0.5, 4.0),
+    "reject_px": Num(0, 1000, lo_open=True),
+    "jump_mm": Num(0, 1e6, lo_open=True, hi_open=True),
+    "jump_ref_fps": Num(0, 1000, lo_open=True),
+    "max_track_tags": Int(0, 10_000),
+    "display_latency_s": Num(0, 10),
+}
 
 
 @dataclass
@@ -118,11 +139,21 @@ class SessionConfig:
 
     @classmethod
     def from_dict(cls, d: dict | None) -> SessionConfig:
-        d = dict(d or {})
-        known = {f for f in cls.__dataclass_fields__}
-        unknown = set(d) - known
+        """The settings of a scene file's ``session`` object, checked strictly: every key a
+        field, each value of its field's type (an integer is an integer, true/false is a
+        boolean) and inside its range (:data:`SESSION_RANGES`); one :class:`ConfigError`
+        naming ``session.<key>`` otherwise."""
+        if d is None:
+            d = {}
+        fields_ = cls.__dataclass_fields__
+        unknown = sorted(set(d) - set(fields_)) if isinstance(d, dict) else []
         if unknown:
-            raise ConfigError(f"unknown session setting(s): {', '.join(sorted(unknown))}")
+            names = ", ".join(repr(k[:40]) for k in unknown[:5]) + (", ..." if len(unknown) > 5 else "")
+            raise ConfigError(
+                f"session: unknown session setting(s) {names} (known: {', '.join(sorted(fields_))})"
+            )
+        rule = Obj({name: rule_for_annotation(f.type, SESSION_RANGES, name) for name, f in fields_.items()})
+        check(d, rule, "session")
         try:
             return cls(**d)
         except TypeError as e:

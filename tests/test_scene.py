@@ -26,7 +26,7 @@ def test_sample_scene_loads_and_round_trips(root, tmp_path):
         ('{"mpar_scene": 1}', "missing 'layout'"),
         (
             '{"mpar_scene": 1, "layout": {"tags": [{"id": 1, "size_mm": 100, "center_mm": [0, 0]}]}, "projector": {"width": "x", "height": 1}}',
-            "integers",
+            "projector.width: expected an integer, got 'x'",
         ),
         (
             '{"mpar_scene": 1, "layout": {"tags": [{"id": 1, "size_mm": 100, "center_mm": [0, 0]}, {"id": 1, "size_mm": 100, "center_mm": [5, 0]}]}}',
@@ -34,10 +34,13 @@ def test_sample_scene_loads_and_round_trips(root, tmp_path):
         ),
         ('{"mpar_scene": 1, "layout_path": "missing.json"}', "not found"),
         ('{"mpar_scene": 1, "layout": {"tags": []}, "observers": [{"eye_mm": [1, 2]}]}', "eye_mm"),
-        ('{"mpar_scene": 1, "layout": {"tags": []}, "session": {"bogus": 1}}', "unknown session setting"),
+        (
+            '{"mpar_scene": 1, "layout": {"tags": []}, "session": {"bogus": 1}}',
+            "session: unknown session setting.s. 'bogus'",
+        ),
         (
             '{"mpar_scene": 1, "layout": {"tags": []}, "overlay": {"primitives": [{"type": "circle"}]}}',
-            "unknown type",
+            r"overlay.primitives\[0\]: type must be one of polyline, polygon, text, raster, got 'circle'",
         ),
     ],
 )
@@ -134,3 +137,145 @@ def test_scene_to_dict_round_trips_through_the_loader():
     bare = scene_from_dict(Scene(layout=s.layout).to_dict())
     assert bare.rig is None and bare.wall is None and bare.ifc is None and bare.camera_intrinsics is None
     assert bare.to_dict() == Scene(layout=s.layout).to_dict()
+
+
+# -- the strict schema: every case a hostile or careless file showed -------------------------------
+BASE = {"mpar_scene": 1, "layout": {"tags": [{"id": 1, "size_mm": 100, "center_mm": [0, 0]}]}}
+INTR = {"fx": 900.0, "fy": 900.0, "cx": 640.0, "cy": 360.0, "width": 1280, "height": 720}
+
+
+def _scene(tmp_path, **extra):
+    p = tmp_path / "scene.json"
+    p.write_text(json.dumps({**BASE, **extra}))
+    return p
+
+
+@pytest.mark.parametrize(
+    "extra, msg",
+    [
+        ({"sim": {"noise_sigmaa": 2.0}}, "sim: unknown key 'noise_sigmaa'"),
+        ({"sim": {"noise_sigma": "2"}}, "sim.noise_sigma: expected a number, got '2'"),
+        ({"sim": {"seed": 3}}, "sim: unknown key 'seed'"),
+        ({"sim": {"noise_sigma": 1e9}}, "sim.noise_sigma must be 0..255, got 1000000000.0"),
+        ({"sim": {"blur_px": -1}}, "sim.blur_px must be 0..50, got -1"),
+        ({"sim": {"supersample": 2.5}}, "sim.supersample: expected an integer, got 2.5"),
+        ({"session": {"marker_cell_px": -14}}, "session.marker_cell_px must be 1..256, got -14"),
+        (
+            {"session": {"adaptive_markers": "false"}},
+            "session.adaptive_markers: expected true or false, got 'false'",
+        ),
+        ({"session": {"adaptive_markers": 0}}, "session.adaptive_markers: expected true or false, got 0"),
+        ({"session": {"min_wall_tags": -3}}, "session.min_wall_tags must be 0..10000, got -3"),
+        (
+            {"session": {"max_active_markers": 1e9}},
+            "session.max_active_markers: expected an integer, got 1000000000.0",
+        ),
+        ({"session": {"max_active_markers": -1}}, "session.max_active_markers must be 1..1000, got -1"),
+        ({"session": {"hold_s": "0.5"}}, "session.hold_s: expected a number, got '0.5'"),
+        (
+            {"projector": {"width": 1920.7, "height": 1080}},
+            "projector.width: expected an integer, got 1920.7",
+        ),
+        (
+            {"projector": {"width": "1920", "height": 1080}},
+            "projector.width: expected an integer, got '1920'",
+        ),
+        ({"projector": {"width": 1920, "height": 1080, "depth": 3}}, "projector: unknown key 'depth'"),
+        ({"camera": {"intrinsics": {**INTR, "fx": 1e308}}}, r"camera.intrinsics.fx must be in \(0, 1e\+06\]"),
+        ({"camera": {"intrinsics": {**INTR, "fx": 1e5}}}, "field of view below 1 degree"),
+        (
+            {"camera": {"intrinsics": {**INTR, "width": 1280.5}}},
+            "camera.intrinsics.width: expected an integer",
+        ),
+        ({"camera": {"gamma": True}}, "camera.gamma: expected a number, got True"),
+        (
+            {"observers": [{"name": "a", "eye_mm": [1, 2, "3"]}]},
+            r"observers\[0\].eye_mm\[2\]: expected a number",
+        ),
+        (
+            {"layout": {"tags": [{"id": 1.5, "size_mm": 100, "center_mm": [0, 0]}]}},
+            r"layout.tags\[0\].id: expected an integer",
+        ),
+        (
+            {
+                "overlay": {
+                    "primitives": [{"type": "polyline", "points_mm": [[0, 0], [1, 1]], "closed": "no"}]
+                }
+            },
+            r"overlay.primitives\[0\].closed: expected true or false",
+        ),
+        ({"ifc": {"path": "m.ifc", "procesess": 2}}, "ifc: unknown key 'procesess'"),
+        ({"nmae": "typo"}, "unknown key 'nmae'"),
+    ],
+)
+def test_the_schema_names_the_key_and_refuses(tmp_path, extra, msg):
+    p = _scene(tmp_path, **extra)
+    with pytest.raises(ConfigError, match=msg) as e:
+        load_scene(p)
+    assert str(e.value).startswith(str(p)) and "\n" not in str(e.value)
+
+
+def test_nan_deep_nesting_and_huge_integers_are_one_clear_line(tmp_path):
+    p = tmp_path / "scene.json"
+    p.write_text('{"mpar_scene": 1, "layout": {"tags": []}, "sim": {"blur_px": NaN}}')
+    with pytest.raises(ConfigError, match="NaN is not allowed"):
+        load_scene(p)
+    p.write_text('{"mpar_scene": 1, "x": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    with pytest.raises(ConfigError, match="nested deeper than 64 levels"):
+        load_scene(p)
+    p.write_text('{"mpar_scene": 1, "x": ' + "9" * 100_000 + "}")
+    with pytest.raises(ConfigError, match="an integer has too many digits"):
+        load_scene(p)
+    p.write_text('{"mpar_scene": 1, "layout": {"tags": []}, "sim": {"blur_px": 1e400}}')
+    with pytest.raises(ConfigError, match="number 1e400 is out of range"):
+        load_scene(p)
+
+
+def test_long_values_are_cut_in_messages(tmp_path):
+    p = _scene(tmp_path, projector={"width": "9" * 5_000_000, "height": 1080})
+    with pytest.raises(ConfigError, match="projector.width: expected an integer") as e:
+        load_scene(p)
+    assert len(str(e.value)) < 300
+    p = _scene(tmp_path, name="n" * 1_000_000)
+    with pytest.raises(ConfigError, match="name: at most 256 characters, got 1000000") as e:
+        load_scene(p)
+    assert len(str(e.value)) < 300
+
+
+@pytest.mark.parametrize("device", ["/dev/urandom", "/dev/zero", "fifo"])
+def test_overlay_and_scene_paths_must_be_regular_files(tmp_path, device):
+    import os
+    import time
+
+    if device == "fifo":
+        device = str(tmp_path / "pipe")
+        os.mkfifo(device)
+    t0 = time.monotonic()
+    with pytest.raises(ConfigError, match="is not a regular file"):
+        load_scene(_scene(tmp_path, overlay_path=device))
+    with pytest.raises(ConfigError, match="is not a regular file"):
+        load_scene(device)
+    assert time.monotonic() - t0 < 2.0  # never hangs or reads a device
+
+
+def test_a_file_over_the_size_limit_is_refused(tmp_path, monkeypatch):
+    import mpar_addon.fileio as fileio
+
+    monkeypatch.setattr(fileio, "MAX_DOCUMENT_BYTES", 1000)
+    monkeypatch.setattr(fileio.read_limited, "__defaults__", ("file", 1000))
+    p = _scene(tmp_path, name="x" * 200)
+    p.write_text(p.read_text() + " " * 2000)
+    with pytest.raises(ConfigError, match="too large"):
+        load_scene(p)
+
+
+def test_the_sim_block_keys_are_the_simulators_own(tmp_path):
+    import inspect
+
+    from mpar_addon.scene import sim_rule
+    from mpar_addon.sim.rig import SimRig
+
+    names = set(inspect.signature(SimRig.__init__).parameters) - {"self", "layout", "rig", "seed"}
+    assert set(sim_rule().fields) == names
+    ok = load_scene(_scene(tmp_path, sim={"noise_sigma": 1.5, "blur_px": 0.5, "supersample": 2}))
+    assert ok.sim == {"noise_sigma": 1.5, "blur_px": 0.5, "supersample": 2}

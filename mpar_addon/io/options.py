@@ -23,6 +23,7 @@ from typing import Any
 __all__ = [
     "Option",
     "OptionSet",
+    "quote",
     "filter_kwargs",
     "NUMBER",
     "HTTP_MODES",
@@ -40,6 +41,15 @@ _TYPE_NAMES = {int: "an integer", float: "a number", str: "a string", bool: "tru
 
 def _fmt(v: float) -> str:
     return f"{v:g}"
+
+
+def quote(value: Any, limit: int = 60) -> str:
+    """``repr(value)`` cut to ``limit`` characters: a refusal never echoes a huge value back."""
+    if isinstance(value, str | bytes | list | tuple | dict) and len(value) > 10 * limit:
+        head = list(value.items())[:3] if isinstance(value, dict) else value[:limit]
+        return f"{repr(head)[:limit]}... ({type(value).__name__} of {len(value)})"
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + f"... ({len(text)} characters)"
 
 
 @dataclass(frozen=True)
@@ -87,20 +97,20 @@ class Option:
         """Why ``value`` is not acceptable for ``key`` (one line starting with ``key``), or ``None``."""
         if not self.type_ok(value):
             names = "a number" if self.types == NUMBER else " or ".join(_TYPE_NAMES[t] for t in self.types)
-            return f"{key}: expected {names}, got {value!r}"
+            return f"{key}: expected {names}, got {quote(value)}"
         note = f" {self.note}" if self.note else ""
         if isinstance(value, int | float) and not isinstance(value, bool):
             if not math.isfinite(value):
-                return f"{key}: must be finite, got {value}"
+                return f"{key}: must be finite, got {quote(value)}"
             too_low = self.lo is not None and (value <= self.lo if self.lo_open else value < self.lo)
             too_high = self.hi is not None and value > self.hi
             if too_low or too_high:
-                return f"{key} must be {self.rule()}{note}, got {value}"
+                return f"{key} must be {self.rule()}{note}, got {quote(value)}"
         if isinstance(value, str):
             if self.choices and value not in self.choices:
-                return f"{key} must be {self.rule()}{note}, got {value!r}"
+                return f"{key} must be {self.rule()}{note}, got {quote(value)}"
             if self.length is not None and len(value) != self.length:
-                return f"{key} must be {self.length} characters{note}, got {value!r}"
+                return f"{key} must be {self.length} characters{note}, got {quote(value)}"
             if self.min_length is not None and len(value) < self.min_length:
                 return f"{key} must be at least {self.min_length} characters{note}"
         return None

@@ -33,6 +33,7 @@ from ..session import ProjectionSession
 from ..tags import MAX_WALL_MM
 from .loop import LoopResult, print_page_url, run_loop
 from .site_config import Settings, resolve_settings
+from .status import leaves_stats, lost_frames_message, outputs_of
 
 __all__ = [
     "DEFAULT_SCENE",
@@ -216,7 +217,7 @@ def summarize_loop(res: LoopResult, sink_stats: dict[str, Any]) -> dict[str, Any
 def _latency_summary(stats: dict) -> dict[str, Any]:
     """``{sink kind: {median_ms, p95_ms, n[, paint_median_ms, paint_p95_ms]}}`` from sink stats."""
     out: dict[str, Any] = {}
-    for s in _leaves_stats(stats):
+    for s in leaves_stats(stats):
         lat = s.get("latency") or {}
         entry = {k: lat.get(k) for k in ("n", "median_ms", "p95_ms")}
         paint = s.get("paint_latency") or {}
@@ -224,43 +225,6 @@ def _latency_summary(stats: dict) -> dict[str, Any]:
             entry.update(paint_median_ms=paint["median_ms"], paint_p95_ms=paint["p95_ms"], paint_n=paint["n"])
         out[str(s.get("kind", "?"))] = entry
     return out
-
-
-def outputs_of(stats: dict) -> list[dict[str, Any]]:
-    """Per output sink: what it took, output, dropped (superseded) and could not write."""
-    keys = (
-        "kind",
-        "pushed",
-        "output",
-        "dropped",
-        "errors",
-        "folder",
-        "write_failed",
-        "lost_frames",
-        "write_error",
-    )
-    return [{k: s[k] for k in keys if k in s} for s in _leaves_stats(stats)]
-
-
-def lost_frames_message(outputs: list[dict[str, Any]]) -> str | None:
-    """One line naming the frames an output could not write, or ``None`` when none was lost."""
-    parts = []
-    for o in outputs:
-        n = int(o.get("write_failed") or 0)
-        if n:
-            listed = ", ".join(str(x) for x in o.get("lost_frames") or [])
-            more = "" if n <= len(o.get("lost_frames") or []) else ", ..."
-            parts.append(
-                f"{o.get('kind')} sink: {n} of {o.get('pushed', '?')} frames could not be written to "
-                f"{o.get('folder')} ({o.get('write_error')}; frames {listed}{more})"
-            )
-    return "; ".join(parts) if parts else None
-
-
-def _leaves_stats(stats: dict) -> list[dict]:
-    if stats.get("kind") == "tee":
-        return [x for s in stats.get("sinks", []) for x in _leaves_stats(s)]
-    return [stats] if stats else []
 
 
 def print_summary(s: dict) -> None:

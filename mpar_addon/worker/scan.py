@@ -13,6 +13,7 @@ import numpy as np
 from ..io.sinks import open_sink
 from .loop import print_page_url, run_loop
 from .site_config import DEFAULT_SINK, Settings
+from .status import lost_frames_message, outputs_of
 
 __all__ = ["run_scan"]
 
@@ -32,7 +33,6 @@ def run_scan(spec: str, settings: Settings | None = None, out_dir: str = "out/sc
     from ..rf import live as rf_live
     from ..rf import pipeline as rf_pipeline
     from ..rf import recording as rf_recording
-    from .runner import PROG, lost_frames_message, outputs_of
 
     st = settings or Settings()
     out = Path(out_dir)
@@ -92,6 +92,6 @@ def run_scan(spec: str, settings: Settings | None = None, out_dir: str = "out/sc
     print("\n".join(pipeline.summary()))
     print(f"fused map, logs and picture in {out}/")
     if lost:
-        print(f"{PROG}: error: {lost}", file=sys.stderr)
+        print(f"run_projection: error: {lost}", file=sys.stderr)
         return 3
     return 0

@@ -43,7 +43,6 @@ a default in front of the wall.
 
 from __future__ import annotations
 
-import json
 import math
 import tomllib
 from collections.abc import Mapping
@@ -52,7 +51,8 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import ConfigError
-from ..io.options import CAMERA_OPTIONS, HTTP_OPTIONS, NUMBER, WINDOW_OPTIONS, Option, OptionSet
+from ..fileio import parse_json_text, read_limited
+from ..io.options import CAMERA_OPTIONS, HTTP_OPTIONS, NUMBER, WINDOW_OPTIONS, Option, OptionSet, quote
 
 __all__ = [
     "SiteConfig",
@@ -71,6 +71,7 @@ LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 DEFAULT_SOURCE = "sim"
 DEFAULT_SINK = "out/projector_frames"
 DEFAULT_STATUS_INTERVAL_S = 1.0
+MAX_SITE_BYTES = 1024 * 1024  # a site file is a page of settings
 
 # The top level of a site file; the tables are the sources' and sinks' own declarations.
 _TOP = OptionSet(
@@ -128,7 +129,7 @@ def _check_section(data: Any, spec: OptionSet, where: str, prefix: str) -> dict[
     for key, value in data.items():
         opt = spec.get(key)
         if opt is None:
-            raise ConfigError(f"{at}: unknown key {key!r} (known: {', '.join(sorted(spec))})")
+            raise ConfigError(f"{at}: unknown key {quote(key)} (known: {', '.join(sorted(spec))})")
         why = opt.problem(key, value)
         if why is not None:
             raise ConfigError(f"{where}: {prefix}{why}")
@@ -147,7 +148,7 @@ def parse_eye(value: Any, label: str = "--eye") -> list[float]:
     elif isinstance(value, list | tuple) and all(Option(NUMBER).type_ok(v) for v in value):
         eye = [float(v) for v in value]
     if eye is None or len(eye) != 3 or not all(math.isfinite(v) for v in eye):
-        raise ConfigError(f"{label} {value!r}: expected three finite numbers x, y, z (wall mm)")
+        raise ConfigError(f"{label} {quote(value)}: expected three finite numbers x, y, z (wall mm)")
     return eye
 
 
@@ -182,37 +183,25 @@ def load_site_config(path: str | Path) -> SiteConfig:
     Raises :class:`ConfigError` with one line naming the file (and line, for a syntax error).
     """
     path = Path(path).expanduser()
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise ConfigError(f"site config not found: {path}") from None
-    except IsADirectoryError:
-        raise ConfigError(f"site config is a folder, not a file: {path}") from None
-    except OSError as e:
-        raise ConfigError(f"cannot read site config {path}: {e.strerror or e}") from None
+    raw = read_limited(path, "site config", MAX_SITE_BYTES)
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as e:
         raise ConfigError(f"site config {path} is not UTF-8 text (byte {e.start})") from None
     if path.suffix.lower() == ".json":
-        try:
-            data = json.loads(text, parse_constant=_no_constant)
-        except json.JSONDecodeError as e:
-            raise ConfigError(f"site config {path} is not valid JSON (line {e.lineno}: {e.msg})") from None
-        except ValueError as e:
-            raise ConfigError(f"site config {path}: {e}") from None
+        data = parse_json_text(text, f"site config {path}")
     else:
         try:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"site config {path} is not valid TOML ({str(e).splitlines()[0]})") from None
+            raise ConfigError(
+                f"site config {path} is not valid TOML ({str(e).splitlines()[0][:200]})"
+            ) from None
+        except RecursionError:
+            raise ConfigError(f"site config {path}: nested too deep") from None
     cfg = site_config_from_dict(data, path.parent, where=str(path))
     cfg.path = path
     return cfg
-
-
-def _no_constant(name: str) -> Any:
-    raise ValueError(f"{name} is not allowed (numbers must be finite)")
 
 
 def known_keys() -> dict[str, list[str]]:

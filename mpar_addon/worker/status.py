@@ -28,7 +28,7 @@ from typing import Any, TextIO
 
 from ..io.sinks import format_stats
 
-__all__ = ["StatusLine"]
+__all__ = ["StatusLine", "leaves_stats", "lost_frames_message", "outputs_of"]
 
 
 class StatusLine:
@@ -169,3 +169,41 @@ class StatusLine:
                 self.stream.flush()
             except (OSError, ValueError):
                 pass
+
+
+# -- what the outputs did, for the summary and the exit status ------------------------------
+def leaves_stats(stats: dict) -> list[dict]:
+    if stats.get("kind") == "tee":
+        return [x for s in stats.get("sinks", []) for x in leaves_stats(s)]
+    return [stats] if stats else []
+
+
+def outputs_of(stats: dict) -> list[dict[str, Any]]:
+    """Per output sink: what it took, output, dropped (superseded) and could not write."""
+    keys = (
+        "kind",
+        "pushed",
+        "output",
+        "dropped",
+        "errors",
+        "folder",
+        "write_failed",
+        "lost_frames",
+        "write_error",
+    )
+    return [{k: s[k] for k in keys if k in s} for s in leaves_stats(stats)]
+
+
+def lost_frames_message(outputs: list[dict[str, Any]]) -> str | None:
+    """One line naming the frames an output could not write, or ``None`` when none was lost."""
+    parts = []
+    for o in outputs:
+        n = int(o.get("write_failed") or 0)
+        if n:
+            listed = ", ".join(str(x) for x in o.get("lost_frames") or [])
+            more = "" if n <= len(o.get("lost_frames") or []) else ", ..."
+            parts.append(
+                f"{o.get('kind')} sink: {n} of {o.get('pushed', '?')} frames could not be written to "
+                f"{o.get('folder')} ({o.get('write_error')}; frames {listed}{more})"
+            )
+    return "; ".join(parts) if parts else None

@@ -188,3 +188,46 @@ def test_worker_runs_from_a_site_file(tmp_path: Path) -> None:
     )
     lines = [x for x in r.stderr.splitlines() if x.strip()]
     assert r.returncode == 2 and len(lines) == 1 and "[camera].width" in lines[0]
+
+
+# -- hostile files: devices, FIFOs, deep nesting, huge values -----------------------------------
+@pytest.mark.parametrize("name", ["/dev/zero", "/dev/urandom", "fifo"])
+def test_site_config_must_be_a_regular_file(tmp_path, name):
+    import os
+    import time
+
+    if name == "fifo":
+        name = str(tmp_path / "site.toml")
+        os.mkfifo(name)
+    t0 = time.monotonic()
+    with pytest.raises(ConfigError, match="not a regular file"):
+        load_site_config(name)
+    assert time.monotonic() - t0 < 2.0
+
+
+def test_site_config_deep_nesting_and_long_values_are_one_short_line(tmp_path):
+    deep = tmp_path / "site.json"
+    deep.write_text('{"scene": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    with pytest.raises(ConfigError, match="nested deeper than 64 levels"):
+        load_site_config(deep)
+    deep_toml = tmp_path / "site.toml"
+    deep_toml.write_text("scene = " + "[" * 100_000 + "]" * 100_000 + "\n")
+    with pytest.raises(ConfigError, match="site.toml"):
+        load_site_config(deep_toml)
+    big = tmp_path / "big.json"
+    big.write_text(json.dumps({"camera": {"width": "9" * 900_000}}))
+    with pytest.raises(ConfigError, match=r"\[camera\].width: expected an integer") as e:
+        load_site_config(big)
+    assert len(str(e.value)) < 300
+    typo = tmp_path / "typo.json"
+    typo.write_text(json.dumps({"x" * 900_000: 1}))
+    with pytest.raises(ConfigError, match="unknown key") as e:
+        load_site_config(typo)
+    assert len(str(e.value)) < 600
+
+
+def test_site_config_over_its_size_limit_is_refused(tmp_path):
+    big = tmp_path / "big.toml"
+    big.write_text("# " + "x" * 2_000_000 + "\n")
+    with pytest.raises(ConfigError, match="too large"):
+        load_site_config(big)
