@@ -13,12 +13,22 @@ contained in a storey, optionally joins an existing system, and carries two prop
 ``Confidence``, ``Source``).  Positions are world metres (use ``WallFrame.to_world_m`` for wall
 mm).  The file is saved atomically (temporary file beside it, fsync, rename), so a crash
 mid-save leaves the original intact; reading it back gives the same element (tested).
+:func:`record_detection` does it safely (:class:`WriteBack`): under an advisory lock on the
+model, so concurrent write-backs run one after another and none is lost; refusing a model the
+parser read only in part, a result the validator finds worse, and a file another program
+changed meanwhile; cleaning up the temporary files of killed runs.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
+import fcntl
+import glob
+import hashlib
 import math
+import os
+import re
+import secrets
 import time
 import uuid
 from dataclasses import dataclass
@@ -27,10 +37,19 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import IfcError
-from ..fileio import atomic_write
 from .model import open_ifc
 
-__all__ = ["Detection", "add_detected_pipe", "record_detection", "save_ifc_atomic", "DETECTION_PSET"]
+__all__ = [
+    "Detection",
+    "WriteBack",
+    "add_detected_pipe",
+    "check_nothing_dropped",
+    "lock_path",
+    "record_detection",
+    "remove_stale_temporaries",
+    "save_ifc_atomic",
+    "DETECTION_PSET",
+]
 
 DETECTION_PSET = "MPAR_Detection"
 
@@ -316,22 +335,248 @@ def add_detected_pipe(f, detection: Detection):
 
 
 def save_ifc_atomic(f, path: str | Path) -> Path:
-    """Write ``f`` to ``path`` through a temporary file and a rename (never half-written)."""
+    """Write ``f`` to ``path`` through a temporary file and a rename (never half-written).
+
+    The temporary file is named ``.<name>.mpar-writeback-<pid>-<random>.tmp.ifc`` beside
+    ``path``: a run killed mid-save leaves only that, which a later write-back removes
+    (:func:`remove_stale_temporaries`).
+    """
     path = Path(path)
     if path.suffix.lower() != ".ifc":
         raise IfcError(f"write-back saves STEP .ifc files, got {path.name}")
+    tmp = path.parent / f"{_TMP_PREFIX.format(name=path.name)}{os.getpid()}-{secrets.token_hex(4)}.tmp.ifc"
     try:
-        return atomic_write(path, lambda p: f.write(str(p)))
+        f.write(str(tmp))
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        try:
+            os.chmod(tmp, path.stat().st_mode & 0o777)
+        except FileNotFoundError:
+            pass
+        os.replace(tmp, path)
     except OSError as e:
-        raise IfcError(f"cannot write {path}: {e}") from None
+        raise IfcError(f"cannot write {path}: {e.strerror or e}") from None
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
 
 
-def record_detection(path: str | Path, detection: Detection, out_path: str | Path | None = None) -> str:
-    """Open ``path``, add ``detection``, save atomically to ``out_path`` (default: in place).
+# ---------------------------------------------------------------------------------------------
+# Safe write-back: a lock, a conflict check, the model checked before and after
+
+
+_TMP_PREFIX = ".{name}.mpar-writeback-"
+STALE_TMP_S = 600.0  # a temporary file this old is a dead run's (a save takes seconds)
+_ENTITY_START = re.compile(rb"(?:^|;)\s*#(\d+)\s*=\s*([A-Za-z0-9_]+)", re.MULTILINE)
+
+
+def lock_path(model_path: str | Path) -> Path:
+    """The advisory lock file of a model: ``.<name>.mpar-lock`` beside it."""
+    p = Path(model_path)
+    return p.parent / f".{p.name}.mpar-lock"
+
+
+def remove_stale_temporaries(model_path: str | Path, older_than_s: float = STALE_TMP_S) -> list[Path]:
+    """Remove the temporary files a killed write-back left beside ``model_path``.
+
+    Call it holding the model's lock: a live write-back holds it while its temporary file
+    exists, so a temporary file then belongs to a dead run when its process is gone or it is
+    older than ``older_than_s``.  Also removes the ``.<name>.*.tmp.ifc`` files of plain atomic
+    saves older than ``older_than_s``.  Returns what was removed.
+    """
+    p = Path(model_path)
+    now = time.time()
+    removed = []
+    for tmp in p.parent.glob(f".{glob.escape(p.name)}.*.tmp.ifc"):
+        try:
+            age = now - tmp.stat().st_mtime
+        except FileNotFoundError:
+            continue
+        dead = False
+        m = re.match(re.escape(_TMP_PREFIX.format(name=p.name)) + r"(\d+)-", tmp.name)
+        if m:
+            dead = not _process_alive(int(m.group(1)))
+        if dead or age > older_than_s:
+            tmp.unlink(missing_ok=True)
+            removed.append(tmp)
+    return removed
+
+
+def _process_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _fingerprint(path: Path) -> tuple:
+    st = path.stat()
+    return (st.st_ino, st.st_size, st.st_mtime_ns, hashlib.sha256(path.read_bytes()).hexdigest())
+
+
+def entities_in_text(path: str | Path) -> dict[int, bytes]:
+    """``{id: entity name}`` of every ``#N=NAME(`` instance in a STEP file's text."""
+    data = Path(path).read_bytes()
+    start = data.find(b"DATA;")
+    body = data[start:] if start >= 0 else data
+    return {int(m.group(1)): m.group(2) for m in _ENTITY_START.finditer(body)}
+
+
+def check_nothing_dropped(f, path: str | Path) -> None:
+    """Raise :class:`IfcError` if parsing ``path`` into ``f`` dropped an entity (a misspelt or
+    unknown entity name is skipped by the parser: saving would lose it and leave the
+    attributes that pointed at it empty)."""
+    in_text = entities_in_text(path)
+    parsed = {e.id() for e in f}
+    missing = sorted(set(in_text) - parsed)
+    if missing:
+        shown = ", ".join(f"#{i}={in_text[i].decode('ascii', 'replace')[:40]}" for i in missing[:3])
+        more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
+        raise IfcError(
+            f"{path}: {len(missing)} of {len(in_text)} entities were not read ({shown}{more}: "
+            f"misspelt, or not in {f.schema}); nothing written: saving would drop them"
+        )
+
+
+def _validation_issues(f, max_entities: int) -> set[str] | None:
+    """ifcopenshell's validator's findings (``None``: the model is too large to check here)."""
+    import ifcopenshell.validate
+
+    if sum(1 for _ in f) > max_entities:
+        return None
+    logger = ifcopenshell.validate.json_logger()
+    ifcopenshell.validate.validate(f, logger)
+    return {str(s.get("message", s))[:300] for s in logger.statements}
+
+
+class WriteBack:
+    """A model opened for write-back: the lock held, read once, saved only if safe.
+
+    ``with WriteBack(path) as wb: add_detected_pipe(wb.model, det); wb.save()``
+
+    * An advisory lock (``fcntl.flock`` on :func:`lock_path`) is taken first and held until the
+      end: concurrent MPAR write-backs to one model run one after the other, each on the
+      previous one's result, so none is lost.  Waiting longer than ``lock_timeout_s`` is an
+      :class:`IfcError`.
+    * Stale temporary files of killed runs are removed (:func:`remove_stale_temporaries`).
+    * The model is read and checked: nothing dropped by the parser (:func:`check_nothing_dropped`),
+      and ifcopenshell's validator run (models up to ``validate_max_entities`` entities).
+    * :meth:`save` refuses when the validator finds a problem the model did not have before,
+      or when the file changed since it was read (a writer that does not take the lock):
+      nothing is written then, and the message says so.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        out_path: str | Path | None = None,
+        *,
+        lock_timeout_s: float = 120.0,
+        validate_max_entities: int = 200_000,
+    ) -> None:
+        self.path = Path(path)
+        self.out_path = Path(out_path) if out_path is not None else self.path
+        self.lock_timeout_s = float(lock_timeout_s)
+        self.validate_max_entities = int(validate_max_entities)
+        self.model = None
+        self._locks: list[int] = []
+        self._fingerprint: tuple | None = None
+        self._issues_before: set[str] | None = None
+
+    def __enter__(self) -> WriteBack:
+        if not self.path.is_file():
+            raise IfcError(f"IFC file not found: {self.path}")
+        try:
+            self.out_path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise IfcError(f"cannot create {self.out_path.parent}: {e.strerror or e}") from None
+        try:
+            for target in sorted({self.path.resolve(), self.out_path.resolve()}):
+                self._lock(target)
+                remove_stale_temporaries(target)
+            self.model = open_ifc(self.path)
+            self._fingerprint = _fingerprint(self.path)
+            check_nothing_dropped(self.model, self.path)
+            self._issues_before = _validation_issues(self.model, self.validate_max_entities)
+        except BaseException:
+            self._unlock()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._unlock()
+
+    def save(self) -> Path:
+        """Validate, check for a conflicting writer, save atomically; see the class docstring."""
+        if self.model is None:
+            raise IfcError("WriteBack.save outside its with-block")
+        if self._issues_before is not None:
+            new = _validation_issues(self.model, self.validate_max_entities) or set()
+            added = sorted(new - self._issues_before)
+            if added:
+                raise IfcError(
+                    f"{self.path}: the model would not be valid after the write-back "
+                    f"({len(added)} new problem(s), first: {added[0][:200]}); nothing written"
+                )
+        try:
+            now = _fingerprint(self.path)
+        except FileNotFoundError:
+            now = None
+        if now != self._fingerprint:
+            raise IfcError(
+                f"{self.path} changed since it was read (another program wrote it without "
+                "MPAR's lock); nothing written: record again to add to the new version"
+            )
+        return save_ifc_atomic(self.model, self.out_path)
+
+    def _lock(self, target: Path) -> None:
+        lp = lock_path(target)
+        try:
+            fd = os.open(lp, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
+        except OSError as e:
+            raise IfcError(f"cannot create the lock file {lp}: {e.strerror or e}") from None
+        self._locks.append(fd)
+        deadline = time.monotonic() + self.lock_timeout_s
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    raise IfcError(
+                        f"{target} is being written by another MPAR process (waited "
+                        f"{self.lock_timeout_s:g} s for {lp.name}); nothing written"
+                    ) from None
+                time.sleep(0.05)
+
+    def _unlock(self) -> None:
+        while self._locks:
+            fd = self._locks.pop()
+            try:
+                fcntl.flock(fd, fcntl.LOCK_UN)
+            finally:
+                os.close(fd)
+
+
+def record_detection(
+    path: str | Path,
+    detection: Detection,
+    out_path: str | Path | None = None,
+    *,
+    lock_timeout_s: float = 120.0,
+) -> str:
+    """Open ``path``, add ``detection``, save atomically to ``out_path`` (default: in place),
+    under the model's lock and with its checks (:class:`WriteBack`).
 
     Returns the new element's GlobalId.
     """
-    f = open_ifc(path)
-    element = add_detected_pipe(f, detection)
-    save_ifc_atomic(f, out_path or path)
-    return element.GlobalId
+    with WriteBack(path, out_path, lock_timeout_s=lock_timeout_s) as wb:
+        element = add_detected_pipe(wb.model, detection)
+        gid = element.GlobalId
+        wb.save()
+    return gid

@@ -189,3 +189,126 @@ def test_default_time_is_now_and_save_needs_ifc_suffix(tmp_path):
     f = ifcopenshell.open(str(DEMO))
     with pytest.raises(IfcError, match=r"\.ifc"):
         save_ifc_atomic(f, tmp_path / "x.json")
+
+
+# -- safe write-back: a lock, a conflict check, a damaged model refused, leftovers cleaned --------
+import os  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+
+from mpar_addon.bim.writeback import WriteBack, lock_path  # noqa: E402
+
+
+def _record_cmd(path, k: int) -> list[str]:
+    x = 0.5 + 0.3 * k
+    return [
+        sys.executable,
+        "-m",
+        "mpar_addon.bim.cli",
+        "record",
+        str(path),
+        "--start",
+        f"{x}",
+        "0.35",
+        "1.2",
+        "--end",
+        f"{x}",
+        "0.35",
+        "2.0",
+        "--diameter-mm",
+        "20",
+        "--confidence",
+        "0.7",
+        "--time",
+        "2025-03-01T10:15:00",
+        "--name",
+        f"RF pipe {k}",
+    ]
+
+
+def test_four_concurrent_recorders_lose_no_detection(tmp_path):
+    path = tmp_path / "demo.ifc"
+    shutil.copy(DEMO, path)
+    before = len(ifcopenshell.open(str(path)).by_type("IfcPipeSegment"))
+    procs = [
+        subprocess.Popen(
+            _record_cmd(path, k), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        for k in range(4)
+    ]
+    results = [(p.wait(timeout=300), *p.communicate()) for p in procs]
+    f = ifcopenshell.open(str(path))
+    names = {e.Name for e in f.by_type("IfcPipeSegment")}
+    for k, (code, out, err) in enumerate(results):
+        assert "Traceback" not in err
+        if code == 0:
+            assert f"RF pipe {k}" in names and "recorded" in out
+        else:  # a loser says so in one line, and its detection is not claimed
+            assert len(err.strip().splitlines()) == 1 and err.startswith("error: "), err
+    assert len(f.by_type("IfcPipeSegment")) == before + sum(code == 0 for code, _, _ in results)
+    assert all(code == 0 for code, _, _ in results)  # with the lock they run one after the other
+    assert not list(tmp_path.glob(".*.tmp.ifc"))
+
+
+def test_a_model_the_parser_reads_only_in_part_is_not_written(tmp_path):
+    path = tmp_path / "damaged.ifc"
+    text = DEMO.read_text().replace("IFCDIRECTION(", "IFCDIRECTON(", 1)  # one misspelt entity
+    path.write_text(text)
+    r = subprocess.run(_record_cmd(path, 0), cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    line = r.stderr.strip()
+    assert len(line.splitlines()) == 1 and "1 of 294 entities were not read (#2=IFCDIRECTON" in line, line
+    assert path.read_text() == text  # nothing written
+
+
+def test_a_file_changed_by_another_writer_meanwhile_is_not_overwritten(tmp_path):
+    path = tmp_path / "demo.ifc"
+    shutil.copy(DEMO, path)
+    with WriteBack(path) as wb:
+        add_detected_pipe(wb.model, DET)
+        # another program (that takes no lock) saves its own version meanwhile
+        theirs = DEMO.read_text().replace("W-01 demo wall", "W-01 edited elsewhere")
+        path.write_text(theirs)
+        with pytest.raises(IfcError, match="changed since it was read .* nothing written"):
+            wb.save()
+    assert path.read_text() == theirs  # their change is not lost
+
+
+def test_a_write_back_that_would_make_the_model_invalid_is_refused(tmp_path):
+    path = tmp_path / "demo.ifc"
+    shutil.copy(DEMO, path)
+    with WriteBack(path) as wb:
+        wb.model.create_entity("IfcCartesianPoint")  # its required Coordinates left empty
+        with pytest.raises(IfcError, match="would not be valid after the write-back"):
+            wb.save()
+    assert path.read_bytes() == DEMO.read_bytes()
+
+
+def test_the_lock_makes_a_second_writer_wait_then_fail_clearly(tmp_path):
+    path = tmp_path / "demo.ifc"
+    shutil.copy(DEMO, path)
+    with WriteBack(path):
+        t0 = time.monotonic()
+        with pytest.raises(IfcError, match="is being written by another MPAR process"):
+            record_detection(path, DET, lock_timeout_s=0.5)
+        assert 0.4 < time.monotonic() - t0 < 5
+    assert lock_path(path).exists()
+    record_detection(path, DET)  # the lock is free again
+
+
+def test_temporaries_of_killed_runs_are_removed_by_the_next_write_back(tmp_path):
+    path = tmp_path / "demo.ifc"
+    shutil.copy(DEMO, path)
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()  # a real pid that is no longer alive
+    dead = tmp_path / f".demo.ifc.mpar-writeback-{gone.pid}-0a1b2c3d.tmp.ifc"
+    old = tmp_path / ".demo.ifc.k2j3h4.tmp.ifc"  # a plain atomic save's, 20 minutes old
+    fresh = tmp_path / ".demo.ifc.fresh.tmp.ifc"  # could be a live writer's that takes no lock
+    other = tmp_path / ".other.ifc.mpar-writeback-1-00000000.tmp.ifc"  # another model's
+    for p in (dead, old, fresh, other):
+        p.write_bytes(b"x" * 2_000_000)
+    os.utime(old, (time.time() - 1200, time.time() - 1200))
+    record_detection(path, DET)
+    assert not dead.exists() and not old.exists()
+    assert fresh.exists() and other.exists()
