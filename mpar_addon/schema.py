@@ -83,7 +83,7 @@ class Rule:
         raise NotImplementedError
 
     def fail(self, path: str, message: str) -> ConfigError:
-        return ConfigError(f"{path or 'the document'}: {message}")
+        return ConfigError(f"{path or 'top level'}: {message}")
 
 
 def _bounds(lo: float | None, hi: float | None, lo_open: bool, hi_open: bool) -> str:
@@ -268,7 +268,7 @@ def _finite_everywhere(value: Any, path: str, depth: int = 0) -> None:
     while stack:
         v, p = stack.pop()
         if isinstance(v, float) and not math.isfinite(v):
-            raise ConfigError(f"{p or 'the document'}: must be a finite number, got {v}")
+            raise ConfigError(f"{p or 'top level'}: must be a finite number, got {v}")
         if isinstance(v, dict):
             stack.extend((x, _join(p, str(k))) for k, x in v.items())
         elif isinstance(v, list):

@@ -317,3 +317,28 @@ def test_eye_values(values) -> None:
     except MparError:
         return
     assert eye.shape == (3,) and np.all(np.isfinite(eye))
+
+
+# -- through the command lines: mutated scene, site, overlay and IFC files (tests/cli_fuzz.py) --
+def _assert_clean(outcomes) -> None:
+    from tests.cli_fuzz import counts, report
+
+    c = counts(outcomes)
+    print(report(outcomes))
+    assert c["traceback"] == c["hang"] == c["crash"] == c["unclear"] == 0, report(outcomes)
+    assert c["clean error"] > 0
+
+
+def test_cli_fuzz_small_subset() -> None:
+    from tests.cli_fuzz import make_mutants, run_all
+
+    _assert_clean(run_all(make_mutants(20, seed=11), workers=2))
+
+
+@pytest.mark.slow
+def test_cli_fuzz_240_mutants() -> None:
+    from tests.cli_fuzz import make_mutants, run_all
+
+    outcomes = run_all(make_mutants(240, seed=0), workers=3)
+    assert len(outcomes) >= 200
+    _assert_clean(outcomes)

@@ -367,6 +367,8 @@ def save_ifc_atomic(f, path: str | Path) -> Path:
 
 _TMP_PREFIX = ".{name}.mpar-writeback-"
 STALE_TMP_S = 600.0  # a temporary file this old is a dead run's (a save takes seconds)
+_STEP_STRING = re.compile(rb"'(?:[^']|'')*'")
+_REFERENCE = re.compile(rb"(?<![A-Za-z0-9_])#(\d+)(?!\d)(?!\s*=)")
 _ENTITY_START = re.compile(rb"(?:^|;)\s*#(\d+)\s*=\s*([A-Za-z0-9_]+)", re.MULTILINE)
 
 
@@ -419,19 +421,31 @@ def _fingerprint(path: Path) -> tuple:
     return (st.st_ino, st.st_size, st.st_mtime_ns, hashlib.sha256(path.read_bytes()).hexdigest())
 
 
-def entities_in_text(path: str | Path) -> dict[int, bytes]:
-    """``{id: entity name}`` of every ``#N=NAME(`` instance in a STEP file's text."""
+def entities_in_text(path: str | Path) -> tuple[dict[int, bytes], list[int], set[int]]:
+    """What a STEP file's text holds: ``({id: entity name}, ids defined twice, ids referred to)``."""
     data = Path(path).read_bytes()
     start = data.find(b"DATA;")
     body = data[start:] if start >= 0 else data
-    return {int(m.group(1)): m.group(2) for m in _ENTITY_START.finditer(body)}
+    body = _STEP_STRING.sub(b"''", body)  # a string may hold '#12' or ';' as text
+    defined: dict[int, bytes] = {}
+    twice = []
+    for m in _ENTITY_START.finditer(body):
+        i = int(m.group(1))
+        if i in defined:
+            twice.append(i)
+        defined[i] = m.group(2)
+    refs = {int(x) for x in _REFERENCE.findall(body)}
+    return defined, twice, refs
 
 
 def check_nothing_dropped(f, path: str | Path) -> None:
-    """Raise :class:`IfcError` if parsing ``path`` into ``f`` dropped an entity (a misspelt or
-    unknown entity name is skipped by the parser: saving would lose it and leave the
-    attributes that pointed at it empty)."""
-    in_text = entities_in_text(path)
+    """Raise :class:`IfcError` if the text and what the parser made of it differ: an entity not
+    read (a misspelt or unknown entity name is skipped by the parser: saving would lose it and
+    leave the attributes that pointed at it empty), an id defined twice (one would be lost), a
+    reference to an entity that is not in the file (saving would empty it)."""
+    in_text, twice, refs = entities_in_text(path)
+    if twice:
+        raise IfcError(f"{path}: entity #{twice[0]} is defined twice; nothing written: saving would drop one")
     parsed = {e.id() for e in f}
     missing = sorted(set(in_text) - parsed)
     if missing:
@@ -440,6 +454,13 @@ def check_nothing_dropped(f, path: str | Path) -> None:
         raise IfcError(
             f"{path}: {len(missing)} of {len(in_text)} entities were not read ({shown}{more}: "
             f"misspelt, or not in {f.schema}); nothing written: saving would drop them"
+        )
+    dangling = sorted(refs - set(in_text))
+    if dangling:
+        raise IfcError(
+            f"{path}: #{dangling[0]} is referred to but not in the file"
+            + (f" (and {len(dangling) - 1} more)" if len(dangling) > 1 else "")
+            + "; nothing written: saving would leave those attributes empty"
         )
 
 

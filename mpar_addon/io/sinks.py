@@ -151,11 +151,18 @@ class FolderSink(ThreadedSink):
             raise SinkError(f"folder sink: unsupported image type '{ext}' (use .png or .jpg)")
         self._prefix = prefix
         self.requested_folder = Path(folder)
-        self.folder = self._run_folder(self.requested_folder)
+        try:
+            self.folder = self._run_folder(self.requested_folder)
+        except OSError as exc:  # a name too long, a path through a file...
+            name = str(folder)
+            shown = name if len(name) <= 80 else name[:80] + f"... ({len(name)} characters)"
+            raise SinkError(f"folder sink: cannot use '{shown}': {exc.strerror or exc}") from exc
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise SinkError(f"folder sink: cannot create '{self.folder}': {exc.strerror or exc}") from exc
+            name = str(self.folder)
+            shown = name if len(name) <= 80 else name[:80] + f"... ({len(name)} characters)"
+            raise SinkError(f"folder sink: cannot create '{shown}': {exc.strerror or exc}") from exc
         self._ext = ext.lower()
         self._params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if self._ext != ".png" else []
         self._log = None
@@ -368,6 +375,8 @@ def open_sink(spec: str, **opts: Any) -> Sink:
     Options a sink does not take are ignored.  Raises :class:`SinkError` with a one-line message.
     """
     spec = spec.strip()
+    if len(spec) > 4096:  # no path or address is this long; and the message must not echo it
+        raise SinkError(f"sink spec is {len(spec)} characters long (at most 4096): {spec[:40]!r}...")
     if not spec:
         raise SinkError("empty sink; use a folder, 'http', 'window' or 'null'")
     if "+" in spec and not Path(spec).exists():

@@ -50,6 +50,7 @@ __all__ = [
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_SCENE = ROOT / "samples" / "demo_scene.json"
+MAX_SIM_FRAMES = 1_000_000  # a simulated run's poses are computed before it starts
 PROG = "run_projection"  # the name the worker's own lines on stderr start with
 
 
@@ -103,6 +104,8 @@ def build_session(scene, st: Settings) -> tuple[ProjectionSession, dict[str, Any
     frames = (300 if is_sim else None) if st.frames is None else (st.frames or None)
     if frames is None and is_sim:
         raise ConfigError("the simulated rig needs a frame count (frames > 0)")
+    if is_sim and frames > MAX_SIM_FRAMES:  # its trajectory is made up front
+        raise ConfigError(f"the simulated rig runs at most {MAX_SIM_FRAMES} frames, got {frames}")
     src_opts = dict(st.source_options)
     intrinsics = scene.camera_intrinsics
     if is_sim:

@@ -86,7 +86,7 @@ _TOP = OptionSet(
         "observer": Option((str,)),
         "eye": Option((list,)),
         "frames": Option((int,), 0, note="(0 = until stopped)"),
-        "seed": Option((int,)),
+        "seed": Option((int,), 0, 2**32 - 1),
     },
 )
 _SECTIONS: dict[str, OptionSet] = {"camera": CAMERA_OPTIONS, "http": HTTP_OPTIONS, "window": WINDOW_OPTIONS}
@@ -199,6 +199,8 @@ def load_site_config(path: str | Path) -> SiteConfig:
             ) from None
         except RecursionError:
             raise ConfigError(f"site config {path}: nested too deep") from None
+        except ValueError as e:  # an integer of more than 4300 digits
+            raise ConfigError(f"site config {path}: {str(e).split(';')[0][:120]}") from None
     cfg = site_config_from_dict(data, path.parent, where=str(path))
     cfg.path = path
     return cfg
@@ -245,6 +247,9 @@ class Settings:
                 raise ConfigError(why)
         if self.eye is not None:
             self.eye = parse_eye(self.eye)
+        why = _TOP["seed"].problem("seed", self.seed)
+        if why is not None:
+            raise ConfigError(f"--{why}")
         if self.hold_s is not None:
             why = _TOP["hold_s"].problem("hold_s", self.hold_s)
             if why is not None:

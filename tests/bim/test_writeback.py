@@ -312,3 +312,25 @@ def test_temporaries_of_killed_runs_are_removed_by_the_next_write_back(tmp_path)
     record_detection(path, DET)
     assert not dead.exists() and not old.exists()
     assert fresh.exists() and other.exists()
+
+
+@pytest.mark.parametrize(
+    "damage, msg",
+    [
+        (
+            lambda t: t.replace(
+                "#3=IFCDIRECTION((1.,0.,0.));", "#3=IFCDIRECTION((1.,0.,0.));\n#3=IFCDIRECTION((0.,1.,0.));"
+            ),
+            "#3 is defined twice",
+        ),
+        (lambda t: t.replace("#3=IFCDIRECTION((1.,0.,0.));\n", ""), "#3 is referred to but not in the file"),
+    ],
+)
+def test_duplicate_ids_and_dangling_references_are_refused(tmp_path, damage, msg):
+    path = tmp_path / "damaged.ifc"
+    text = damage(DEMO.read_text())
+    assert text != DEMO.read_text()
+    path.write_text(text)
+    with pytest.raises(IfcError, match=msg):
+        record_detection(path, DET)
+    assert path.read_text() == text
