@@ -33,6 +33,7 @@ from ..session import ProjectionSession
 from ..tags import MAX_WALL_MM
 from .loop import LoopResult, print_page_url, run_loop
 from .site_config import Settings, resolve_settings
+from .status import leaves_stats, lost_frames_message, outputs_of
 
 __all__ = [
     "DEFAULT_SCENE",
@@ -49,6 +50,7 @@ __all__ = [
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_SCENE = ROOT / "samples" / "demo_scene.json"
+MAX_SIM_FRAMES = 1_000_000  # a simulated run's poses are computed before it starts
 PROG = "run_projection"  # the name the worker's own lines on stderr start with
 
 
@@ -102,6 +104,8 @@ def build_session(scene, st: Settings) -> tuple[ProjectionSession, dict[str, Any
     frames = (300 if is_sim else None) if st.frames is None else (st.frames or None)
     if frames is None and is_sim:
         raise ConfigError("the simulated rig needs a frame count (frames > 0)")
+    if is_sim and frames > MAX_SIM_FRAMES:  # its trajectory is made up front
+        raise ConfigError(f"the simulated rig runs at most {MAX_SIM_FRAMES} frames, got {frames}")
     src_opts = dict(st.source_options)
     intrinsics = scene.camera_intrinsics
     if is_sim:
@@ -166,10 +170,10 @@ def run(st: Settings) -> dict[str, Any]:
             status_interval_s=st.status_interval_s,
         )
     finally:
-        sink_stats = _sink_stats(sink)
         try:
-            sink.close()
+            sink.close()  # first: the pending frame is output, so the counts are final
         finally:
+            sink_stats = _sink_stats(sink)
             source.close()
     if not res.got_any and not (res.stopped_by_signal or res.quit_requested):
         raise SourceError(f"source {st.source!r} opened but gave no frames")
@@ -202,6 +206,7 @@ def summarize_loop(res: LoopResult, sink_stats: dict[str, Any]) -> dict[str, Any
         "frames_skipped": res.frames_skipped,
         "frames_refused": res.frames_rejected,
         "no_camera_pushes": res.no_camera_pushes,
+        "outputs": outputs_of(sink_stats),
     }
     if res.errors_mm:
         summary["registration_error_mm"] = summarize(np.concatenate(res.errors_mm))
@@ -215,7 +220,7 @@ def summarize_loop(res: LoopResult, sink_stats: dict[str, Any]) -> dict[str, Any
 def _latency_summary(stats: dict) -> dict[str, Any]:
     """``{sink kind: {median_ms, p95_ms, n[, paint_median_ms, paint_p95_ms]}}`` from sink stats."""
     out: dict[str, Any] = {}
-    for s in _leaves_stats(stats):
+    for s in leaves_stats(stats):
         lat = s.get("latency") or {}
         entry = {k: lat.get(k) for k in ("n", "median_ms", "p95_ms")}
         paint = s.get("paint_latency") or {}
@@ -223,12 +228,6 @@ def _latency_summary(stats: dict) -> dict[str, Any]:
             entry.update(paint_median_ms=paint["median_ms"], paint_p95_ms=paint["p95_ms"], paint_n=paint["n"])
         out[str(s.get("kind", "?"))] = entry
     return out
-
-
-def _leaves_stats(stats: dict) -> list[dict]:
-    if stats.get("kind") == "tee":
-        return [x for s in stats.get("sinks", []) for x in _leaves_stats(s)]
-    return [stats] if stats else []
 
 
 def print_summary(s: dict) -> None:
@@ -260,6 +259,18 @@ def print_summary(s: dict) -> None:
         if lat.get("paint_median_ms") is not None:
             line += f"; -> painted: median {lat['paint_median_ms']:.1f} ms, p95 {lat['paint_p95_ms']:.1f} ms"
         print(line)
+    for o in s.get("outputs", []):
+        if o.get("folder") is not None:
+            line = f"frames written to {o['folder']}/: {o.get('output', 0)} of {o.get('pushed', 0)}"
+            if o.get("dropped"):
+                line += f"; {o['dropped']} superseded by a newer frame before they were written (the sink keeps the newest)"
+            if o.get("write_failed"):
+                line += f"; {o['write_failed']} could not be written ({o.get('write_error')})"
+            print(line)
+        elif o.get("dropped"):
+            print(
+                f"{o.get('kind')} sink: {o['dropped']} frames superseded by a newer one before they were output"
+            )
     extra = [f"{k.replace('_', ' ')} {s[k]}" for k in ("frames_skipped", "frames_refused") if s.get(k)]
     if s.get("stopped_by_signal"):
         extra.append("stopped by a signal")
@@ -273,7 +284,8 @@ def run_cli(args: Any) -> int:
     """The worker as a command: ``args`` are the command line's values (see
     :func:`~mpar_addon.worker.site_config.resolve_settings`, plus ``scan``).  Runs the projection
     (or, with ``scan``, the RF scanner job), prints the summary; returns the exit status: 0, 2 on
-    an :class:`~mpar_addon.errors.MparError` (one line on stderr), 130 when interrupted."""
+    an :class:`~mpar_addon.errors.MparError` (one line on stderr), 3 when an output could not
+    write frames (one line naming them, after the summary), 130 when interrupted."""
     values = dict(args) if isinstance(args, Mapping) else vars(args)
     try:
         settings = resolve_settings(values)
@@ -298,4 +310,8 @@ def run_cli(args: Any) -> int:
 
         atomic_write_json(settings.summary_json, summary)
     sys.stdout.flush()
+    lost = lost_frames_message(summary["outputs"])
+    if lost:
+        print(f"{PROG}: error: {lost}", file=sys.stderr)
+        return 3
     return 0
