@@ -419,7 +419,7 @@ def test_scene_file_with_a_bad_latency_names_the_file_and_the_key(tmp_path):
     p = tmp_path / "wall.json"
     p.write_text(json.dumps(doc))
     with pytest.raises(
-        ConfigError, match=r"wall\.json.*display_latency_s must be a number of seconds in \(0, 1\]"
+        ConfigError, match=r"wall\.json.*session\.display_latency_s must be in \(0, 1\], got 1\.5"
     ):
         load_scene(p)
     doc["session"]["display_latency_s"] = 0.08

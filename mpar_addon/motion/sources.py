@@ -503,8 +503,8 @@ def open_motion_source(spec: str, clock: Callable[[], float] | None = None, **op
     * ``udp://HOST:PORT`` (``udp://:5005`` = ``udp://127.0.0.1:5005``): the line protocol on UDP.
     * ``serial:/dev/ttyUSB0`` or ``serial:/dev/ttyUSB0:460800`` (default 115200 baud).
     * ``PATH.csv`` or ``csv:PATH``: a recording, released against ``clock``.
-    * ``sim``: the simulated IMU (needs ``trajectory=`` and ``rig=``; other ``opts`` go to
-      :class:`mpar_addon.sim.imu.SimImu`).
+    * ``sim`` is the simulated IMU of the simulated rig: the worker opens it
+      (:class:`mpar_addon.sim.imu.SimImu` sits above this module), so it is refused here.
 
     Raises :class:`SourceError` with one line for an unknown or unopenable spec.
     """
@@ -527,13 +527,7 @@ def open_motion_source(spec: str, clock: Callable[[], float] | None = None, **op
         path = spec[4:] if spec.startswith("csv:") else spec
         return CsvMotionSource(path, clock=clock, **opts)
     if spec == "sim":
-        from ..sim.imu import SimImu  # local: the simulator is not needed for real sensors
-
-        if "trajectory" not in opts or "rig" not in opts:
-            raise SourceError(
-                "motion source 'sim' needs the simulated rig's trajectory (run with --source sim)"
-            )
-        return SimImu(clock=clock, **opts)
+        raise SourceError("motion source 'sim' is the simulated rig's IMU: only with --source sim")
     raise SourceError(f"unknown motion source {spec!r}; use {_SPECS}")
 
 

@@ -236,7 +236,7 @@ def test_serial_errors_are_one_line(tmp_path):
         ("udp://127.0.0.1", "expected udp://HOST:PORT"),
         ("udp://127.0.0.1:99999", "expected udp://HOST:PORT"),
         ("serial:", "expected serial:DEVICE"),
-        ("sim", "needs the simulated rig's trajectory"),
+        ("sim", "only with --source sim"),
     ],
 )
 def test_unknown_or_malformed_specs(spec, message):
