@@ -63,6 +63,8 @@ def test_main_in_process_with_eye_and_null_sink(root, capsys):
         (["--frames", "0"], "--frames must be positive"),
         (["--eye", "1,2"], "--eye"),
         (["--observer", "nobody"], "--observer"),
+        (["--seed", "-1"], "--seed must be 0..4.29497e+09, got -1"),
+        (["--frames", "99999999999"], "the simulated rig runs at most 1000000 frames"),
     ],
 )
 def test_bad_input_one_line_nonzero(root, args, msg):
