@@ -124,6 +124,22 @@ def build_parser() -> argparse.ArgumentParser:
         "--frames N squeezes the same sweep into N frames, i.e. a faster hand: below ~200 the tag is "
         "often lost) or a recording folder; prints the detections and writes out/scan/",
     )
+    p.add_argument(
+        "--latency-ms",
+        type=float,
+        default=None,
+        help="the loop's display latency, camera timestamp to light, in (0, 1000] ms (default: measured)",
+    )
+    p.add_argument(
+        "--measure-latency",
+        action="store_true",
+        help="site set-up: run until the loop's latency is measured, print it, stop",
+    )
+    p.add_argument(
+        "--motion",
+        default=None,
+        help="motion sensor on the rig: udp://HOST:PORT | serial:DEVICE[:BAUD] | FILE.csv | sim (with a timed sim source)",
+    )
     p.add_argument("--summary-json", default=None, help="also write the run summary to this JSON file")
     p.add_argument("--no-progress", action="store_true", help="no status line (same as --status-interval 0)")
     p.add_argument("--log-level", default=None, choices=LOG_LEVELS)

@@ -65,6 +65,14 @@ def test_main_in_process_with_eye_and_null_sink(root, capsys):
         (["--observer", "nobody"], "--observer"),
         (["--seed", "-1"], "--seed must be 0..4.29497e+09, got -1"),
         (["--frames", "99999999999"], "the simulated rig runs at most 1000000 frames"),
+        (["--latency-ms", "0"], "--latency-ms must be in (0, 1000]"),
+        (["--latency-ms", "1000.5"], "--latency-ms must be in (0, 1000]"),
+        (["--latency-ms", "nan"], "--latency-ms"),
+        (["--motion", "bogus:x"], "unknown motion source 'bogus:x'"),
+        (["--motion", "udp://127.0.0.1:0"], "expected udp://HOST:PORT with a port 1-65535"),
+        (["--motion", "sim"], "--motion sim needs a timed simulated rig"),
+        (["--measure-latency", "--latency-ms", "50"], "--measure-latency measures the loop's latency"),
+        (["--source", "sim:handheld:-3"], "the simulated latency must be 0..1000 ms"),
     ],
 )
 def test_bad_input_one_line_nonzero(root, args, msg):
@@ -115,6 +123,7 @@ def test_every_option_reaches_the_settings(tmp_path):
         ["x.json", "--config", str(site), "--source", "3", "--sink", "null", "--frames", "7"]
         + ["--seed", "5", "--eye", "1,2,3", "--observer", "eye", "--http-mode", "vector", "--allow-remote"]
         + ["--hold-s", "0.5", "--status-interval", "2", "--summary-json", "s.json", "--log-level", "INFO"]
+        + ["--latency-ms", "67", "--motion", "udp://127.0.0.1:5005", "--measure-latency"]
     )
     s = resolve_settings(args)
     assert (s.scene, s.source, s.sink, s.frames, s.seed, s.eye, s.observer) == (
@@ -127,6 +136,7 @@ def test_every_option_reaches_the_settings(tmp_path):
         "eye",
     )
     assert (s.hold_s, s.status_interval_s, s.summary_json, s.log_level) == (0.5, 2.0, "s.json", "INFO")
+    assert (s.latency_ms, s.motion, s.measure_latency) == (67.0, "udp://127.0.0.1:5005", True)
     assert s.sink_options == {"mode": "vector", "allow_remote": True}  # the command line wins
     assert (
         resolve_settings(run_projection.build_parser().parse_args(["--no-progress"])).status_interval_s == 0
@@ -223,3 +233,36 @@ def test_window_sink_without_a_display_fails_in_one_line(root):
     assert r.returncode == 2
     lines = [line for line in r.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and "window sink: no display available" in lines[0], r.stderr
+
+
+def test_a_timed_simulated_rig_reports_motion_to_photon_error_and_its_latency(root, tmp_path):
+    """``--source sim:handheld:67``: the projector shows each frame 67 ms after its camera frame;
+    the session measures that latency itself and the summary gives the error when shown."""
+    out = tmp_path / "summary.json"
+    r = run(root, "--source", "sim:handheld:67", "--frames", "75", "--sink", "null", "--no-progress",
+            "--summary-json", str(out))  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "motion-to-photon error" in r.stdout and "display latency" in r.stdout
+    s = json.loads(out.read_text())
+    assert s["display_latency"]["source"] == "measured"
+    assert abs(s["display_latency"]["ms"] - 67.0) <= 4.0
+    e = s["motion_to_photon_error_mm"]
+    assert e["n"] > 0 and e["rms_mm"] < 30.0  # not predicted before the latency is known, then predicted
+
+
+def test_a_fixed_latency_is_used_as_given(root, tmp_path):
+    out = tmp_path / "summary.json"
+    r = run(root, "--source", "sim:robot:50", "--latency-ms", "50", "--frames", "30", "--sink", "null",
+            "--no-progress", "--summary-json", str(out))  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    s = json.loads(out.read_text())
+    assert s["display_latency"] == {"ms": 50.0, "source": "fixed"}
+
+
+@pytest.mark.slow
+def test_the_site_set_up_mode_prints_the_measured_latency(root):
+    r = run(root, "--source", "sim:still:80", "--sink", "null", "--measure-latency", "--no-progress")
+    assert r.returncode == 0, r.stderr
+    line = r.stdout.strip().splitlines()[-1]
+    assert line.startswith("camera-to-light latency: ")
+    assert abs(float(line.split()[2]) - 80.0) <= 4.0, line

@@ -53,6 +53,7 @@ __all__ = [
     "FolderSource",
     "OutputObserver",
     "SimulatedSource",
+    "TimedSource",
     "CountingSource",
     "open_source",
     "IMAGE_EXTENSIONS",
@@ -105,6 +106,17 @@ class SimulatedSource(Protocol):
     def truth(self) -> Any:
         """The ground truth of the last frame read (``projector_from_wall``...), or ``None``."""
         ...
+
+
+@runtime_checkable
+class TimedSource(SimulatedSource, Protocol):
+    """A simulated source that also shows time: when each computed projector frame started to be
+    shown (``displayed()``: ``[(camera frame index, display start s), ...]``) and the truth at any
+    time (``truth_at(t_s)``), for the motion-to-photon error (:class:`mpar_addon.sim.timing.TimedSimSource`)."""
+
+    def displayed(self) -> list[tuple[int, float]]: ...
+
+    def truth_at(self, t_s: float) -> Any: ...
 
 
 @runtime_checkable

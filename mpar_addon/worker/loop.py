@@ -30,7 +30,7 @@ import numpy as np
 
 from ..io.sink_base import PageSink, QuitSink, Sink
 from ..io.sinks import leaves
-from ..io.sources import CountingSource, OutputObserver, SimulatedSource, Source
+from ..io.sources import CountingSource, OutputObserver, SimulatedSource, Source, TimedSource
 from .status import StatusLine
 
 __all__ = [
@@ -172,6 +172,10 @@ class LoopResult:
     camera_dropped: int = 0  # stale camera frames the source replaced by newer ones, never read
     stage_ms: dict[str, deque[float]] = field(default_factory=dict)
     errors_mm: list[Any] = field(default_factory=list)
+    # a timed simulator's motion-to-photon error: the drawn content against the truth when shown
+    display_errors_mm: list[Any] = field(default_factory=list)
+    latency_s: float | None = None  # the session's display latency at the end, and its source
+    latency_source: str = ""
     frames_skipped: int = 0
     frames_rejected: int = 0
     got_any: bool = False
@@ -199,6 +203,7 @@ def run_loop(
     stop: threading.Event | None = None,
     handle_signals: bool = True,
     read_timeout_s: float = 0.25,
+    before_step: Callable[[float], None] | None = None,
 ) -> LoopResult:
     """Run the projection loop until the source ends, ``frames`` were handled, or a stop.
 
@@ -220,6 +225,12 @@ def run_loop(
             session's :class:`~mpar_addon.session.Diagnostics`); soak tests check each frame.
         stop: an event that ends the loop when set (another thread, tests).
         handle_signals: SIGINT/SIGTERM end the loop cleanly (main thread only).
+        before_step: called with each camera frame's timestamp just before its session step
+            (a simulated motion sensor's clock follows it).
+
+    With a source that also shows time (:class:`TimedSource`, the timed simulator), the
+    motion-to-photon error is measured too: each fresh frame's drawn pose against the true pose
+    when the projector starts showing it.
     """
     res = LoopResult()
     stop = stop or threading.Event()
@@ -240,7 +251,8 @@ def run_loop(
     expected_wh = (int(intr.width), int(intr.height)) if intr is not None else None
     watcher = source if isinstance(source, OutputObserver) else None
     truth_fn = source.truth if scene is not None and isinstance(source, SimulatedSource) else None
-    if truth_fn is not None:
+    timed = source if scene is not None and isinstance(source, TimedSource) else None
+    if truth_fn is not None or timed is not None:
         from ..evaluate import covered_tag_region, grid_in_polygon, wall_errors_mm
 
     old_handlers: dict[int, Any] = {}
@@ -325,6 +337,8 @@ def run_loop(
                 instead_of_frame(t_now, f"frame refused: {bad}", t_capture)
                 continue
             last_t = float(ts)
+            if before_step is not None:
+                before_step(last_t)
             t0 = time.perf_counter()
             try:
                 result = session.step(image, last_t)
@@ -344,7 +358,7 @@ def run_loop(
                 res.stage_ms.setdefault(k, deque(maxlen=TIMING_WINDOW)).append(v)
             res.stage_ms.setdefault("push", deque(maxlen=TIMING_WINDOW)).append((t2 - t1) * 1e3)
             res.states[d.state] += 1
-            status.record(d.state, d.rms_px, d.tags_used, d.markers_used)
+            status.record(d.state, d.rms_px, d.tags_used, d.markers_used, d.latency_s, d.motion)
             if truth_fn is not None and d.projector_from_wall is not None:
                 truth = truth_fn()
                 if truth is not None:
@@ -357,6 +371,20 @@ def run_loop(
                                 grid_in_polygon(region, 40.0),
                             )
                         )
+            if timed is not None and d.state == "fresh" and d.display_projector_from_wall is not None:
+                shown = timed.displayed()
+                if shown:
+                    truth = timed.truth_at(shown[-1][1])
+                    region = covered_tag_region(scene.layout, truth.projector_from_wall, scene.projector_size)
+                    if region is not None:
+                        res.display_errors_mm.append(
+                            wall_errors_mm(
+                                d.display_projector_from_wall,
+                                truth.projector_from_wall,
+                                grid_in_polygon(region, 40.0),
+                            )
+                        )
+            res.latency_s, res.latency_source = d.latency_s, d.latency_source
             n += 1
             if status.tick():
                 warn.poll()

@@ -100,6 +100,13 @@ def build_session(scene, st: Settings) -> tuple[ProjectionSession, dict[str, Any
     cfg = scene.session_config()
     if st.hold_s is not None:
         cfg.hold_s = st.hold_s
+    if st.latency_ms is not None:
+        cfg.display_latency_s = st.latency_ms / 1000.0
+    if st.measure_latency and cfg.display_latency_s is not None:
+        raise ConfigError(
+            "--measure-latency measures the loop's latency: do not also fix it "
+            "(--latency-ms, the site file's latency_ms or the scene's session.display_latency_s)"
+        )
     is_sim = st.source == "sim" or st.source.startswith("sim:")
     frames = (300 if is_sim else None) if st.frames is None else (st.frames or None)
     if frames is None and is_sim:
@@ -140,6 +147,113 @@ def build_session(scene, st: Settings) -> tuple[ProjectionSession, dict[str, Any
     return session, src_opts, frames, is_sim
 
 
+#: ``--source sim:NAME[:LATENCY_MS]``: the timed simulator on that trajectory, showing each
+#: projector frame LATENCY_MS (default 67) after its camera frame (docs/MOTION.md)
+TIMED_TRAJECTORIES = ("still", "handheld", "robot")
+
+
+def timed_sim_source(spec: str, src_opts: dict[str, Any]):
+    """The timed simulator for ``sim:NAME[:LATENCY_MS]``, or ``None`` for another spec."""
+    parts = spec.split(":")
+    if len(parts) < 2 or parts[0] != "sim" or parts[1] not in TIMED_TRAJECTORIES or len(parts) > 3:
+        return None
+    from ..sim.timing import TimedSimSource
+    from ..sim.trajectories import make_trajectory
+
+    latency_ms = 67.0
+    if len(parts) == 3:
+        try:
+            latency_ms = float(parts[2])
+        except ValueError:
+            latency_ms = math.nan
+        if not (math.isfinite(latency_ms) and 0 <= latency_ms <= 1000):
+            raise ConfigError(
+                f"--source {spec!r}: the simulated latency must be 0..1000 ms, got {parts[2]!r}"
+            )
+    layout, rig, seed = src_opts["layout"], src_opts["rig"], int(src_opts["seed"])
+    trajectory = make_trajectory(parts[1], layout, rig, seed=seed)
+    return TimedSimSource(
+        trajectory,
+        frames=src_opts["frames"],
+        latency_s=latency_ms / 1000.0,
+        layout=layout,
+        rig=rig,
+        seed=seed,
+    )
+
+
+class _SimClock:
+    """The simulated time at which the session runs: halfway through the loop's latency after
+    the camera frame (the camera's delay before, the projector's after)."""
+
+    def __init__(self, latency_s: float) -> None:
+        self.half_latency_s, self.now = latency_s / 2.0, -math.inf
+
+    def __call__(self) -> float:
+        return self.now
+
+    def frame(self, t_s: float) -> None:
+        self.now = t_s + self.half_latency_s
+
+
+def attach_motion(session: ProjectionSession, spec: str, source: Any):
+    """Fuse the motion sensor ``spec`` with vision in ``session``; returns ``(fusion, before_step)``.
+
+    ``sim`` is the timed simulator's IMU (400 Hz, mounted a few degrees off the camera, its
+    clock off by 12 ms: alignment and offset are estimated online from the motion)."""
+    from ..motion.fusion import GyroFusion
+    from ..motion.sources import open_motion_source
+
+    before_step = None
+    if spec.strip() == "sim":
+        if not hasattr(source, "trajectory"):
+            raise ConfigError(
+                "--motion sim needs a timed simulated rig: --source sim:handheld, sim:robot or sim:still"
+            )
+        from ..sim.imu import SimImu
+
+        clock = _SimClock(source.latency_s)
+        motion = SimImu(source.trajectory, source.rig, rate_hz=400.0, time_offset_s=0.012, clock=clock)
+        before_step = clock.frame
+    else:
+        motion = open_motion_source(spec)
+    fusion = GyroFusion(motion)
+    try:
+        session.set_motion_fusion(fusion)
+    except BaseException:
+        fusion.close()
+        raise
+    return fusion, before_step
+
+
+def measure_latency(st: Settings) -> dict[str, Any]:
+    """Site set-up: run the loop until the session has measured its latency, return it."""
+    from ..motion.latency import measure_loop_latency
+
+    scene = load_any_scene(st.scene)
+    check_scene(scene)
+    session, src_opts, frames, _ = build_session(scene, st)
+    source = timed_sim_source(st.source, src_opts) or open_source(st.source, **src_opts)
+    try:
+        sink = open_sink(st.sink, **st.sink_options)
+    except BaseException:
+        source.close()
+        raise
+    try:
+        latency_s, probes, n = measure_loop_latency(session, source, sink, max_frames=frames or 900)
+    finally:
+        try:
+            sink.close()
+        finally:
+            source.close()
+    if latency_s is None:
+        raise SourceError(
+            f"the loop's latency could not be measured in {n} frames ({probes} probes): "
+            "the camera must see the wall's tags and the projected markers"
+        )
+    return {"latency_ms": latency_s * 1e3, "probes": probes, "frames": n}
+
+
 def _sink_stats(sink: Sink) -> dict[str, Any]:
     try:
         return sink.stats()
@@ -152,11 +266,16 @@ def run(st: Settings) -> dict[str, Any]:
     scene = load_any_scene(st.scene)
     check_scene(scene)
     session, src_opts, frames, is_sim = build_session(scene, st)
-    source = open_source(st.source, **src_opts)
+    source = (timed_sim_source(st.source, src_opts) if is_sim else None) or open_source(st.source, **src_opts)
+    fusion = before_step = None
     try:
+        if st.motion is not None:
+            fusion, before_step = attach_motion(session, st.motion, source)
         sink = open_sink(st.sink, **st.sink_options)
     except BaseException:
         source.close()
+        if fusion is not None:
+            fusion.close()
         raise
     try:
         print_page_url(sink)
@@ -210,6 +329,12 @@ def summarize_loop(res: LoopResult, sink_stats: dict[str, Any]) -> dict[str, Any
     }
     if res.errors_mm:
         summary["registration_error_mm"] = summarize(np.concatenate(res.errors_mm))
+    if res.display_errors_mm:
+        summary["motion_to_photon_error_mm"] = summarize(np.concatenate(res.display_errors_mm))
+    summary["display_latency"] = {
+        "ms": None if res.latency_s is None else res.latency_s * 1e3,
+        "source": res.latency_source,
+    }
     if res.stopped_by_signal:
         summary["stopped_by_signal"] = True
     if res.quit_requested:
@@ -240,6 +365,14 @@ def print_summary(s: dict) -> None:
         print(
             f"registration error on the wall vs ground truth: RMS {e['rms_mm']:.3f} mm, p95 {e['p95_mm']:.3f} mm, max {e['max_mm']:.3f} mm  ({e['n']} samples)"
         )
+    if "motion_to_photon_error_mm" in s:
+        e = s["motion_to_photon_error_mm"]
+        print(
+            f"motion-to-photon error (the content when shown vs where it belongs then): RMS {e['rms_mm']:.3f} mm, p95 {e['p95_mm']:.3f} mm, max {e['max_mm']:.3f} mm"
+        )
+    lat = s.get("display_latency") or {}
+    if lat.get("ms") is not None:
+        print(f"display latency (camera timestamp -> light): {lat['ms']:.1f} ms ({lat['source']})")
     print(
         f"session step: {s['session_step_ms_median']:.2f} ms median = {s['session_fps_median']:.0f} frames/s;  with push to the sink: {s['loop_with_push_fps_median']:.0f} frames/s"
     )
@@ -297,6 +430,13 @@ def run_cli(args: Any) -> int:
             from .scan import run_scan
 
             return run_scan(scan, settings)
+        if settings.measure_latency:
+            m = measure_latency(settings)
+            print(
+                f"camera-to-light latency: {m['latency_ms']:.1f} ms "
+                f"(from {m['probes']} blinking markers over {m['frames']} frames)"
+            )
+            return 0
         summary = run(settings)
     except MparError as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)

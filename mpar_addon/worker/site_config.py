@@ -87,6 +87,10 @@ _TOP = OptionSet(
         "eye": Option((list,)),
         "frames": Option((int,), 0, note="(0 = until stopped)"),
         "seed": Option((int,), 0, 2**32 - 1),
+        "latency_ms": Option(
+            NUMBER, 0, 1000, lo_open=True, note="(camera timestamp to light; absent: measured)"
+        ),
+        "motion": Option((str,), min_length=1),
     },
 )
 _SECTIONS: dict[str, OptionSet] = {"camera": CAMERA_OPTIONS, "http": HTTP_OPTIONS, "window": WINDOW_OPTIONS}
@@ -111,6 +115,8 @@ class SiteConfig:
     eye: list[float] | None = None
     frames: int | None = None
     seed: int | None = None
+    latency_ms: float | None = None
+    motion: str | None = None
     camera: dict[str, Any] = field(default_factory=dict)
     http: dict[str, Any] = field(default_factory=dict)
     window: dict[str, Any] = field(default_factory=dict)
@@ -223,6 +229,9 @@ class Settings:
 
     ``frames``: ``None`` the source's default (300 for the simulated rig), 0 until stopped.
     ``eye``: the observer's eye ``[x, y, z]`` in wall mm (``"x,y,z"`` is parsed).
+    ``latency_ms``: the loop's display latency, camera timestamp to light (``None``: the session
+    measures it); ``motion``: a motion source (IMU) spec; ``measure_latency``: the site set-up
+    mode that only measures and prints the latency.
     """
 
     scene: str | None = None
@@ -236,6 +245,9 @@ class Settings:
     status_interval_s: float = DEFAULT_STATUS_INTERVAL_S
     log_level: str = "WARNING"
     summary_json: str | None = None
+    latency_ms: float | None = None
+    motion: str | None = None
+    measure_latency: bool = False
     source_options: dict[str, Any] = field(default_factory=dict)
     sink_options: dict[str, Any] = field(default_factory=dict)
 
@@ -250,10 +262,14 @@ class Settings:
         why = _TOP["seed"].problem("seed", self.seed)
         if why is not None:
             raise ConfigError(f"--{why}")
-        if self.hold_s is not None:
-            why = _TOP["hold_s"].problem("hold_s", self.hold_s)
-            if why is not None:
-                raise ConfigError(f"--{why.replace('_', '-', 1)}")
+        for key in ("hold_s", "latency_ms"):
+            value = getattr(self, key)
+            if value is not None:
+                why = _TOP[key].problem(key, value)
+                if why is not None:
+                    raise ConfigError(f"--{why.replace('_', '-', 1)}")
+        if self.motion is not None and not str(self.motion).strip():
+            raise ConfigError("--motion must not be empty")
 
 
 def resolve_settings(cli: Mapping[str, Any] | Any) -> Settings:
@@ -292,6 +308,9 @@ def resolve_settings(cli: Mapping[str, Any] | Any) -> Settings:
         status_interval_s=0.0 if arg("no_progress") else float(interval),
         log_level=pick("log_level", cfg.log_level, "WARNING"),
         summary_json=arg("summary_json"),
+        latency_ms=pick("latency_ms", cfg.latency_ms, None),
+        motion=pick("motion", cfg.motion, None),
+        measure_latency=bool(arg("measure_latency")),
         source_options=dict(cfg.camera),
         sink_options=sink_options,
     )

@@ -67,6 +67,8 @@ class StatusLine:
         self.state = "starting"
         self.tags = 0
         self.markers = 0
+        self.latency_s: float | None = None  # the session's display latency, last reported
+        self.motion = ""
         self._reset_interval()
         self.last_line = ""
 
@@ -76,8 +78,20 @@ class StatusLine:
         self._blank = 0
         self._rms: list[float] = []
 
-    def record(self, state: str, rms_px: float = math.nan, tags: int = 0, markers: int = 0) -> None:
-        """One frame handled by the loop: its state and registration figures."""
+    def record(
+        self,
+        state: str,
+        rms_px: float = math.nan,
+        tags: int = 0,
+        markers: int = 0,
+        latency_s: float | None = None,
+        motion: str = "",
+    ) -> None:
+        """One frame handled by the loop: its state, registration figures, the session's display
+        latency (``None``: not measured yet) and the motion sensor's state (``""``: none)."""
+        if latency_s is not None:
+            self.latency_s = float(latency_s)
+        self.motion = motion
         self.frames += 1
         self._n += 1
         self.state = state
@@ -105,6 +119,8 @@ class StatusLine:
         else:
             parts.append("rms   -  ")
         parts.append(f"tags {self.tags} markers {self.markers}")
+        loop = "loop latency " + ("-" if self.latency_s is None else f"{self.latency_s * 1e3:.0f} ms")
+        parts.append(loop + (f", motion {self.motion}" if self.motion else ""))
         held = f"held {self._held} blank {self._blank}"
         if self._source_dropped is not None:
             try:
