@@ -175,8 +175,9 @@ class GyroFusion:
         self._rate: dict | None = None  # the fallback's angular-velocity filter (see _update_rate)
         self.ramp_s = float(ramp_s)
         self.fallback_rate_s = float(fallback_rate_s)
-        self.fallback_gains = (0.6, 0.12)  # the vision-only predictor's defaults
+        self.fallback_gains = (0.6, 0.4)  # the vision-only predictor's defaults (PosePredictor)
         self._fused_since: float | None = None
+        self._fallback_shown = False
         self._accel_since: float | None = None
         self.translation_state = "vision"
 
@@ -279,9 +280,8 @@ class GyroFusion:
                 self.counts["fused"] += 1
                 fallback = self._rate_increment(t0, t1)
                 if self._fused_since is None:
-                    # blend only from a fallback that ran long enough to be what was shown
-                    warm = self._rate is not None and self._rate["n"] >= 10
-                    self._fused_since = t0 if warm and fallback is not None else -math.inf
+                    # blend only from a fallback that was shown (not from the predictor's own)
+                    self._fused_since = t0 if self._fallback_shown and fallback is not None else -math.inf
                 w = self._ramp(t0, self._fused_since)
                 if fallback is None or w >= 1.0:
                     return r
@@ -290,7 +290,9 @@ class GyroFusion:
         self._fused_since = None
         self.state = f"vision only: {reason}"
         self.counts[reason] += 1
-        return None if a is None else self._rate_increment(t0, t1)
+        out = None if a is None else self._rate_increment(t0, t1)
+        self._fallback_shown = out is not None
+        return out
 
     def _rate_increment(self, t0: float, t1: float) -> np.ndarray | None:
         """The rotation over ``[t0, t1]`` at the rate filter's angular velocity (``None`` when it

@@ -129,7 +129,7 @@ def test_a_stall_falls_back_to_vision_and_comes_back():
     # meanwhile the rotation continues at the rate the gyro last saw, corrected by vision
     assert all(r is not None for t, r, _, _ in out if t > 0.2)
     during = [angle_deg(r.T @ truth) for t, r, truth, s in out if s != "fused"]
-    assert max(during) < 0.2
+    assert max(during) < 0.25  # ~9 mm at 2 m: the vision-only figure, no jump
     assert fusion.counts["stalled"] + fusion.counts["gap"] + fusion.counts["too old"] == len(gone)
     assert fusion.counts["stalled"] > 0
     assert fusion.diagnostics()["state"] == "fused"

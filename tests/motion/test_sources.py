@@ -274,9 +274,9 @@ def test_cli_reports_what_a_source_delivers(root, tmp_path):
     )  # fmt: skip
     try:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
-            end = time.monotonic() + 1.2
+            end = time.monotonic() + 30.0  # until it is done (it listens only once it started)
             i = 0
-            while time.monotonic() < end:
+            while proc.poll() is None and time.monotonic() < end:
                 tx.sendto(f"G {i * 0.01:.2f} 0.5 0 0".encode(), ("127.0.0.1", port))
                 i += 1
                 time.sleep(0.01)
