@@ -269,15 +269,15 @@ def bench_latency(args, seeds) -> None:
 def bench_cost_print(args) -> None:
     cost = bench_cost(args.frames)
     print(
-        "\nstep cost (hand-held, 67 ms; the same recorded frames replayed through the three sessions "
-        "in turn; medians; ratio to one 1920x1080x3 warpPerspective in the same run):"
+        "\nstep cost (hand-held, 67 ms; three closed loops advanced in turn; medians; "
+        "ratio to one 1920x1080x3 warpPerspective in the same run):"
     )
     base = cost["no prediction, latency fixed"]["step_ms"]
     ref = cost.pop("warp_ref_ms")
     for label, c in cost.items():
         print(
             f"  {label:30s} step {c['step_ms']:6.2f} ms = {c['step_ms'] / ref:.3f} warps "
-            f"(+{c['step_ms'] - base:+.2f} ms); prediction + probes {c['predict_ms']:.3f} ms = "
+            f"({c['step_ms'] - base:+.2f} ms); prediction + probes {c['predict_ms']:.3f} ms = "
             f"{c['predict_ms'] / ref:.3f} warps (p95 {c['predict_p95_ms']:.3f} ms); fresh {c['fresh']}/{args.frames}"
         )
     print(f"  reference warpPerspective: {ref:.2f} ms")

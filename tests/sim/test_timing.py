@@ -67,19 +67,31 @@ def test_rolling_shutter_splits_a_switch_between_rows():
     for k, f in enumerate(src):
         images.append(f.image)
         src.observe_output(white if k >= 3 else BLACK)
-    img = images[6].astype(float)  # the switch at t_6: top rows before it, bottom rows after
-    assert img[60:120].mean() + 40 < img[600:660].mean()
-    assert abs(images[7][60:120].astype(float).mean() - images[7][600:660].astype(float).mean()) < 40
+    # the picture's top and bottom in the camera (the projector lights only part of its view)
+    top, bottom = (
+        np.rint(apply_homography(src.truth().camera_from_projector, np.array([[p, q]]))[0]).astype(int)
+        for p, q in ((960.0, 120.0), (960.0, 960.0))
+    )
+
+    def level(img, c):
+        return float(img[c[1] - 4 : c[1] + 5, c[0] - 4 : c[0] + 5].astype(float).mean())
+
+    # the switch at t_6: the top rows are read before it, the bottom rows after
+    assert level(images[6], top) + 40 < level(images[6], bottom)
+    assert abs(level(images[7], top) - level(images[7], bottom)) < 15  # both after it
 
 
-def test_exposure_blurs_a_moving_rig_and_bad_settings():
-    traj = make_trajectory("handheld", seed=0)
-
-    def sharpness(exposure):
+def test_exposure_blurs_a_moving_rig_only_and_bad_settings():
+    def frame(traj, exposure):
         src = TimedSimSource(traj, frames=1, exposure_s=exposure, sim_options={"noise_sigma": 0.0}, t0_s=1.0)
-        img = src.read().image.astype(float)
-        return np.abs(np.diff(img, axis=1)).mean()
+        return src.read().image.astype(float)
 
-    assert sharpness(0.03) < 0.8 * sharpness(0.0)
+    moving, still = make_trajectory("handheld", seed=0), make_trajectory("still")
+    # integrating over the exposure changes the picture where the rig moves (~10 mm in 30 ms)...
+    assert np.abs(frame(moving, 0.03) - frame(moving, 0.0)).mean() > 0.2  # at tag edges only
+    # ...and not where it stands still (rounding at most)
+    d_still = np.abs(frame(still, 0.03) - frame(still, 0.0))
+    assert d_still.max() <= 1.0 and d_still.mean() < 0.01
+    traj = moving
     with pytest.raises(ValueError, match="longer than the frame interval"):
         TimedSimSource(traj, exposure_s=0.05)
