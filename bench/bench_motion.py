@@ -193,12 +193,18 @@ def main() -> None:
     ap.add_argument("--skip-still", action="store_true")
     ap.add_argument("--skip-latency", action="store_true")
     ap.add_argument("--skip-cost", action="store_true")
+    ap.add_argument(
+        "--perfect-gyro",
+        action="store_true",
+        help="also: the hand-held sweep at 67 ms with the TRUE rotation as the session's rotation source",
+    )
     args = ap.parse_args()
     cv2.setNumThreads(2)
     print(
         f"command: python bench/bench_motion.py --seeds {args.seeds} --frames {args.frames} "
         f"--warmup {args.warmup} --trajectories {args.trajectories}"
         + "".join(f" --skip-{k}" for k in ("table", "still", "latency", "cost") if getattr(args, f"skip_{k}"))
+        + (" --perfect-gyro" if args.perfect_gyro else "")
     )
     seeds = list(range(args.seeds))
     t_all = time.perf_counter()
@@ -211,7 +217,36 @@ def main() -> None:
         bench_latency(args, seeds)
     if not args.skip_cost:
         bench_cost_print(args)
+    if args.perfect_gyro:
+        bench_perfect_gyro(args, seeds)
     print(f"\n(total {time.perf_counter() - t_all:.0f} s)")
+
+
+def true_rotation_source(trajectory, rig):
+    """A perfect gyro: the camera's TRUE rotation between two times (``camera0_from_camera1``)."""
+    pc = rig.projector_from_camera3d
+
+    def fn(t0_s: float, t1_s: float) -> np.ndarray:
+        a = trajectory.wall3d_from_projector3d(t0_s) @ pc
+        b = trajectory.wall3d_from_projector3d(t1_s) @ pc
+        return a[:3, :3].T @ b[:3, :3]
+
+    return fn
+
+
+def bench_perfect_gyro(args, seeds) -> None:
+    print("\nhand-held, 67 ms, the TRUE rotation through set_rotation_source (translation from vision), mm:")
+    res = [
+        run_case("handheld", 2 / 30, s, args.frames, args.warmup, rotation_source=true_rotation_source)
+        for s in seeds
+    ]
+    for row, label in (
+        ("none", "no prediction"),
+        ("mpar", "MPAR + perfect gyro"),
+        ("floor", "true-pose CV floor"),
+    ):
+        m = _summ([e for r in res for e in r["rows"][row]])
+        print(f"  {label:22s} RMS {m['rms_mm']:.2f}, p95 {m['p95_mm']:.2f}, max {m['max_mm']:.2f}")
 
 
 def bench_table(args, seeds) -> None:
