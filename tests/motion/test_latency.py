@@ -63,3 +63,28 @@ def test_nothing_measured_without_probes_seen():
         m2.observe(j / 30, lambda tid: 0.4)
         assert m2.plan(j / 30, []) is None
     assert m2.latency_s is None
+
+
+def test_measure_loop_latency_on_the_timed_simulator():
+    from mpar_addon.motion.latency import measure_loop_latency
+    from mpar_addon.session import ProjectionSession, SessionConfig
+    from mpar_addon.sim.rig import default_layout
+    from mpar_addon.sim.timing import TimedSimSource
+    from mpar_addon.sim.trajectories import make_trajectory
+
+    layout = default_layout()
+    src = TimedSimSource(make_trajectory("still"), frames=60, latency_s=0.08, seed=2)
+    session = ProjectionSession(layout, (1920, 1080), src.rig.camera)
+    pushed = []
+
+    class Sink:
+        def push(self, frame, meta):
+            pushed.append(meta["latency_source"])
+
+    lat, probes, frames = measure_loop_latency(session, src, Sink(), max_frames=60, min_probes=2)
+    assert lat is not None and abs(lat - 0.08) < 0.004 and probes >= 2 and frames == len(pushed) < 60
+    fixed = ProjectionSession(
+        layout, (1920, 1080), src.rig.camera, config=SessionConfig(display_latency_s=0.05)
+    )
+    with pytest.raises(ValueError, match="fixed"):
+        measure_loop_latency(fixed, src)
