@@ -147,3 +147,28 @@ def test_no_module_over_1000_lines() -> None:
 
 def test_the_entry_point_is_small() -> None:
     assert _line_count(ROOT / "run_projection.py") <= MAX_ENTRY_POINT_LINES
+
+
+#: The core's rooms from the bottom up (docs/CONTRACTS.md): a module imports only from its own
+#: room or the rooms below it.
+ROOMS = ("base", "motion", "sim", "loop", "io", "bim", "rf", "worker")
+LOOP = ("registration", "projector_markers", "overlay", "session", "session_config", "scene", "evaluate",
+        "calibrate", "schema", "tag_sheet")  # fmt: skip
+
+
+def room_of(module: str) -> str:
+    parts = module.split(".")
+    if len(parts) >= 3 or (len(parts) == 2 and parts[1] in ROOMS):
+        return parts[1]
+    if len(parts) == 2 and parts[1] in LOOP:
+        return "loop"
+    return "base"
+
+
+def test_the_rooms_import_downwards_only() -> None:
+    graph = import_graph()
+    rank = {r: i for i, r in enumerate(ROOMS)}
+    upward = sorted(
+        f"{m} -> {d}" for m, deps in graph.items() for d in deps if rank[room_of(d)] > rank[room_of(m)]
+    )
+    assert not upward, upward
