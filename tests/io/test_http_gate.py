@@ -124,9 +124,15 @@ def test_the_token_is_checked_on_the_request_line_and_strangers_do_not_count(
             h.sendall(f"GET /clock?token={s.token} HTTP/1.1\r\n".encode())
         # ... are not evicted by 80 connections that never send a request line
         idle = [socket.create_connection(("127.0.0.1", s.port), timeout=5) for _ in range(80)]
-        time.sleep(0.3)
-        pending = s.stats()["pending"]
-        assert pending["authed"] == 5 and pending["open"] <= 16
+        # the gate reads them as it gets to them (a loaded machine): wait for it, well inside the
+        # holders' 3 s request deadline
+        deadline = time.monotonic() + 2.5
+        while True:
+            pending = s.stats()["pending"]
+            if (pending["authed"] == 5 and pending["open"] <= 16) or time.monotonic() > deadline:
+                break
+            time.sleep(0.05)
+        assert pending["authed"] == 5 and pending["open"] <= 16, pending
         for h in holders:
             h.sendall(b"Host: 10.1.2.3\r\n\r\n")
             body = b""
