@@ -406,7 +406,16 @@ def test_still_rig_prediction_adds_no_jitter():
     assert len(fresh) > 30 and all(d.latency_source == "fixed" for d in fresh)
     pts = np.array([[1500.0, 800.0], [2500.0, 800.0], [2000.0, 1200.0]])
     moved = [wall_errors_mm(d.display_projector_from_wall, d.projector_from_wall, pts).max() for d in fresh]
-    assert max(moved) < 0.01  # the drawn pose is the measured one: noise is not extrapolated
+    assert max(moved) < 0.2  # the drawn pose is the filtered measurement: noise is not extrapolated
+    drawn = [d.display_projector_from_wall for d in fresh]
+    measured = [d.projector_from_wall for d in fresh]
+
+    def step(hs):  # content motion between consecutive fresh frames, mm RMS
+        return np.sqrt(
+            np.mean([np.mean(wall_errors_mm(a, b, pts) ** 2) for a, b in zip(hs[:-1], hs[1:], strict=True)])
+        )
+
+    assert step(drawn) <= step(measured)  # prediction adds no jitter (it removes some)
     assert rms["drawn"] < 0.3
 
 

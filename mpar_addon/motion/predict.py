@@ -223,6 +223,11 @@ class PosePredictor:
         r1, p1 = r0 @ inc_r, p0 + dp
         g = still_gain(_wall_displacement_mm(r0, p0, r1, p1), self.still_mm)
         if g < 1.0:
+            # a still rig: start from the filtered pose instead of the latest measurement as far as
+            # the rig is still (the filter averages the fit's frame-to-frame noise; moving, it lags)
+            if self._n >= 2:
+                r0 = r0 @ matrix_from_rotvec((1.0 - g) * rotvec_from_matrix(r0.T @ self._r))
+                p0 = p0 + (1.0 - g) * (self._p - p0)
             inc_r = matrix_from_rotvec(g * rotvec_from_matrix(inc_r))
             r1, p1 = r0 @ inc_r, p0 + g * dp
         out[:3, :3], out[:3, 3] = r1, p1

@@ -40,20 +40,26 @@ def test_constant_velocity_is_predicted_exactly():
     assert np.allclose(p.angular_velocity_rad_s, [0.2, -0.3, 0.05], atol=1e-9)
 
 
-def test_still_rig_prediction_is_the_measurement():
+def test_still_rig_prediction_is_the_filtered_pose_and_adds_no_jitter():
     rng = np.random.default_rng(1)
     p = PosePredictor()
     base = pose_at(0.0, w=(0, 0, 0), v=(0, 0, 0))
-    moved = []
+    drawn, measured = [], []
     for k in range(60):
         noisy = base.copy()
         noisy[:3, :3] = noisy[:3, :3] @ matrix_from_rotvec(rng.normal(0, 2e-5, 3))
         noisy[:3, 3] += rng.normal(0, 0.05, 3)
         p.update(k / 30, noisy)
-        out = p.predict(k / 30 + 0.1)
-        moved.append(np.linalg.norm(out[:3, 3] - noisy[:3, 3]))
-    # displacement kept ~ D^3 / still^2: noise-sized motion (~0.1 mm) all but vanishes
-    assert np.sqrt(np.mean(np.square(moved))) < 0.01 and max(moved) < 0.05
+        drawn.append(p.predict(k / 30 + 0.1)[:3, 3])
+        measured.append(noisy[:3, 3])
+    drawn, measured = np.array(drawn[10:]), np.array(measured[10:])
+    # noise-sized motion is not extrapolated (~ D^3 / still^2), and the filter averages the noise:
+    # the drawn pose moves less from frame to frame than the measurements and is nearer the truth
+    step = lambda a: np.sqrt(np.mean(np.sum(np.diff(a, axis=0) ** 2, axis=1)))  # noqa: E731
+    off = lambda a: np.sqrt(np.mean(np.sum((a - base[:3, 3]) ** 2, axis=1)))  # noqa: E731
+    assert step(drawn) < 0.8 * step(measured)
+    assert off(drawn) < off(measured)
+    assert np.abs(drawn - measured).max() < 0.25  # never further than the noise from the measurement
 
 
 def test_rotation_source_replaces_the_filtered_rotation():
