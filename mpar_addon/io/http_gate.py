@@ -27,10 +27,13 @@ _LINGER_S = 1.0  # after an answer from the gate, the client's unread bytes are 
 
 
 def reply_bytes(code: int, reason: str, extra: str = "") -> bytes:
+    # a short text body: a browser shows an answer with a body as a page (403 "token required"),
+    # while one without a body is a failed navigation to it
+    body = f"{code} {reason}\n".encode()
     return (
-        f"HTTP/1.0 {code} {reason}\r\nContent-Length: 0\r\nConnection: close\r\n"
-        f"Cache-Control: no-store\r\n{extra}\r\n"
-    ).encode()
+        f"HTTP/1.0 {code} {reason}\r\nContent-Type: text/plain; charset=utf-8\r\n"
+        f"Content-Length: {len(body)}\r\nConnection: close\r\nCache-Control: no-store\r\n{extra}\r\n"
+    ).encode() + body
 
 
 def _content_length(head: bytes) -> int | None:
@@ -166,10 +169,26 @@ class Gate:
             with self._lock:
                 self._pending[sock] = p
 
+    def _live(self, pool: str) -> list[_Pending]:
+        with self._lock:
+            return [p for p in self._pending.values() if p.pool == pool and p.linger_until_s is None]
+
     def _make_room(self, pool: str, addr: str) -> None:
         """Evict the oldest pending connections of ``pool`` (``addr``'s first) over the caps."""
-        with self._lock:
-            live = [p for p in self._pending.values() if p.pool == pool and p.linger_until_s is None]
+        live = self._live(pool)
+        if pool == "open" and len(live) >= min(_MAX_PENDING_PER_ADDR, _MAX_PENDING):
+            # before anyone is pushed out, read what the pending ones have sent already: a token
+            # holder whose request line is waiting unread (a flood came first, a loaded machine)
+            # moves to its own pool instead of being evicted as a stranger
+            for p in live:
+                if not p.line_done:
+                    try:
+                        self._read(p)
+                    except Exception as exc:  # noqa: BLE001 - as in the gate's own loop
+                        log.debug("http sink: gate dropped %s: %r", p.addr, exc)
+                        self._forget(p)
+                        self._close(p.sock)
+            live = self._live(pool)
         mine = [p for p in live if p.addr == addr]
         victims = mine[: max(0, len(mine) - _MAX_PENDING_PER_ADDR + 1)]
         rest = [p for p in live if p not in victims]
