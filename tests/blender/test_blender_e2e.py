@@ -17,6 +17,7 @@ import json
 import subprocess
 
 import pytest
+
 from tests.blender.test_extension_build import PY, ROOT, build_zip, run_bpy
 
 pytest.importorskip("bpy")
