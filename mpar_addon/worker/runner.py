@@ -13,6 +13,7 @@ Summary times are milliseconds (medians over the last
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import sys
@@ -206,7 +207,9 @@ def attach_motion(session: ProjectionSession, spec: str, source: Any):
 
     before_step = None
     if spec.strip() == "sim":
-        if not hasattr(source, "trajectory"):
+        from ..sim.timing import TimedSimSource
+
+        if not isinstance(source, TimedSimSource):
             raise ConfigError(
                 "--motion sim needs a timed simulated rig: --source sim:handheld, sim:robot or sim:still"
             )
@@ -226,26 +229,45 @@ def attach_motion(session: ProjectionSession, spec: str, source: Any):
     return fusion, before_step
 
 
+@contextlib.contextmanager
+def _opened(st: Settings, session: ProjectionSession, src_opts: dict[str, Any], is_sim: bool):
+    """The source (the timed simulator for ``sim:NAME``), the motion sensor fused into
+    ``session`` and the sink, opened in that order and closed again whatever happens:
+    yields ``(source, sink, before_step, closed)``; ``closed["sink_stats"]`` holds the sink's
+    last ``stats()``, taken after it closed (its counts are final then)."""
+    source = (timed_sim_source(st.source, src_opts) if is_sim else None) or open_source(st.source, **src_opts)
+    fusion = before_step = None
+    try:
+        if st.motion is not None:
+            fusion, before_step = attach_motion(session, st.motion, source)
+        sink = open_sink(st.sink, **st.sink_options)
+    except BaseException:
+        source.close()
+        if fusion is not None:
+            fusion.close()
+        raise
+    closed: dict[str, Any] = {}
+    try:
+        yield source, sink, before_step, closed
+    finally:
+        try:
+            sink.close()  # first: the pending frame is output, so the counts are final
+        finally:
+            closed["sink_stats"] = _sink_stats(sink)
+            source.close()
+            if fusion is not None:
+                fusion.close()
+
+
 def measure_latency(st: Settings) -> dict[str, Any]:
     """Site set-up: run the loop until the session has measured its latency, return it."""
     from ..motion.latency import measure_loop_latency
 
     scene = load_any_scene(st.scene)
     check_scene(scene)
-    session, src_opts, frames, _ = build_session(scene, st)
-    source = timed_sim_source(st.source, src_opts) or open_source(st.source, **src_opts)
-    try:
-        sink = open_sink(st.sink, **st.sink_options)
-    except BaseException:
-        source.close()
-        raise
-    try:
+    session, src_opts, frames, is_sim = build_session(scene, st)
+    with _opened(st, session, src_opts, is_sim) as (source, sink, _, _closed):
         latency_s, probes, n = measure_loop_latency(session, source, sink, max_frames=frames or 900)
-    finally:
-        try:
-            sink.close()
-        finally:
-            source.close()
     if latency_s is None:
         raise SourceError(
             f"the loop's latency could not be measured in {n} frames ({probes} probes): "
@@ -266,18 +288,7 @@ def run(st: Settings) -> dict[str, Any]:
     scene = load_any_scene(st.scene)
     check_scene(scene)
     session, src_opts, frames, is_sim = build_session(scene, st)
-    source = (timed_sim_source(st.source, src_opts) if is_sim else None) or open_source(st.source, **src_opts)
-    fusion = before_step = None
-    try:
-        if st.motion is not None:
-            fusion, before_step = attach_motion(session, st.motion, source)
-        sink = open_sink(st.sink, **st.sink_options)
-    except BaseException:
-        source.close()
-        if fusion is not None:
-            fusion.close()
-        raise
-    try:
+    with _opened(st, session, src_opts, is_sim) as (source, sink, before_step, closed):
         print_page_url(sink)
         res = run_loop(
             source,
@@ -287,13 +298,9 @@ def run(st: Settings) -> dict[str, Any]:
             virtual_clock=isinstance(source, SimulatedSource) and source.virtual_clock,
             scene=scene if is_sim else None,
             status_interval_s=st.status_interval_s,
+            before_step=before_step,
         )
-    finally:
-        try:
-            sink.close()  # first: the pending frame is output, so the counts are final
-        finally:
-            sink_stats = _sink_stats(sink)
-            source.close()
+    sink_stats = closed["sink_stats"]
     if not res.got_any and not (res.stopped_by_signal or res.quit_requested):
         raise SourceError(f"source {st.source!r} opened but gave no frames")
     return summarize_loop(res, sink_stats)
