@@ -250,6 +250,22 @@ def test_a_timed_simulated_rig_reports_motion_to_photon_error_and_its_latency(ro
     assert e["n"] > 0 and e["rms_mm"] < 30.0  # not predicted before the latency is known, then predicted
 
 
+@pytest.mark.slow
+def test_the_simulated_imu_is_aligned_and_fused_and_the_summary_says_so(root, tmp_path):
+    """``--motion sim``: the simulator's IMU (clock 12 ms off the camera's) is aligned online and
+    then gives the predictor's rotations; the summary reports the state, the counts and the
+    estimated clock offset, so an operator sees whether the sensor helped at all."""
+    out = tmp_path / "summary.json"
+    r = run(root, "--source", "sim:handheld:67", "--motion", "sim", "--frames", "300", "--sink", "null",
+            "--no-progress", "--summary-json", str(out))  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    m = json.loads(out.read_text())["motion_sensor"]
+    assert m["spec"] == "sim" and m["state"] == "fused", m
+    assert m["counts"]["fused"] > 50 and m["counts"].get("aligning", 0) > 0, m
+    assert abs(m["time_offset_ms"] - 12.0) < 3.0, m
+    assert "motion sensor (sim): fused" in r.stdout and "aligned (clock offset" in r.stdout
+
+
 def test_a_fixed_latency_is_used_as_given(root, tmp_path):
     out = tmp_path / "summary.json"
     r = run(root, "--source", "sim:robot:50", "--latency-ms", "50", "--frames", "30", "--sink", "null",

@@ -234,7 +234,8 @@ def _opened(st: Settings, session: ProjectionSession, src_opts: dict[str, Any], 
     """The source (the timed simulator for ``sim:NAME``), the motion sensor fused into
     ``session`` and the sink, opened in that order and closed again whatever happens:
     yields ``(source, sink, before_step, closed)``; ``closed["sink_stats"]`` holds the sink's
-    last ``stats()``, taken after it closed (its counts are final then)."""
+    last ``stats()``, taken after it closed (its counts are final then), and ``closed["motion"]``
+    what the motion sensor's fusion did (:func:`_motion_summary`) when one was attached."""
     source = (timed_sim_source(st.source, src_opts) if is_sim else None) or open_source(st.source, **src_opts)
     fusion = before_step = None
     try:
@@ -256,6 +257,7 @@ def _opened(st: Settings, session: ProjectionSession, src_opts: dict[str, Any], 
             closed["sink_stats"] = _sink_stats(sink)
             source.close()
             if fusion is not None:
+                closed["motion"] = _motion_summary(st.motion, fusion)
                 fusion.close()
 
 
@@ -274,6 +276,25 @@ def measure_latency(st: Settings) -> dict[str, Any]:
             "the camera must see the wall's tags and the projected markers"
         )
     return {"latency_ms": latency_s * 1e3, "probes": probes, "frames": n}
+
+
+def _motion_summary(spec: str, fusion: Any) -> dict[str, Any]:
+    """The fusion's last state, how often each rotation came from the sensor (``fused``) or fell
+    back to vision (the reason), and the estimated alignment: what the operator needs to know
+    whether the sensor helped at all."""
+    try:
+        d = fusion.diagnostics()
+    except Exception:  # noqa: BLE001 - the summary must not hide the loop's own outcome
+        return {"spec": spec, "state": "unknown"}
+    counts = {str(k): int(v) for k, v in d.get("counts", {}).items()}
+    out: dict[str, Any] = {"spec": spec, "state": str(d.get("state")), "counts": counts}
+    a = d.get("alignment")
+    if a is not None:
+        out["time_offset_ms"] = float(a["time_offset_ms"])
+        out["residual_deg_s"] = float(a["residual_deg_s"])
+    elif d.get("missing"):
+        out["missing"] = str(d["missing"])
+    return out
 
 
 def _sink_stats(sink: Sink) -> dict[str, Any]:
@@ -303,7 +324,10 @@ def run(st: Settings) -> dict[str, Any]:
     sink_stats = closed["sink_stats"]
     if not res.got_any and not (res.stopped_by_signal or res.quit_requested):
         raise SourceError(f"source {st.source!r} opened but gave no frames")
-    return summarize_loop(res, sink_stats)
+    summary = summarize_loop(res, sink_stats)
+    if "motion" in closed:
+        summary["motion_sensor"] = closed["motion"]
+    return summary
 
 
 def _median(values: deque[float] | list[float]) -> float:
@@ -380,6 +404,17 @@ def print_summary(s: dict) -> None:
     lat = s.get("display_latency") or {}
     if lat.get("ms") is not None:
         print(f"display latency (camera timestamp -> light): {lat['ms']:.1f} ms ({lat['source']})")
+    m = s.get("motion_sensor")
+    if m is not None:
+        counts = m.get("counts", {})
+        fused = counts.get("fused", 0)
+        fallbacks = sum(v for k, v in counts.items() if k not in ("fused", "alignments", "alignment_failed"))
+        line = f"motion sensor ({m['spec']}): {m['state']}; rotation from the sensor in {fused} predictions, from vision in {fallbacks}"
+        if "time_offset_ms" in m:
+            line += f"; aligned (clock offset {m['time_offset_ms']:.1f} ms, residual {m['residual_deg_s']:.2f} deg/s)"
+        elif m.get("missing"):
+            line += f"; not aligned: {m['missing']}"
+        print(line)
     print(
         f"session step: {s['session_step_ms_median']:.2f} ms median = {s['session_fps_median']:.0f} frames/s;  with push to the sink: {s['loop_with_push_fps_median']:.0f} frames/s"
     )
