@@ -5,7 +5,7 @@
 
 Blender ships numpy, so it is not bundled.  opencv-contrib-python-headless and ifcopenshell are,
 with the runtime dependencies ifcopenshell imports (shapely is platform specific; the rest are
-pure Python and downloaded once).  Every wheel comes from ``pip download --only-binary=:all:
+pure Python and downloaded once), and IfcOpenShell's BCF library (bcf-client, with xsdata).  Every wheel comes from ``pip download --only-binary=:all:
 --platform ... --python-version ...`` with the pins below; nothing is rebuilt or modified.
 
 Availability checked on PyPI with ``pip download`` (2026-12): opencv-contrib-python-headless
@@ -34,6 +34,10 @@ PURE = [
     "python-dateutil==4.0.0",
     "tzdata==2026.6",
     "pyparsing==3.3.3",
+    # the BCF export (IfcOpenShell's BCF library) and its XML binding; bcf-client's other
+    # dependency, requests, is only imported by its BCF-API client, which MPAR does not use
+    "bcf-client==0.9.0",
+    "xsdata==26.12",
 ]
 
 #: Blender platform -> pip platform tags it accepts (newest first is not needed; pip picks).

@@ -90,6 +90,12 @@ def run_scan(spec: str, settings: Settings | None = None, out_dir: str = "out/sc
     pipeline.write_log(out / "detections.json", map_image=str(image))
     pipeline.write_log(out / "detections.csv", map_image=str(image))
     print("\n".join(pipeline.summary()))
+    if pipeline.designed:
+        from ..rf.bcf_export import SIM_WALL_FRAME, export_pipeline_bcf
+
+        # the simulated wall is not placed in a model: its own frame is the BCF world
+        topics = export_pipeline_bcf(pipeline, out / "disagreements.bcf", SIM_WALL_FRAME, st.eye)
+        print(f"scan versus design: {len(topics)} disagreements as BCF topics in {out / 'disagreements.bcf'}")
     print(f"fused map, logs and picture in {out}/")
     if lost:
         print(f"run_projection: error: {lost}", file=sys.stderr)

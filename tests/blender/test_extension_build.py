@@ -124,14 +124,21 @@ call("print_tag_sheet", directory=out_dir)
 
 import os, sysconfig
 site = os.path.join(bpy.utils.user_resource("EXTENSIONS"), ".local", "lib", "python3.11", "site-packages")
-wheels_installed = sorted(d for d in os.listdir(site) if d in ("cv2", "ifcopenshell", "shapely")) if os.path.isdir(site) else []
+wheels_installed = sorted(d for d in os.listdir(site) if d in ("bcf", "cv2", "ifcopenshell", "shapely", "xsdata")) if os.path.isdir(site) else []
+
+try:  # the bundled BCF library works inside Blender
+    import bcf.v2.bcfxml
+    bcf.v2.bcfxml.BcfXml.create_new("check").save(out_dir + "/check.bcf")
+    bcf_ok = os.path.getsize(out_dir + "/check.bcf") > 0
+except Exception as e:
+    bcf_ok = repr(e)
 
 bpy.ops.preferences.addon_disable(module=module)
 after = {"types": mpar_types(), "scene_prop": hasattr(bpy.types.Scene, "mpar"), "ops": dir(bpy.ops.mpar)}
 handlers_after = {n: len(getattr(bpy.app.handlers, n)) for n in handlers}
 print("RESULT " + json.dumps(dict(install=sorted(res), enabled=enabled, before=before, during=during, after=after,
       calls=calls, handlers_same=handlers == handlers_after, still_enabled=module in bpy.context.preferences.addons,
-      wheels_installed=wheels_installed)))
+      wheels_installed=wheels_installed, bcf_ok=bcf_ok)))
 """
 
 
@@ -152,7 +159,9 @@ def test_install_enable_use_disable(built_zip, tmp_path):
     assert "tag id 3 is used twice" in calls["add_tag"]
     assert json.loads((out / "scene.json").read_text())["layout"]["tags"]
     assert (out / "tags.pdf").is_file()
-    assert r["wheels_installed"] == ["cv2", "ifcopenshell", "shapely"]  # Blender unpacked the bundled wheels
+    # Blender unpacked the bundled wheels
+    assert r["wheels_installed"] == ["bcf", "cv2", "ifcopenshell", "shapely", "xsdata"]
+    assert r["bcf_ok"] is True, r["bcf_ok"]
     # disabled: nothing left
     assert not r["still_enabled"]
     assert r["after"] == {"types": [], "scene_prop": False, "ops": []}

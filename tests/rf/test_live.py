@@ -252,6 +252,13 @@ def test_run_projection_scan_sim_through_a_sink(tmp_path, monkeypatch, capsys, r
     assert len(list((tmp_path / "frames").glob("frame_*.png"))) == 24
     for name in ("scan.rfmap.npz", "fused_map.png", "detections.json", "detections.csv"):
         assert (tmp_path / "out" / "scan" / name).is_file()
+    # the default design's disagreements as BCF, one topic per disagreement the summary names
+    from bcf.v2.bcfxml import BcfXml
+
+    n = int(out.split("scan versus design: ")[1].split()[0])
+    with BcfXml.load(tmp_path / "out" / "scan" / "disagreements.bcf") as bcf:
+        assert len(bcf.topics) == n
+        assert all(t.topic.labels[0] in ("missing", "offset", "unexpected") for t in bcf.topics.values())
 
 
 def test_run_projection_scan_recording(tmp_path, monkeypatch, capsys):
