@@ -41,6 +41,14 @@ def bonsai_tool():
         return None
 
 
+def bonsai_operator():
+    """Bonsai's ``tool.Ifc.Operator`` -- the base of its operators that edit IFC data: its
+    ``execute`` runs the operator's ``_execute`` inside a transaction of Bonsai's IFC undo
+    history -- when Bonsai has a project open and offers it, else None."""
+    tool = bonsai_tool()
+    return getattr(tool.Ifc, "Operator", None) if tool is not None else None
+
+
 def bonsai_ifc_path() -> str | None:
     """The path of the IFC project Bonsai has open (:data:`BONSAI_UNSAVED` before its first
     save), or None (Bonsai not loaded / nothing open)."""
@@ -227,7 +235,9 @@ def record_detection(scene, path: str, detection):
 
     With Bonsai's project (``path`` empty or its file): into Bonsai's in-memory file, so its
     save writes it, and the new object is linked to the entity (``tool.Ifc.link``) and left to
-    Bonsai like its own.  Else into the file at ``path`` on disk (atomic save).
+    Bonsai like its own; the operator calling this runs it as Bonsai's IFC operators run their
+    edits (:func:`bonsai_operator`), so that Bonsai's undo sees it.  Else into the file at
+    ``path`` on disk (atomic save).
     """
     wb = core.bim_writeback()
     f = bonsai_file_for(path)

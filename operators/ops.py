@@ -171,12 +171,30 @@ class MPAR_OT_record_pipe(MparOperatorMixin, bpy.types.Operator):
             self.source,
             system=self.system or None,
         ).checked()  # raises before anything is written
+        bonsai_operator = None
         if ifc_bridge.bonsai_file_for(props.ifc_path) is not None:
             path = props.ifc_path
+            bonsai_operator = ifc_bridge.bonsai_operator()
         else:
             path = str(input_file(props.ifc_path, "IFC file", core.IfcError))
-        gid, obj, where = ifc_bridge.record_detection(context.scene, path, detection)
+        self._pending = (context.scene, path, detection)
+        if bonsai_operator is not None:
+            # as Bonsai's own IFC operators: its execute runs _execute inside a transaction of
+            # Bonsai's undo history, so Blender's undo and redo take the entity out and put it
+            # back (through Bonsai's undo_post / redo_post handlers)
+            bonsai_operator.execute(self, context)
+        else:
+            self._execute(context)
+        gid, obj, where = self._result
         return f"recorded {obj.name} ({gid}) into {where}"
+
+    # Bonsai's transaction writes these on the operator (its tool.Ifc.Operator declares them)
+    transaction_key = ""
+    transaction_data = None
+
+    def _execute(self, context) -> None:
+        """The IFC edit itself (Bonsai's ``_execute`` convention)."""
+        self._result = ifc_bridge.record_detection(*self._pending)
 
 
 # -- wall, tags, rig, observers -------------------------------------------------------------------

@@ -802,6 +802,55 @@ def test_record_pipe_into_the_file_or_bonsai(scene, tmp_path, request):
     assert obj is not None and bonsai.tool.Ifc.get_entity(obj) == entity and obj[cv.IFC_FROM_BONSAI]
 
 
+def test_record_pipe_into_bonsai_is_seen_by_bonsais_undo_and_save(scene, bonsai, tmp_path):
+    """Blender's undo and redo (driven here as Blender drives them after an operator run from the
+    UI: an undo step pushed after it) take the recorded entity out of Bonsai's model and put it
+    back, through Bonsai's undo_post / redo_post handlers; Bonsai's save writes it."""
+    import shutil
+
+    import ifcopenshell
+    from bonsai.bim.ifc import IfcStore
+
+    model = tmp_path / "demo.ifc"
+    shutil.copy(SAMPLES / "demo_wall.ifc", model)
+    bonsai.load_project(str(model))
+    assert bpy.ops.mpar.import_ifc() == {"FINISHED"}
+    f = bonsai.tool.Ifc.get()
+    entities = len(list(f))
+    bpy.ops.ed.undo_push(message="before")
+    kw = dict(start_m=(0.5, 0.3, 2.0), end_m=(2.5, 0.3, 2.0), diameter_mm=40.0, confidence=0.8)
+    assert bpy.ops.mpar.record_pipe(**kw) == {"FINISHED"}
+    bpy.ops.ed.undo_push(message="Record Detected Pipe")
+    (obj,) = [o for o in tools.objects_with_role(bpy.context.scene, cv.ROLE_IFC) if "Detected" in o.name]
+    gid, name = obj[cv.IFC_GLOBAL_ID], obj.name
+    entity = f.by_guid(gid)
+    assert bonsai.tool.Ifc.get_object(entity) == obj and len(list(f)) > entities
+    # one step of Bonsai's history, MPAR's operator's, keyed in the scene
+    step = IfcStore.history[-1]
+    assert (
+        step["key"].endswith("MPAR_OT_record_pipe")
+        and bpy.context.scene.BIMProperties.last_transaction == step["key"]
+    )
+
+    assert bpy.ops.ed.undo() == {"FINISHED"}
+    with pytest.raises(RuntimeError):
+        f.by_guid(gid)  # Bonsai's undo took the entity (and what came with it) out
+    assert len(list(f)) == entities and name not in bpy.data.objects
+    assert IfcStore.future and not IfcStore.history
+    assert bpy.ops.ed.redo() == {"FINISHED"}
+    entity = f.by_guid(gid)  # and its redo put it back, linked to the object Blender restored
+    obj = bpy.data.objects[name]
+    assert bonsai.tool.Ifc.get_object(entity) == obj and bonsai.tool.Ifc.get_entity(obj) == entity
+    assert entity.Name == "Detected pipe"
+    bonsai.save_project()
+    assert ifcopenshell.open(str(model)).by_guid(gid).Name == "Detected pipe"
+    # undone again, Bonsai's save no longer writes it
+    assert bpy.ops.ed.undo() == {"FINISHED"}
+    bonsai.save_project()
+    with pytest.raises(RuntimeError):
+        ifcopenshell.open(str(model)).by_guid(gid)
+
+
 # -- long work shows progress; Simulate Rig renders what the worker registers ---------------------
 
 

@@ -1,19 +1,25 @@
-"""The stand-in's ``bonsai.tool``: ``Ifc``, with the behaviour of Bonsai's ``tool.Ifc`` (see
-the package docstring)."""
+"""The stand-in's ``bonsai.tool``: ``Ifc`` (with ``Ifc.Operator``) and ``Blender.get_bim_props``,
+behaving as Bonsai's (see the package docstring)."""
 
 from __future__ import annotations
 
+from ..bim.ifc import IfcStore
 
-class IfcStore:
-    file = None
-    path = ""
-    id_map: dict = {}
+__all__ = ["Blender", "Ifc", "IfcStore"]
+
+
+class Blender:
+    @classmethod
+    def get_bim_props(cls):
+        import bpy
+
+        return bpy.context.scene.BIMProperties
 
 
 class Ifc:
     @classmethod
     def get(cls):
-        return IfcStore.file
+        return IfcStore.get_file()
 
     @classmethod
     def set(cls, ifc) -> None:
@@ -27,7 +33,7 @@ class Ifc:
     def run(cls, command: str, **kwargs):
         import ifcopenshell.api
 
-        return ifcopenshell.api.run(command, IfcStore.file, **kwargs)
+        return ifcopenshell.api.run(command, IfcStore.get_file(), **kwargs)
 
     @classmethod
     def get_entity(cls, obj):
@@ -43,9 +49,26 @@ class Ifc:
 
     @classmethod
     def get_object(cls, element):
-        return IfcStore.id_map.get(element.id())
+        obj = IfcStore.id_map.get(element.id())
+        try:
+            return obj if obj is not None and obj.name is not None else None
+        except ReferenceError:  # removed from Blender (e.g. by its undo)
+            return None
 
     @classmethod
     def link(cls, element, obj) -> None:
-        IfcStore.id_map[element.id()] = obj
-        obj.BIMObjectProperties.ifc_definition_id = element.id()
+        IfcStore.link_element(element, obj)
+
+    class Operator:
+        """Operators that edit IFC data inherit this and implement ``_execute``; ``execute``
+        runs it inside a transaction of Bonsai's undo history (``IfcStore.execute_ifc_operator``)."""
+
+        transaction_key = ""
+        transaction_data = None
+
+        def execute(self, context):
+            IfcStore.execute_ifc_operator(self, context)
+            return {"FINISHED"}
+
+        def _execute(self, context) -> None:
+            raise NotImplementedError("IFC operator must implement _execute method.")
