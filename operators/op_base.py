@@ -99,7 +99,10 @@ def output_file(raw: str, what: str) -> Path:
 
 
 def output_dir(raw: str, what: str) -> Path:
-    """The folder ``raw`` for ``what``; refused when it (or a parent) is a file."""
+    """The folder ``raw`` for ``what``; refused when it (or a parent) is a file, and when it is
+    relative to an unsaved .blend (Blender resolves ``//`` against the working folder then)."""
+    if raw.startswith("//") and not bpy.data.filepath:
+        raise core.ConfigError(f"save the .blend first, or give an absolute path for the {what}")
     path = Path(bpy.path.abspath(raw))
     for p in (path, *path.parents):
         if p.exists():

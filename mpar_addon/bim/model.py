@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 import os
 import time
+import zipfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -307,8 +308,8 @@ def _check_step_complete(path: Path) -> None:
 def open_ifc(path: str | Path):
     """Open an IFC file with ifcopenshell; raise ``IfcError`` for anything unreadable.
 
-    Catches: a missing or empty file, a file that is not IFC, a truncated STEP file and an
-    unknown schema.  Returns the ``ifcopenshell.file``.
+    Catches: a missing or empty file, a file that is not IFC, a truncated STEP file, an
+    unknown schema, an ``.ifczip`` that is not a zip archive or holds no ``.ifc``.  Returns the ``ifcopenshell.file``.
     """
     ifcopenshell = _import_ifcopenshell()
     path = Path(path)
@@ -321,6 +322,10 @@ def open_ifc(path: str | Path):
         f = ifcopenshell.open(str(path))
     except ifcopenshell.SchemaError as e:
         raise IfcError(f"{path}: unknown IFC schema ({e})") from None
+    except zipfile.BadZipFile:  # ifcopenshell opens an .ifczip as a zip archive
+        raise IfcError(f"{path}: not a readable .ifczip (not a zip archive)") from None
+    except LookupError:  # an archive without an .ifc (or .ifcXML) inside
+        raise IfcError(f"{path}: the archive holds no .ifc file") from None
     except (ifcopenshell.Error, OSError, RuntimeError, ValueError) as e:
         raise IfcError(f"{path}: not a readable IFC file ({e})") from None
     if not hasattr(f, "by_type") or not len(f.by_type("IfcRoot")):

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import zipfile
 from pathlib import Path
 
 import cv2
@@ -337,6 +338,18 @@ BAD_INPUT = {
         {"filepath": "{tmp}/text.ifc"},
         r"text\.ifc: not a readable IFC file",
     ),
+    "import an .ifczip that is not a zip": (
+        None,
+        "import_ifc",
+        {"filepath": "{tmp}/text.ifczip"},
+        r"text\.ifczip: not a readable \.ifczip \(not a zip archive\)$",
+    ),
+    "import an .ifczip without an .ifc": (
+        None,
+        "import_ifc",
+        {"filepath": "{tmp}/readme.ifczip"},
+        r"readme\.ifczip: the archive holds no \.ifc file$",
+    ),
     "import an architecture model": (
         None,
         "import_ifc",
@@ -369,6 +382,12 @@ BAD_INPUT = {
         {"directory": "{tmp}/text.ifc"},
         r"text\.ifc is a file, not a folder",
     ),
+    "tag sheet beside an unsaved .blend": (
+        _grid,
+        "print_tag_sheet",
+        {"directory": "//sheets/"},
+        r"^save the \.blend first, or give an absolute path for the tag sheet folder$",
+    ),
     "scene export to a folder": (
         _grid,
         "export_scene",
@@ -387,6 +406,12 @@ BAD_INPUT = {
         {"directory": "{tmp}/text.ifc"},
         r"is a file, not a folder",
     ),
+    "rig frames beside an unsaved .blend": (
+        _grid_rig,
+        "simulate_rig",
+        {"directory": "//rig/"},
+        r"^save the \.blend first, or give an absolute path for the camera frame folder$",
+    ),
 }
 
 
@@ -398,6 +423,9 @@ def test_bad_input_is_one_report_line(scene, tmp_path, request, case):
         shared = request.getfixturevalue("shared_ifc")
     (tmp_path / "empty.ifc").write_bytes(b"")
     (tmp_path / "text.ifc").write_text("this is not STEP\n")
+    (tmp_path / "text.ifczip").write_text("this is not a zip\n")
+    with zipfile.ZipFile(tmp_path / "readme.ifczip", "w") as zf:
+        zf.writestr("readme.txt", "no model in here")
     if setup is not None:
         setup(scene, shared)
     kw = {k: v.format(tmp=tmp_path, ifc=shared) for k, v in kw.items()}
