@@ -6,6 +6,7 @@ from __future__ import annotations
 import tempfile
 from pathlib import Path
 
+import bcf.bcfxml
 import cv2
 import numpy as np
 import pytest
@@ -43,11 +44,12 @@ def _comparisons():
 
 
 def _read(path: Path) -> dict:
-    """title -> (labels, description, camera, selected guids, snapshot image) as read by the library."""
+    """title -> (labels, description, camera, selected guids, snapshot image) as read by the
+    library, through its version-agnostic loader (the one Bonsai's BCF panel opens files with)."""
     out = {}
-    with BcfXml.load(path) as bcf:
-        assert bcf.version.version_id == "2.1"
-        for handler in bcf.topics.values():
+    with bcf.bcfxml.load(path) as project:
+        assert project.version.version_id == "2.1"
+        for handler in project.topics.values():
             (vi,) = handler.viewpoints.values()
             cam = vi.visualization_info.perspective_camera
             img = (
@@ -123,8 +125,8 @@ def test_default_eye_and_no_overlay(tmp_path):
         # straight at the wall: the view direction is the wall's inward normal
         np.testing.assert_allclose(t["direction"], -WALL.normal, atol=1e-9)
     assert write_bcf(tmp_path / "none.bcf", [c for c in _comparisons() if c.status == "agrees"], WALL) == []
-    with BcfXml.load(tmp_path / "none.bcf") as bcf:
-        assert bcf.topics == {}
+    with bcf.bcfxml.load(tmp_path / "none.bcf") as project:
+        assert project.topics == {}
 
 
 def test_snapshot_shows_the_region(tmp_path):
@@ -248,6 +250,6 @@ def test_pipeline_scan_to_bcf(tmp_path):
     ]
     img = off["snapshot"]
     assert img.std() > 10  # the fused map and the detections, not an empty frame
-    with BcfXml.load(tmp_path / "scan.bcf") as bcf:
-        assert bcf.project.name == f"MPAR RF scan ({sim.spec.name})"
-        assert all(str(h.topic.creation_date).startswith("2024-03-01T08:00") for h in bcf.topics.values())
+    with bcf.bcfxml.load(tmp_path / "scan.bcf") as project:
+        assert project.project.name == f"MPAR RF scan ({sim.spec.name})"
+        assert all(str(h.topic.creation_date).startswith("2024-03-01T08:00") for h in project.topics.values())
