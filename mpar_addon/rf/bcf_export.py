@@ -45,6 +45,7 @@ __all__ = [
     "write_bcf",
     "export_pipeline_bcf",
     "guids_from_records",
+    "is_ifc_guid",
 ]
 
 #: The comparison statuses that become a topic.
@@ -77,7 +78,7 @@ class Disagreement:
             face, at its depth behind it (z = -depth; 0 when the depth is unknown).
         items_mm: the polylines (each ``(N, 2)`` wall mm) of the detection and / or the element.
         guids: the selected components' IFC GlobalIds (the element's; the written-back
-            detection's), possibly empty.
+            detection's), possibly empty; a guid that is not an IFC GlobalId is left out.
         key: a stable text naming the disagreement (status, detection id, element): the topic's
             GUID derives from it.
     """
@@ -120,6 +121,14 @@ def _polyline_midpoint(points: np.ndarray) -> np.ndarray:
     return points[-1].copy()
 
 
+_GUID_CHARS = frozenset("0123456789ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz_$")
+
+
+def is_ifc_guid(text: str | None) -> bool:
+    """An IFC GlobalId: 22 characters of IFC's base-64 alphabet (what BCF's ``IfcGuid`` takes)."""
+    return bool(text) and len(text) == 22 and set(text) <= _GUID_CHARS
+
+
 def disagreements(
     comparisons: list[Comparison], detection_guids: dict[str, str] | None = None
 ) -> list[Disagreement]:
@@ -138,13 +147,15 @@ def disagreements(
             continue
         det, el = c.detection, c.element
         items, guids = [], []
+        # only real GlobalIds are selected: a BCF tool refuses any other IfcGuid (the
+        # description still names the element's)
         if el is not None:
             items.append(el.points_2d)
-            if el.guid:
+            if is_ifc_guid(el.guid):
                 guids.append(el.guid)
         if det is not None:
             items.append(det.points_mm)
-            if detection_guids.get(det.id):
+            if is_ifc_guid(detection_guids.get(det.id)):
                 guids.append(detection_guids[det.id])
         if c.status == "missing":
             depth = el.depth_mm if el.depth_mm is not None else float("nan")

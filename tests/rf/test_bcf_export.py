@@ -18,6 +18,7 @@ from mpar_addon.rf.bcf_export import (
     disagreements,
     export_pipeline_bcf,
     guids_from_records,
+    is_ifc_guid,
     viewpoint_camera,
     write_bcf,
 )
@@ -146,6 +147,16 @@ def test_snapshot_shows_the_region(tmp_path):
     assert abs(np.median(ys) - s * (y1 - 200.0)) < 3 and abs(xs.min() - s * (0.0 - x0)) < 6
     yellow = (img[..., 1] > 200) & (img[..., 2] > 200) & (img[..., 0] < 60)
     assert yellow.sum() > 200  # the topic's items framed
+
+
+def test_only_real_globalids_are_selected(tmp_path):
+    assert is_ifc_guid("0heat00000000000000000") and is_ifc_guid("3cUkl32yn9qRSPvBJVyW$_")
+    assert not is_ifc_guid("design-water") and not is_ifc_guid(None) and not is_ifc_guid("0" * 23)
+    el = DesignedElement("conduit", np.array([[0.0, 0.0, -30.0], [400.0, 0.0, -30.0]]), guid="design-conduit")
+    (d,) = write_bcf(tmp_path / "a.bcf", compare_with_design([], [el]), WALL)
+    assert d.guids == ()
+    (t,) = _read(tmp_path / "a.bcf").values()
+    assert t["selected"] == [] and "GlobalId design-conduit" in t["description"]
 
 
 def test_viewpoint_camera_checks():
