@@ -256,6 +256,21 @@ def test_bad_files_raise_ifc_error(tmp_path, content, message):
         load_model(path)
 
 
+def test_bad_ifczip_raises_ifc_error(tmp_path):
+    import zipfile
+
+    (tmp_path / "text.ifczip").write_text("not a zip\n")
+    with pytest.raises(IfcError, match=r"text\.ifczip: not a readable \.ifczip \(not a zip archive\)$"):
+        open_ifc(tmp_path / "text.ifczip")
+    with zipfile.ZipFile(tmp_path / "readme.ifczip", "w") as zf:
+        zf.writestr("readme.txt", "no model")
+    with pytest.raises(IfcError, match=r"readme\.ifczip: the archive holds no \.ifc file$"):
+        load_model(tmp_path / "readme.ifczip")
+    with zipfile.ZipFile(tmp_path / "demo.ifczip", "w") as zf:
+        zf.write(DEMO, "demo.ifc")
+    assert len(open_ifc(tmp_path / "demo.ifczip").by_type("IfcWall")) == 1
+
+
 def test_missing_file():
     with pytest.raises(IfcError, match="not found"):
         open_ifc("/nonexistent/model.ifc")
