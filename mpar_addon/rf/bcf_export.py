@@ -1,4 +1,4 @@
-"""Scan-versus-design disagreements as BCF topics (BCF 2.1, through IfcOpenShell's ``bcf`` library).
+"""Scan-versus-design disagreements as BCF topics (BCF 2.1 or 3.0, through IfcOpenShell's ``bcf`` library).
 
 Each :class:`~mpar_addon.rf.design.Comparison` that is ``missing``, ``offset`` or ``unexpected``
 becomes one topic: a title and description with the figures, labels (the status, ``MPAR scan``),
@@ -296,8 +296,9 @@ def write_bcf(
     author: str = "MPAR",
     model_path: str | None = None,
     scan_time_utc: str | None = None,
+    version: str = "2.1",
 ) -> list[Disagreement]:
-    """Write the disagreements of ``comparisons`` as a BCF 2.1 file (``.bcf`` / ``.bcfzip``).
+    """Write the disagreements of ``comparisons`` as a BCF file (``.bcf`` / ``.bcfzip``).
 
     Args:
         path: the BCF file, replaced atomically.
@@ -312,23 +313,32 @@ def write_bcf(
         project_name, author: the BCF project's name, the topics' author.
         model_path: the IFC model the GlobalIds refer to, named in each topic's header.
         scan_time_utc: ISO time of the scan (``...Z``), the topics' creation date; ``None``: now.
+        version: ``"2.1"`` (read by every BCF tool) or ``"3.0"`` (with its extensions: the
+            topic type, status and labels used).
 
     Returns:
         the disagreements written, one per topic, in topic order (none: a file without topics).
 
     Raises:
-        ConfigError: ``path`` does not end in ``.bcf`` / ``.bcfzip``.
+        ConfigError: ``path`` does not end in ``.bcf`` / ``.bcfzip``; an unknown ``version``.
         ScanError: the target folder cannot be written (nothing is written), or the library
             is missing.
     """
     path = Path(path)
+    if version not in ("2.1", "3.0"):
+        raise ConfigError(f"BCF version must be 2.1 or 3.0, got {version!r}")
     _check_target(path)
+    v3 = version == "3.0"
     try:
-        import bcf.v2.model as mdl
-        from bcf.v2.bcfxml import BcfXml
-        from bcf.v2.topic import TopicHandler
-        from bcf.v2.visinfo import VisualizationInfoHandler, build_camera_from_vectors, build_components
+        import importlib
+
         from xsdata.models.datatype import XmlDateTime
+
+        pkg = "bcf.v3" if v3 else "bcf.v2"
+        mdl = importlib.import_module(f"{pkg}.model")
+        BcfXml = importlib.import_module(f"{pkg}.bcfxml").BcfXml
+        TopicHandler = importlib.import_module(f"{pkg}.topic").TopicHandler
+        visinfo = importlib.import_module(f"{pkg}.visinfo")
     except ImportError as e:
         raise ScanError(f"BCF export needs the bcf-client package ({e})") from None
     eye = None if eye_wall_mm is None else np.asarray(eye_wall_mm, np.float64).reshape(-1)
@@ -344,17 +354,28 @@ def write_bcf(
     found = disagreements(comparisons, detection_guids)
     project = BcfXml.create_new(project_name)
     project.project_info.project.project_id = str(uuid.uuid5(_NAMESPACE, f"project|{project_name}"))
+    if v3:  # 3.0 declares the topic types, statuses and labels a file uses
+        project.extensions = mdl.Extensions(
+            topic_types=mdl.ExtensionsTopicTypes(topic_type=["Issue"]),
+            topic_statuses=mdl.ExtensionsTopicStatuses(topic_status=["Open"]),
+            topic_labels=mdl.ExtensionsTopicLabels(topic_label=[*DISAGREEMENTS, "MPAR scan"]),
+            users=mdl.ExtensionsUsers(user=[author]),
+        )
     for i, d in enumerate(found):
         guid = str(uuid.uuid5(_NAMESPACE, f"{project_name}|{d.key}"))
+        labels = [d.status, "MPAR scan"]
         topic = mdl.Topic(
             guid=guid, title=d.title, description=d.description, creation_author=author,
-            creation_date=created, topic_type="Issue", topic_status="Open",
-            labels=[d.status, "MPAR scan"], index=i + 1,
+            creation_date=created, topic_type="Issue", topic_status="Open", index=i + 1,
+            labels=mdl.TopicLabels(label=labels) if v3 else labels,
         )  # fmt: skip
         header = None
         if model_path:
-            header = mdl.Header(
-                file=[mdl.HeaderFile(filename=Path(model_path).name, reference=str(model_path))]
+            name, ref = Path(model_path).name, str(model_path)
+            header = (
+                mdl.Header(files=mdl.HeaderFiles(file=[mdl.File(filename=name, reference=ref)]))
+                if v3
+                else mdl.Header(file=[mdl.HeaderFile(filename=name, reference=ref)])
             )
         handler = TopicHandler(topic_dir=Path(guid))
         handler.markup = mdl.Markup(header=header, topic=topic)
@@ -363,7 +384,7 @@ def write_bcf(
             eye if eye is not None else np.array([d.target_mm[0], d.target_mm[1], DEFAULT_EYE_DISTANCE_MM])
         )
         pos, direction, up, fov = viewpoint_camera(wall_frame, topic_eye, d.target_mm)
-        components = build_components(*d.guids)
+        components = visinfo.build_components(*d.guids)
         for comp in components.selection.component:
             comp.originating_system = "MPAR"
         if not d.guids:  # nothing in the model to select (an unexpected find not written back)
@@ -371,13 +392,19 @@ def write_bcf(
         info = mdl.VisualizationInfo(
             guid=str(uuid.uuid5(_NAMESPACE, f"{guid}|viewpoint")),
             components=components,
-            perspective_camera=build_camera_from_vectors(pos.tolist(), direction.tolist(), up.tolist()),
+            perspective_camera=visinfo.build_camera_from_vectors(
+                pos.tolist(), direction.tolist(), up.tolist()
+            ),
         )
         info.perspective_camera.field_of_view = fov
+        if v3:  # 3.0 also says the picture's shape
+            info.perspective_camera.aspect_ratio = _SNAPSHOT_SIZE_PX[0] / _SNAPSHOT_SIZE_PX[1]
         ok, png = cv2.imencode(".png", render_snapshot(overlay, d))
         if not ok:
             raise ScanError(f"snapshot of {d.title!r} cannot be encoded")
-        handler.add_visinfo_handler(VisualizationInfoHandler(info, snapshot=png.tobytes()), "snapshot.png")
+        handler.add_visinfo_handler(
+            visinfo.VisualizationInfoHandler(info, snapshot=png.tobytes()), "snapshot.png"
+        )
     try:
         atomic_write(path, lambda tmp: project.save(tmp))
     except OSError as e:
@@ -399,6 +426,7 @@ def export_pipeline_bcf(
     eye_wall_mm=None,
     detection_guids: dict[str, str] | None = None,
     model_path: str | None = None,
+    version: str = "2.1",
 ) -> list[Disagreement]:
     """:func:`write_bcf` of a :class:`~mpar_addon.rf.pipeline.ScanPipeline`: its comparisons
     (full detection pass), its overlay as the snapshots' wall, its sensor in the project name,
@@ -413,4 +441,5 @@ def export_pipeline_bcf(
         project_name=f"MPAR RF scan ({pipeline.spec.name})",
         model_path=model_path,
         scan_time_utc=pipeline.scan_time_utc(),
+        version=version,
     )

@@ -44,12 +44,12 @@ def _comparisons():
     return compare_with_design([det_ok, det_off, det_new], design, scanned)
 
 
-def _read(path: Path) -> dict:
+def _read(path: Path, version: str = "2.1") -> dict:
     """title -> (labels, description, camera, selected guids, snapshot image) as read by the
     library, through its version-agnostic loader (the one Bonsai's BCF panel opens files with)."""
     out = {}
     with bcf.bcfxml.load(path) as project:
-        assert project.version.version_id == "2.1"
+        assert project.version.version_id == version
         for handler in project.topics.values():
             (vi,) = handler.viewpoints.values()
             cam = vi.visualization_info.perspective_camera
@@ -58,7 +58,7 @@ def _read(path: Path) -> dict:
             )
             out[handler.topic.title] = {
                 "guid": handler.guid,
-                "labels": list(handler.topic.labels),
+                "labels": list(handler.topic.labels.label if version == "3.0" else handler.topic.labels),
                 "description": handler.topic.description,
                 "position": np.array(
                     [cam.camera_view_point.x, cam.camera_view_point.y, cam.camera_view_point.z]
@@ -70,19 +70,24 @@ def _read(path: Path) -> dict:
                 "fov": cam.field_of_view,
                 "selected": vi.get_selected_guids() or [],
                 "snapshot": img,
-                "header": handler.header,
+                "model": (
+                    (handler.header.files.file if version == "3.0" else handler.header.file)[0].filename
+                    if handler.header
+                    else None
+                ),
             }
     return out
 
 
-def test_topics_read_back(tmp_path):
+@pytest.mark.parametrize("version", ["2.1", "3.0"])
+def test_topics_read_back(tmp_path, version):
     path = tmp_path / "issues.bcf"
     written = write_bcf(
         path, _comparisons(), WALL, eye_wall_mm=EYE, detection_guids={"L2": "0scanL2000000000000000"},
-        model_path="model.ifc", scan_time_utc="2024-03-01T08:00:00Z",
+        model_path="model.ifc", scan_time_utc="2024-03-01T08:00:00Z", version=version,
     )  # fmt: skip
     assert [d.status for d in written] == ["offset", "unexpected", "missing"]
-    topics = _read(path)
+    topics = _read(path, version)
     assert sorted(topics) == [
         "Missing: gone",
         "Offset: heating, 40 mm from its design",
@@ -94,7 +99,7 @@ def test_topics_read_back(tmp_path):
     assert "5 mm deeper than designed" in off["description"]
     assert topics["Missing: gone"]["selected"] == ["0gone00000000000000000"]
     assert topics["Unexpected: a 424 mm run at depth 40 mm (L3)"]["selected"] == []
-    assert off["header"].file[0].filename == "model.ifc"
+    assert off["model"] == "model.ifc"
     # the camera: at the observer's eye (world m), looking at the disagreement at its depth
     eye_world = WALL.to_world_m(EYE[None])[0]
     for title, t in topics.items():
@@ -111,8 +116,15 @@ def test_topics_read_back(tmp_path):
     assert d_off.target_mm[2] == pytest.approx(-50.0)  # the detection's depth behind the face
     # the same disagreements give the same topics again (a BCF tool updates them)
     again = tmp_path / "again.bcf"
-    write_bcf(again, _comparisons(), WALL, eye_wall_mm=EYE)
-    assert {t["guid"] for t in _read(again).values()} == {t["guid"] for t in topics.values()}
+    write_bcf(again, _comparisons(), WALL, eye_wall_mm=EYE, version=version)
+    assert {t["guid"] for t in _read(again, version).values()} == {t["guid"] for t in topics.values()}
+    if version == "3.0":  # the extensions declare what the topics use
+        with bcf.bcfxml.load(path) as project:
+            ext = project.extensions
+            assert ext.topic_types.topic_type == ["Issue"] and "missing" in ext.topic_labels.topic_label
+            (t,) = [h for h in project.topics.values() if h.topic.title.startswith("Missing")]
+            (vi,) = t.viewpoints.values()
+            assert vi.visualization_info.perspective_camera.aspect_ratio == pytest.approx(4 / 3)
 
 
 def test_default_eye_and_no_overlay(tmp_path):
@@ -176,6 +188,8 @@ def test_bad_targets_write_nothing(tmp_path, monkeypatch):
     assert "\n" not in str(e.value) and "Traceback" not in str(e.value)
     with pytest.raises(ConfigError, match="must end in .bcf"):
         write_bcf(tmp_path / "issues.txt", comps, WALL)
+    with pytest.raises(ConfigError, match="BCF version must be 2.1 or 3.0, got '2.0'"):
+        write_bcf(tmp_path / "issues.bcf", comps, WALL, version="2.0")
     (tmp_path / "d.bcf").mkdir()
     with pytest.raises(ScanError, match="is a folder"):
         write_bcf(tmp_path / "d.bcf", comps, WALL)
