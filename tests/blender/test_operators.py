@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import zipfile
 from pathlib import Path
 
 import cv2
@@ -337,6 +338,18 @@ BAD_INPUT = {
         {"filepath": "{tmp}/text.ifc"},
         r"text\.ifc: not a readable IFC file",
     ),
+    "import an .ifczip that is not a zip": (
+        None,
+        "import_ifc",
+        {"filepath": "{tmp}/text.ifczip"},
+        r"text\.ifczip: not a readable \.ifczip \(not a zip archive\)$",
+    ),
+    "import an .ifczip without an .ifc": (
+        None,
+        "import_ifc",
+        {"filepath": "{tmp}/readme.ifczip"},
+        r"readme\.ifczip: the archive holds no \.ifc file$",
+    ),
     "import an architecture model": (
         None,
         "import_ifc",
@@ -369,6 +382,12 @@ BAD_INPUT = {
         {"directory": "{tmp}/text.ifc"},
         r"text\.ifc is a file, not a folder",
     ),
+    "tag sheet beside an unsaved .blend": (
+        _grid,
+        "print_tag_sheet",
+        {"directory": "//sheets/"},
+        r"^save the \.blend first, or give an absolute path for the tag sheet folder$",
+    ),
     "scene export to a folder": (
         _grid,
         "export_scene",
@@ -387,6 +406,12 @@ BAD_INPUT = {
         {"directory": "{tmp}/text.ifc"},
         r"is a file, not a folder",
     ),
+    "rig frames beside an unsaved .blend": (
+        _grid_rig,
+        "simulate_rig",
+        {"directory": "//rig/"},
+        r"^save the \.blend first, or give an absolute path for the camera frame folder$",
+    ),
 }
 
 
@@ -398,6 +423,9 @@ def test_bad_input_is_one_report_line(scene, tmp_path, request, case):
         shared = request.getfixturevalue("shared_ifc")
     (tmp_path / "empty.ifc").write_bytes(b"")
     (tmp_path / "text.ifc").write_text("this is not STEP\n")
+    (tmp_path / "text.ifczip").write_text("this is not a zip\n")
+    with zipfile.ZipFile(tmp_path / "readme.ifczip", "w") as zf:
+        zf.writestr("readme.txt", "no model in here")
     if setup is not None:
         setup(scene, shared)
     kw = {k: v.format(tmp=tmp_path, ifc=shared) for k, v in kw.items()}
@@ -800,6 +828,55 @@ def test_record_pipe_into_the_file_or_bonsai(scene, tmp_path, request):
     (entity,) = in_memory_only
     obj = bonsai.tool.Ifc.get_object(entity)
     assert obj is not None and bonsai.tool.Ifc.get_entity(obj) == entity and obj[cv.IFC_FROM_BONSAI]
+
+
+def test_record_pipe_into_bonsai_is_seen_by_bonsais_undo_and_save(scene, bonsai, tmp_path):
+    """Blender's undo and redo (driven here as Blender drives them after an operator run from the
+    UI: an undo step pushed after it) take the recorded entity out of Bonsai's model and put it
+    back, through Bonsai's undo_post / redo_post handlers; Bonsai's save writes it."""
+    import shutil
+
+    import ifcopenshell
+    from bonsai.bim.ifc import IfcStore
+
+    model = tmp_path / "demo.ifc"
+    shutil.copy(SAMPLES / "demo_wall.ifc", model)
+    bonsai.load_project(str(model))
+    assert bpy.ops.mpar.import_ifc() == {"FINISHED"}
+    f = bonsai.tool.Ifc.get()
+    entities = len(list(f))
+    bpy.ops.ed.undo_push(message="before")
+    kw = dict(start_m=(0.5, 0.3, 2.0), end_m=(2.5, 0.3, 2.0), diameter_mm=40.0, confidence=0.8)
+    assert bpy.ops.mpar.record_pipe(**kw) == {"FINISHED"}
+    bpy.ops.ed.undo_push(message="Record Detected Pipe")
+    (obj,) = [o for o in tools.objects_with_role(bpy.context.scene, cv.ROLE_IFC) if "Detected" in o.name]
+    gid, name = obj[cv.IFC_GLOBAL_ID], obj.name
+    entity = f.by_guid(gid)
+    assert bonsai.tool.Ifc.get_object(entity) == obj and len(list(f)) > entities
+    # one step of Bonsai's history, MPAR's operator's, keyed in the scene
+    step = IfcStore.history[-1]
+    assert (
+        step["key"].endswith("MPAR_OT_record_pipe")
+        and bpy.context.scene.BIMProperties.last_transaction == step["key"]
+    )
+
+    assert bpy.ops.ed.undo() == {"FINISHED"}
+    with pytest.raises(RuntimeError):
+        f.by_guid(gid)  # Bonsai's undo took the entity (and what came with it) out
+    assert len(list(f)) == entities and name not in bpy.data.objects
+    assert IfcStore.future and not IfcStore.history
+    assert bpy.ops.ed.redo() == {"FINISHED"}
+    entity = f.by_guid(gid)  # and its redo put it back, linked to the object Blender restored
+    obj = bpy.data.objects[name]
+    assert bonsai.tool.Ifc.get_object(entity) == obj and bonsai.tool.Ifc.get_entity(obj) == entity
+    assert entity.Name == "Detected pipe"
+    bonsai.save_project()
+    assert ifcopenshell.open(str(model)).by_guid(gid).Name == "Detected pipe"
+    # undone again, Bonsai's save no longer writes it
+    assert bpy.ops.ed.undo() == {"FINISHED"}
+    bonsai.save_project()
+    with pytest.raises(RuntimeError):
+        ifcopenshell.open(str(model)).by_guid(gid)
 
 
 # -- long work shows progress; Simulate Rig renders what the worker registers ---------------------
