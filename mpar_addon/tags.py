@@ -35,12 +35,17 @@ CELLS_BLACK = 8
 
 @dataclass(frozen=True)
 class Tag:
-    """One printed tag: ``id``, black-square edge ``size_mm``, ``center_mm`` (x, y), ``rotation_deg``."""
+    """One printed tag: ``id``, black-square edge ``size_mm``, ``center_mm`` (x, y), ``rotation_deg``.
+
+    ``surface``: the name of the surface it is printed on (:mod:`mpar_addon.surfaces`; its
+    centre is then in that surface's mm), ``""`` for the main wall.
+    """
 
     id: int
     size_mm: float
     center_mm: tuple[float, float]
     rotation_deg: float = 0.0
+    surface: str = ""
 
     def corners_mm(self) -> np.ndarray:
         """``(4, 2)`` float64 wall mm, OpenCV corner order (TL, TR, BR, BL of the tag image)."""
@@ -66,12 +71,15 @@ class Tag:
         return rot @ local
 
     def to_dict(self) -> dict:
-        return {
+        d = {
             "id": self.id,
             "size_mm": self.size_mm,
             "center_mm": list(self.center_mm),
             "rotation_deg": self.rotation_deg,
         }
+        if self.surface:
+            d["surface"] = self.surface
+        return d
 
 
 @dataclass
@@ -90,6 +98,14 @@ class TagLayout:
 
     def ids(self) -> list[int]:
         return [t.id for t in self.tags]
+
+    def surface_names(self) -> set[str]:
+        """The surfaces the tags lie on (``""``: the main wall)."""
+        return {t.surface for t in self.tags}
+
+    def on_surface(self, name: str = "") -> TagLayout:
+        """The tags on one surface (``""``: the main wall, what a single-plane fit may use)."""
+        return TagLayout([t for t in self.tags if t.surface == name], self.family)
 
     def corners_by_id(self) -> dict[int, np.ndarray]:
         """``{id: (4, 2) corners in wall mm}``, computed once per set of tags (read-only arrays)."""
@@ -156,12 +172,16 @@ class TagLayout:
                 centre = t["center_mm"]
                 if len(centre) != 2:
                     raise ConfigError(f"tag {i}: center_mm must be [x, y]")
+                surface = t.get("surface", "")
+                if not isinstance(surface, str):
+                    raise ConfigError(f"tag {i}: surface must be a surface's name (a string)")
                 tags.append(
                     Tag(
                         int(t["id"]),
                         float(t["size_mm"]),
                         (float(centre[0]), float(centre[1])),
                         float(t.get("rotation_deg", 0.0)),
+                        surface,
                     )
                 )
             except KeyError as e:
@@ -223,7 +243,9 @@ def quiet_zone_mm(tag: Tag) -> float:
 
 
 def _grown(tag: Tag, margin_mm: float) -> np.ndarray:
-    return Tag(tag.id, tag.size_mm + 2.0 * margin_mm, tag.center_mm, tag.rotation_deg).corners_mm()
+    return Tag(
+        tag.id, tag.size_mm + 2.0 * margin_mm, tag.center_mm, tag.rotation_deg, tag.surface
+    ).corners_mm()
 
 
 def overlapping_pairs(layout: TagLayout) -> list[tuple[int, int]]:
@@ -231,6 +253,10 @@ def overlapping_pairs(layout: TagLayout) -> list[tuple[int, int]]:
     the other's square or quiet zone (:func:`quiet_zone_mm`) with a positive area: printed
     that way, neither is detected reliably.  Quiet zones may share the same white paper."""
     tags = sorted(layout.tags, key=lambda t: t.id)
+    if len({t.surface for t in tags}) > 1:  # tags on different surfaces never share paper
+        return sorted(
+            p for name in {t.surface for t in tags} for p in overlapping_pairs(layout.on_surface(name))
+        )
     if not tags:
         return []
     # Cheap reject first: centres further apart than both tags' outer radii cannot touch.

@@ -150,14 +150,7 @@ class SimRig:
                 flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_TRANSPARENT,
             )  # fmt: skip
 
-        pw, ph = self.rig.projector.size
-        if projector_frame is None:
-            projector_frame = np.zeros((ph, pw, 3), np.uint8)
-        if projector_frame.shape != (ph, pw, 3) or projector_frame.dtype != np.uint8:
-            raise ValueError(
-                f"projector_frame must be ({ph}, {pw}, 3) uint8, got {projector_frame.shape} {projector_frame.dtype}"
-            )
-        proj_lin = cv2.LUT(projector_frame, np.repeat(self._proj_lut[..., None], 3, axis=2))
+        proj_lin = self._projector_linear(projector_frame)
         camhi_from_projector = camhi_from_wall @ np.linalg.inv(truth.projector_from_wall)
         light = cv2.warpPerspective(
             proj_lin,
@@ -170,6 +163,23 @@ class SimRig:
         light *= np.float32(self.projector_gain)
         light += np.float32(self.ambient)
         light *= albedo[..., None]
+        return self._expose(light)
+
+    def _projector_linear(self, projector_frame: np.ndarray | None) -> np.ndarray:
+        """The projector frame (``(H, W, 3)`` uint8, ``None``: black) in linear light, float32."""
+        pw, ph = self.rig.projector.size
+        if projector_frame is None:
+            projector_frame = np.zeros((ph, pw, 3), np.uint8)
+        if projector_frame.shape != (ph, pw, 3) or projector_frame.dtype != np.uint8:
+            raise ValueError(
+                f"projector_frame must be ({ph}, {pw}, 3) uint8, got {projector_frame.shape} {projector_frame.dtype}"
+            )
+        return cv2.LUT(projector_frame, np.repeat(self._proj_lut[..., None], 3, axis=2))
+
+    def _expose(self, light: np.ndarray) -> np.ndarray:
+        """Supersampled linear radiance ``(H*s, W*s, 3)`` float32 -> the camera's 8-bit frame
+        (area-averaged, lens distortion, blur, gamma, noise)."""
+        cam = self.rig.camera
         radiance = cv2.resize(light, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
         if self._dist_maps is not None:
             radiance = cv2.remap(
