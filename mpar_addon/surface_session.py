@@ -32,11 +32,11 @@ import cv2
 import numpy as np
 
 from .errors import ConfigError, GeometryError
-from .overlay import Overlay, compile_overlay, rasterize
+from .overlay import Overlay, Polyline, compile_overlay, rasterize
 from .registration import Detections, TagDetector
 from .rig import Intrinsics, invert_rigid, lens_distortion, rigid, undistort_px
 from .session_config import SessionConfig
-from .surfaces import Surface, device_px_from_surface, surface_id_map, tag_corners_room_mm
+from .surfaces import Surface, device_px_from_surface, surface_labels, tag_corners_room_mm
 from .tags import TagLayout
 
 __all__ = [
@@ -170,6 +170,10 @@ def estimate_camera_pose(
 # Drawing on several surfaces
 
 
+#: solid polylines are drawn in pieces at most this long (mm), each with its own width in pixels
+PIECE_MM = 150.0
+
+
 class SurfaceRenderer:
     """Draws per-surface content into projector frames of ``size = (width, height)``.
 
@@ -190,6 +194,7 @@ class SurfaceRenderer:
             raise ConfigError(f"projector size must be positive, got {size}")
         self.size = (w, h)
         self._canvas = np.zeros((h, w, 3), np.uint8)
+        self._pieces_cache: dict[int, tuple[Overlay, Overlay]] = {}
         # each dark polygon on the surface whose plane holds it (within 5 mm), in its mm
         self._dark_mm: list[list[np.ndarray]] = [[] for _ in self.surfaces]
         for poly in dark_room_mm:
@@ -200,6 +205,34 @@ class SurfaceRenderer:
                 local = s.to_surface_mm(p)
                 if np.abs(local[:, 2]).max() < 5.0:
                     self._dark_mm[i].append(local[:, :2])
+
+    def _pieces(self, content: Overlay) -> Overlay:
+        """``content`` with solid polylines cut into pieces of at most :data:`PIECE_MM`: a line's
+        width in pixels is set once per polyline (at its centre), and on a surface seen at an
+        angle it must follow the perspective, or a line crossing an edge would change width there
+        (cached per overlay object)."""
+        key = id(content)
+        hit = self._pieces_cache.get(key)
+        if hit is not None and hit[0] is content:
+            return hit[1]
+        prims = []
+        for p in content.primitives:
+            if not isinstance(p, Polyline) or p.dashed:
+                prims.append(p)
+                continue
+            pts = np.vstack([p.points_mm, p.points_mm[:1]]) if p.closed else p.points_mm
+            dense = [pts[:1]]
+            for a, b in zip(pts[:-1], pts[1:], strict=True):
+                n = max(1, int(math.ceil(np.linalg.norm(b - a) / PIECE_MM)))
+                dense.append(a + (b - a) * (np.arange(1, n + 1)[:, None] / n))
+            dense = np.vstack(dense)
+            for i in range(len(dense) - 1):
+                prims.append(Polyline(dense[i : i + 2], p.color, p.width_mm, False, False, p.layer))
+        out = Overlay(prims, content.name)
+        if len(self._pieces_cache) > 64:
+            self._pieces_cache.clear()
+        self._pieces_cache[key] = (content, out)
+        return out
 
     def render(
         self,
@@ -221,20 +254,20 @@ class SurfaceRenderer:
             )
         frame = np.zeros((h, w, 3), np.uint8) if out is None else out
         frame[:] = 0
-        ids = surface_id_map(projector, projector3d_from_room3d, self.surfaces)
+        labels = surface_labels(projector, projector3d_from_room3d, self.surfaces)
         canvas = self._canvas
         for i, s in enumerate(self.surfaces):
             content = contents.get(s.name)
             if content is None or not content.primitives:
                 continue
-            sel = ids == i
-            if not sel.any():
-                continue
             m = device_px_from_surface(projector, projector3d_from_room3d, s)
-            ops = compile_overlay(content, m, self.size)
+            ops = compile_overlay(self._pieces(content), m, self.size)
             if not ops:
                 continue
-            canvas[:] = 0
+            boxes = np.array([op.bbox for op in ops])
+            x0, y0 = boxes[:, :2].min(axis=0)
+            x1, y1 = boxes[:, 2:].max(axis=0)
+            canvas[y0:y1, x0:x1] = 0  # every op draws inside its box
             rasterize(ops, canvas)
             for q in self._dark_mm[i]:
                 hom = q @ m[:, :2].T + m[:, 2]
@@ -248,7 +281,9 @@ class SurfaceRenderer:
                             cv2.LINE_8,
                             4,
                         )
-            np.copyto(frame, canvas, where=sel[..., None])
+            mask = cv2.compare(labels[y0:y1, x0:x1], i + 1, cv2.CMP_EQ)
+            cv2.copyTo(canvas[y0:y1, x0:x1], mask, frame[y0:y1, x0:x1])
+        ids = labels.astype(np.int16) - 1
         return frame, ids
 
 
@@ -350,7 +385,15 @@ class SurfaceSession:
         if unknown:
             raise ConfigError(f"content for surface {unknown[0]!r}, which is not in the surface list")
         self.contents = dict(contents)
-        self._surface_of_tag = {t.id: t.surface for t in layout.tags}
+        # the name each tag's surface goes by in diagnostics (a main-wall tag: the surface holding it)
+        self._surface_of_tag = {}
+        for t in layout.tags:
+            on = [
+                s.name
+                for s in self.surfaces
+                if np.abs(s.to_surface_mm(self._corners_room[t.id])[:, 2]).max() < 5.0
+            ]
+            self._surface_of_tag[t.id] = t.surface or (on[0] if on else "main wall")
         self.set_calibration(calibration)
         dark = []
         for t in layout.tags:  # each tag's square grown by its quiet zone and a little more
@@ -429,7 +472,7 @@ class SurfaceSession:
             frame = self._frame
             frame[:] = 0
         t3 = time.perf_counter()
-        seen = sorted({self._surface_of_tag[i] or "" for i in (fit.ids_used if fit else [])})
+        seen = sorted({self._surface_of_tag[i] for i in (fit.ids_used if fit else [])})
         diag = SurfaceDiagnostics(
             state=state,
             camera3d_from_room3d=None if pose is None else pose.copy(),

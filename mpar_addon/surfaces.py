@@ -39,6 +39,7 @@ __all__ = [
     "main_wall",
     "tag_corners_room_mm",
     "device_px_from_surface",
+    "surface_labels",
     "surface_id_map",
     "cast_rays",
     "landing_errors_mm",
@@ -387,19 +388,84 @@ def _clip_rect(poly: np.ndarray, x0: float, y0: float, x1: float, y1: float) -> 
     return poly
 
 
-def _polygon_mask(k: np.ndarray, size: tuple[int, int], poly_device_mm: np.ndarray) -> np.ndarray:
-    """``(H, W)`` uint8, 255 where the pixel centre lies inside the polygon's image."""
+def _polygon_px_fixed(k: np.ndarray, size: tuple[int, int], poly_device_mm: np.ndarray) -> np.ndarray | None:
+    """The polygon's image as fillPoly's 4-bit fixed-point ``(K, 1, 2)`` int32 points (clipped to
+    just in front of the device and to a generous box around the picture), or ``None``."""
     w, h = size
-    mask = np.zeros((h, w), np.uint8)
     front = _clip_near(poly_device_mm, _NEAR_MM)
     if len(front) < 3:
-        return mask
+        return None
     px = front[:, :2] / front[:, 2:] * [k[0, 0], k[1, 1]] + [k[0, 2], k[1, 2]]
     px = _clip_rect(px, -2.0 * w, -2.0 * h, 3.0 * w, 3.0 * h)  # keeps fixed-point drawing in range
     if len(px) < 3:
-        return mask
-    cv2.fillPoly(mask, [np.round(px * 16).astype(np.int32).reshape(-1, 1, 2)], 255, cv2.LINE_8, 4)
-    return mask
+        return None
+    return np.round(px * 16).astype(np.int32).reshape(-1, 1, 2)
+
+
+MAX_SURFACES = 254  # labels are uint8, 0 = no surface
+
+
+def surface_labels(
+    intrinsics: Intrinsics,
+    device3d_from_room3d: np.ndarray,
+    surfaces: Sequence[Surface],
+    size: tuple[int, int] | None = None,
+) -> np.ndarray:
+    """``(H, W)`` uint8: for each pixel (centre) of the device, 1 + the index into ``surfaces`` of
+    the surface its ray meets first, 0 where it meets none.
+
+    A surface counts where its face is turned to the device (the device on its normal's side:
+    back faces get nothing) and the ray passes inside its polygon in front of the device; where
+    several polygons' images overlap, the nearest along the ray wins (inverse depth is affine in
+    the pixel, so only the overlap's box is tested).  ``size``: ``(W, H)`` (default: the
+    intrinsics' image size; another one for a scaled ``K``).
+    """
+    if len(surfaces) > MAX_SURFACES:
+        raise GeometryError(f"at most {MAX_SURFACES} surfaces, got {len(surfaces)}")
+    w, h = size or intrinsics.size
+    k = intrinsics.K
+    k_inv = np.linalg.inv(k)
+    labels = np.zeros((h, w), np.uint8)
+    count = np.zeros((h, w), np.uint8)
+    drawn = []  # (label, fixed-point polygon, inverse-depth plane (a, b, e))
+    for i, s in enumerate(surfaces):
+        m = _device_from_surface(device3d_from_room3d, s)
+        n, p0 = m[:3, 2], m[:3, 3]
+        c = float(n @ p0)
+        if c >= -1e-9:  # the device is behind the face (or in its plane)
+            continue
+        pts = _polygon_px_fixed(k, (w, h), s.polygon_mm @ m[:3, :2].T + m[:3, 3])
+        if pts is None:
+            continue
+        cv2.fillPoly(labels, [pts], i + 1, cv2.LINE_8, 4)
+        if len(surfaces) > 1:
+            mask = np.zeros((h, w), np.uint8)
+            cv2.fillPoly(mask, [pts], 1, cv2.LINE_8, 4)
+            cv2.add(count, mask, dst=count)
+        drawn.append((i + 1, pts, (n @ k_inv) / c))  # inverse depth = a u + b v + e
+    if len(drawn) < 2:
+        return labels
+    overlap = cv2.compare(count, 1, cv2.CMP_GT)
+    nz = cv2.findNonZero(overlap)
+    if nz is None:
+        return labels
+    x0, y0, bw, bh = cv2.boundingRect(nz)
+    u = np.arange(x0, x0 + bw, dtype=np.float64)[None, :]
+    v = np.arange(y0, y0 + bh, dtype=np.float64)[:, None]
+    best = np.zeros((bh, bw))
+    win_label = np.zeros((bh, bw), np.uint8)
+    shift = np.array([x0 * 16, y0 * 16], np.int32)
+    for label, pts, (a, b, e) in drawn:
+        mask = np.zeros((bh, bw), np.uint8)
+        cv2.fillPoly(mask, [pts - shift], 1, cv2.LINE_8, 4)
+        inv_z = a * u + b * v + e
+        win = (mask > 0) & (inv_z > best)
+        best[win] = inv_z[win]
+        win_label[win] = label
+    roi = labels[y0 : y0 + bh, x0 : x0 + bw]
+    sel = overlap[y0 : y0 + bh, x0 : x0 + bw] > 0
+    roi[sel] = win_label[sel]
+    return labels
 
 
 def surface_id_map(
@@ -408,37 +474,9 @@ def surface_id_map(
     surfaces: Sequence[Surface],
     size: tuple[int, int] | None = None,
 ) -> np.ndarray:
-    """``(H, W)`` int16: for each pixel (centre) of the device, the index into ``surfaces`` of the
-    surface its ray meets first, or -1.
-
-    A surface counts where its face is turned to the device (the device on its normal's side:
-    back faces get nothing), its plane lies in front, and the ray passes inside its polygon;
-    among those, the nearest along the ray wins.  ``size``: ``(W, H)`` (default: the
-    intrinsics' image size; a different size for a scaled ``K``).
-    """
-    w, h = size or intrinsics.size
-    k = intrinsics.K
-    k_inv = np.linalg.inv(k)
-    best = np.zeros((h, w), np.float32)  # inverse depth of the nearest surface so far (0: none)
-    ids = np.full((h, w), -1, np.int16)
-    u = np.arange(w, dtype=np.float32)
-    v = np.arange(h, dtype=np.float32)
-    for i, s in enumerate(surfaces):
-        m = _device_from_surface(device3d_from_room3d, s)
-        n, p0 = m[:3, 2], m[:3, 3]
-        c = float(n @ p0)
-        if c >= -1e-9:  # the device is behind the face (or in its plane)
-            continue
-        a, b, e = (n @ k_inv) / c  # inverse depth = a u + b v + e
-        poly_device = s.polygon_mm @ m[:3, :2].T + m[:3, 3]  # the outline in the device frame
-        mask = _polygon_mask(k, (w, h), poly_device)
-        if not mask.any():
-            continue
-        inv_z = np.float32(a) * u[None, :] + (np.float32(b) * v[:, None] + np.float32(e))
-        win = (mask > 0) & (inv_z > best)
-        best[win] = inv_z[win]
-        ids[win] = i
-    return ids
+    """``(H, W)`` int16: the index into ``surfaces`` of the surface each pixel's ray meets first,
+    -1 where it meets none (:func:`surface_labels` minus one)."""
+    return surface_labels(intrinsics, device3d_from_room3d, surfaces, size).astype(np.int16) - 1
 
 
 def cast_rays(
