@@ -18,6 +18,11 @@ Written by the Blender extension's "export scene" operator or by hand; read by
       "overlay": {"primitives": [...]} or "overlay_path": "pipes_overlay.json",
       "ifc": {"path": "demo_wall.ifc", "wall_global_id": "...", ...},   (optional: BIM content)
       "observers": [{"name": "eye", "eye_mm": [x, y, z]}],
+      "surfaces": [{"name": "side", "origin_mm": [..], "x_axis": [..], "normal": [..],
+                    "polygon_mm": [[x, y], ...], "ifc_global_id": "...", "overlay": {...}}, ...]
+                  (optional: more surfaces to project on, in the room frame = the wall's 3D frame;
+                   without origin_mm/x_axis/normal a surface is on the main wall; with only
+                   ifc_global_id its geometry comes from the IFC model, mpar_addon.bim.surfaces)
       "session": {SessionConfig fields},
       "sim": {"noise_sigma": 2.0, "blur_px": 0.7, ...}            (optional: simulator settings)
     }
@@ -33,12 +38,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ConfigError, MparError
+from .errors import ConfigError, GeometryError, MparError
 from .fileio import atomic_write_json, read_json
 from .overlay import OVERLAY, Overlay, load_overlay, overlay_from_dict, overlay_to_dict
 from .rig import Intrinsics, RigModel, lens_distortion
 from .schema import Anything, Bool, Int, List, Num, Obj, Rule, Str, check, nullable, rule_for_default
 from .session import SessionConfig
+from .surfaces import Surface
 from .tags import MAX_WALL_MM, TagLayout
 from .wall import WallFrame
 
@@ -52,6 +58,29 @@ class Observer:
 
     def to_dict(self) -> dict:
         return {"name": self.name, "eye_mm": np.asarray(self.eye_mm).tolist()}
+
+
+@dataclass
+class SceneSurface:
+    """One entry of the scene's ``surfaces``: its geometry (``None`` while it only names an IFC
+    element, until :func:`mpar_addon.bim.surfaces.resolve_scene_surfaces` reads it from the
+    model) and its content (surface mm)."""
+
+    name: str
+    surface: Surface | None
+    ifc_global_id: str | None = None
+    overlay: Overlay = field(default_factory=Overlay)
+    overlay_path: str | None = None
+
+    def to_dict(self) -> dict:
+        d: dict = self.surface.to_dict() if self.surface is not None else {"name": self.name}
+        if self.ifc_global_id:
+            d["ifc_global_id"] = self.ifc_global_id
+        if self.overlay_path:
+            d["overlay_path"] = self.overlay_path
+        elif self.overlay.primitives:
+            d["overlay"] = overlay_to_dict(self.overlay)
+        return d
 
 
 @dataclass
@@ -71,6 +100,7 @@ class Scene:
     sim: dict = field(default_factory=dict)
     name: str = ""
     base_dir: Path | None = None
+    surfaces: list[SceneSurface] = field(default_factory=list)
 
     def session_config(self) -> SessionConfig:
         cfg = SessionConfig.from_dict(self.session.to_dict())
@@ -100,6 +130,8 @@ class Scene:
         d["session"] = self.session.to_dict()
         if self.sim:
             d["sim"] = dict(self.sim)
+        if self.surfaces:
+            d["surfaces"] = [s.to_dict() for s in self.surfaces]
         return d
 
 
@@ -142,6 +174,7 @@ LAYOUT = Obj(
                     "size_mm": Num(0, MAX_WALL_MM, lo_open=True),
                     "center_mm": _POINT_MM,
                     "rotation_deg": Num(-3600, 3600),
+                    "surface": Str(256),
                 },
                 required=("id", "size_mm", "center_mm"),
             ),
@@ -231,6 +264,36 @@ class _Session(Rule):
             SessionConfig.from_dict(value)
 
 
+def _surface_entry_ok(d: dict) -> str | None:
+    frame = [k for k in ("origin_mm", "x_axis", "normal") if k in d]
+    if frame and len(frame) != 3:
+        missing = sorted({"origin_mm", "x_axis", "normal"} - set(frame))
+        return f"a surface's frame needs origin_mm, x_axis and normal (missing {', '.join(missing)})"
+    if frame and "polygon_mm" not in d:
+        return "a surface with a frame needs its polygon_mm"
+    if "polygon_mm" not in d and not d.get("ifc_global_id"):
+        return "a surface needs polygon_mm (its outline) or ifc_global_id (its IFC element)"
+    if "overlay" in d and "overlay_path" in d:
+        return "give a surface's content as overlay or overlay_path, not both"
+    return None
+
+
+SURFACE = Obj(
+    {
+        "name": Str(256, min_len=1),
+        "ifc_global_id": nullable(Str(256)),
+        "origin_mm": List(_WALL_MM, length=3),
+        "x_axis": _VEC3,
+        "normal": _VEC3,
+        "polygon_mm": List(_POINT_MM, min_len=3, max_len=100_000),
+        "overlay": OVERLAY,
+        "overlay_path": Str(4096, min_len=1),
+    },
+    required=("name",),
+    extra=_surface_entry_ok,
+)
+
+
 SCENE = Obj(
     {
         "mpar_scene": Int(1, 1),
@@ -257,6 +320,7 @@ SCENE = Obj(
         ),
         "session": _Session(),
         "sim": nullable(_Deferred(sim_rule)),
+        "surfaces": nullable(List(SURFACE, max_len=254)),
     },
     required=("mpar_scene",),
 )
@@ -338,6 +402,7 @@ def scene_from_dict(data, base_dir: Path | None = None, where: str = "scene") ->
                 raise ConfigError("'ifc' must be an object with a 'path'")
             ifc = dict(ifc)
             ifc["path"] = str(resolve(ifc["path"]))
+        surfaces = _surfaces_from(data.get("surfaces") or [], layout, resolve, base)
     except ConfigError as e:
         raise ConfigError(f"{where}: {e}") from None
     except MparError as e:
@@ -360,7 +425,38 @@ def scene_from_dict(data, base_dir: Path | None = None, where: str = "scene") ->
         sim=sim,
         name=str(data.get("name", "")),
         base_dir=base,
+        surfaces=surfaces,
     )
+
+
+def _surfaces_from(entries: list, layout: TagLayout, resolve, base: Path) -> list[SceneSurface]:
+    """The scene's surface list, checked: unique names, valid polygons, every tag's surface listed."""
+    out: list[SceneSurface] = []
+    for d in entries:
+        name = d["name"]
+        if any(s.name == name for s in out):
+            raise ConfigError(f"surface {name!r} is listed twice")
+        try:
+            surface = Surface.from_dict(d) if "polygon_mm" in d else None
+        except GeometryError as e:
+            raise ConfigError(str(e)) from None
+        where = f"surface {name!r}"
+        if d.get("overlay_path"):
+            overlay = load_overlay(resolve(d["overlay_path"]))
+        else:
+            try:
+                overlay = overlay_from_dict(d.get("overlay", {"primitives": []}), base)
+            except ConfigError as e:
+                raise ConfigError(f"{where}: {e}") from None
+        out.append(SceneSurface(name, surface, d.get("ifc_global_id"), overlay, d.get("overlay_path")))
+    names = {s.name for s in out}
+    for t in layout.tags:
+        if t.surface and t.surface not in names:
+            known = ", ".join(sorted(names)) or "none"
+            raise ConfigError(
+                f"tag {t.id} lies on surface {t.surface!r}, which the scene's surfaces do not list (listed: {known})"
+            )
+    return out
 
 
 def load_scene(path: str | Path) -> Scene:
