@@ -132,38 +132,56 @@ def estimate_camera_pose(
     if not ids:
         raise GeometryError("no layout tag visible")
     k = intrinsics.K
-    keep = list(range(len(ids)))
-    rejected: list[int] = []
-    while True:
+
+    def solve(keep: list[int], start: np.ndarray | None):
         o = np.vstack([obj[i] for i in keep])
         p = np.vstack([img[i] for i in keep])
-        sol = _pnp(o, p, k, guess)
-        err = None
-        if sol is not None:
-            proj, _ = cv2.projectPoints(o.reshape(-1, 1, 3), sol[0], sol[1], k, None)
-            err = np.linalg.norm(proj.reshape(-1, 2) - p, axis=1)
-            if guess is not None and float(np.sqrt(np.mean(err**2))) > warm_max_rms_px:
-                guess = None  # the start was too far: solve from scratch
-                continue
-        if sol is None:
-            if guess is not None:
-                guess = None
-                continue
-            raise GeometryError("no camera pose fits the visible tags")
-        worst = err.reshape(-1, 4).max(axis=1)
-        if len(keep) <= 2:
+        sol = _pnp(o, p, k, start)
+        if sol is not None and start is not None:
+            if _rms(o, p, sol, k) > warm_max_rms_px:
+                sol = None  # the start was too far (or a bad tag is in): solve from scratch
+        if sol is None and start is not None:
+            sol = _pnp(o, p, k, None)
+        return sol
+
+    def worst_px(sol, idx: list[int]) -> np.ndarray:
+        o = np.vstack([obj[i] for i in idx])
+        p = np.vstack([img[i] for i in idx])
+        proj, _ = cv2.projectPoints(o.reshape(-1, 1, 3), sol[0], sol[1], k, None)
+        return np.linalg.norm(proj.reshape(-1, 2) - p, axis=1).reshape(-1, 4).max(axis=1)
+
+    keep = list(range(len(ids)))
+    rejected: list[int] = []
+    sol = solve(keep, guess)
+    if sol is None:
+        raise GeometryError("no camera pose fits the visible tags")
+    while len(keep) > 2:
+        # a bad tag drags a least-squares pose towards itself: judge the worst one against the
+        # pose the others give (leave one out), as an independent witness would
+        j = int(np.argmax(worst_px(sol, keep)))
+        others = keep[:j] + keep[j + 1 :]
+        sol_o = solve(others, None)
+        if sol_o is None:
             break
-        limit = max(reject_px, 4.0 * float(np.median(worst)))
-        j = int(np.argmax(worst))
-        if worst[j] <= limit:
+        w_others = worst_px(sol_o, others)
+        limit = max(reject_px, 4.0 * float(np.median(w_others)))
+        if worst_px(sol_o, [keep[j]])[0] <= limit:
             break
         rejected.append(ids[keep[j]])
-        keep.pop(j)
+        keep, sol = others, sol_o
+    o = np.vstack([obj[i] for i in keep])
+    p = np.vstack([img[i] for i in keep])
+    rms = _rms(o, p, sol, k)
     r, _ = cv2.Rodrigues(sol[0])
     pose = rigid(r, sol[1].reshape(3))
     if not np.all(np.isfinite(pose)) or np.mean(o @ pose[2, :3] + pose[2, 3]) <= 0:
         raise GeometryError("the pose puts the tags behind the camera")
-    return PoseFit(pose, float(np.sqrt(np.mean(err**2))), [ids[i] for i in keep], rejected)
+    return PoseFit(pose, rms, [ids[i] for i in keep], rejected)
+
+
+def _rms(obj: np.ndarray, img: np.ndarray, sol, k: np.ndarray) -> float:
+    proj, _ = cv2.projectPoints(obj.reshape(-1, 1, 3), sol[0], sol[1], k, None)
+    return float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -128,13 +128,13 @@ class Surface:
             raise GeometryError(
                 f"surface {self.name!r}: its polygon needs at least 3 distinct corners, got {len(p)}"
             )
+        if _segments_cross(p):
+            raise GeometryError(f"surface {self.name!r}: its polygon crosses itself")
         area = 0.5 * float(np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1]))
         if abs(area) < MIN_AREA_MM2:
             raise GeometryError(
                 f"surface {self.name!r}: its polygon has no area ({abs(area):.3g} mm^2: corners collinear or coincident)"
             )
-        if _segments_cross(p):
-            raise GeometryError(f"surface {self.name!r}: its polygon crosses itself")
         if area < 0:
             p = p[::-1].copy()
         m = m.copy()
@@ -203,7 +203,7 @@ class Surface:
         if off.max() > tolerance_mm:
             k = int(np.argmax(off))
             raise GeometryError(
-                f"surface {name!r} is not planar: corner {k} lies {off[k]:.1f} mm off the plane through the others "
+                f"surface {name!r} is not planar: corner {k} lies {off[k]:.1f} mm off its best-fit plane "
                 f"(tolerance {tolerance_mm:g} mm)"
             )
         upv = _vec3(up, "up")
