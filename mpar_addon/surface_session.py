@@ -34,7 +34,7 @@ import numpy as np
 from .errors import ConfigError, GeometryError
 from .overlay import Overlay, Polyline, compile_overlay, rasterize
 from .registration import Detections, TagDetector
-from .rig import Intrinsics, invert_rigid, lens_distortion, rigid, undistort_px
+from .rig import Intrinsics, invert_rigid, lens_distortion, plane_homography, rigid, undistort_px
 from .session_config import SessionConfig
 from .surfaces import Surface, device_px_from_surface, surface_labels, tag_corners_room_mm
 from .tags import TagLayout
@@ -322,6 +322,18 @@ class SurfaceDiagnostics:
     pose_age_s: float
     reason: str = ""
     stage_ms: dict = field(default_factory=dict)
+    #: the main wall's (room z = 0) homography ``projector_from_wall`` of the pose drawn, so the
+    #: worker's loop, its status line and its ground-truth check read this step as a
+    #: :class:`~mpar_addon.session.Diagnostics` (``None`` when blank)
+    projector_from_wall: np.ndarray | None = None
+    markers_used: int = 0  # no projected markers: the projector is a calibrated pinhole
+    latency_s: float | None = None  # no display-time prediction (yet): drawn for the capture pose
+    latency_source: str = "unmeasured"
+    motion: str = ""
+
+    @property
+    def display_projector_from_wall(self) -> np.ndarray | None:
+        return self.projector_from_wall
 
     def as_dict(self) -> dict:
         def m(x):
@@ -331,8 +343,10 @@ class SurfaceDiagnostics:
             "state": self.state,
             "camera3d_from_room3d": m(self.camera3d_from_room3d),
             "projector3d_from_room3d": m(self.projector3d_from_room3d),
+            "projector_from_wall": m(self.projector_from_wall),
             "rms_px": self.rms_px,
             "tags_used": self.tags_used,
+            "markers_used": 0,
             "surfaces_seen": list(self.surfaces_seen),
             "pose_age_s": self.pose_age_s,
             "reason": self.reason,
@@ -345,6 +359,7 @@ class SurfaceStepResult:
     projector_frame: np.ndarray
     diag: SurfaceDiagnostics
     surface_map: np.ndarray | None = None  # (H, W) int16: which surface each projector pixel lights
+    display: None = None  # no display list: outputs take the raster frame
 
 
 def _to_gray(frame: np.ndarray) -> np.ndarray:
@@ -473,23 +488,45 @@ class SurfaceSession:
         t2 = time.perf_counter()
         if fit is not None:
             self._last_pose, self._last_t = fit.camera3d_from_room3d, t_now
+        result = self._result(t_now, fit, reason)
+        result.diag.stage_ms = {
+            "detect": (t1 - t0) * 1e3,
+            "pose": (t2 - t1) * 1e3,
+            "draw": (time.perf_counter() - t2) * 1e3,
+        }
+        return result
+
+    def no_frame(self, timestamp_s: float, reason: str = "no camera frame") -> SurfaceStepResult:
+        """What to project while the camera gives nothing: the last good pose until ``hold_s``
+        has passed, then nothing."""
+        return self._result(float(timestamp_s), None, reason)
+
+    def blank_frame(self) -> np.ndarray:
+        """A projector frame with nothing on it (what to show when in doubt)."""
+        w, h = self.renderer.size
+        return np.zeros((h, w, 3), np.uint8)
+
+    def _result(self, t_now: float, fit: PoseFit | None, reason: str) -> SurfaceStepResult:
+        if fit is not None:
             state = "fresh"
-        elif self._last_pose is not None and t_now - self._last_t <= cfg.hold_s:
+        elif self._last_pose is not None and t_now - self._last_t <= self.config.hold_s:
             state = "held"
         else:
             state = "blank"
         pose = self._last_pose if state != "blank" else None
-        projector3d_from_room3d = None
-        ids = None
+        projector3d_from_room3d = projector_from_wall = ids = None
         if pose is not None:
             projector3d_from_room3d = np.asarray(self.calibration.projector_from_camera3d) @ pose
             frame, ids = self.renderer.render(
                 self.calibration.projector, projector3d_from_room3d, self.contents, self._frame
             )
+            try:
+                projector_from_wall = plane_homography(self.calibration.projector, projector3d_from_room3d)
+            except GeometryError:  # the room origin on the projector's focal plane: no such homography
+                projector_from_wall = None
         else:
             frame = self._frame
             frame[:] = 0
-        t3 = time.perf_counter()
         seen = sorted({self._surface_of_tag[i] for i in (fit.ids_used if fit else [])})
         diag = SurfaceDiagnostics(
             state=state,
@@ -500,9 +537,55 @@ class SurfaceSession:
             surfaces_seen=seen,
             pose_age_s=t_now - self._last_t if self._last_pose is not None else float("inf"),
             reason=reason,
-            stage_ms={"detect": (t1 - t0) * 1e3, "pose": (t2 - t1) * 1e3, "draw": (t3 - t2) * 1e3},
+            projector_from_wall=projector_from_wall,
         )
         return SurfaceStepResult(frame, diag, ids)
+
+    @classmethod
+    def from_scene(
+        cls,
+        scene,
+        calibration: ProjectorModel | None = None,
+        camera_intrinsics: Intrinsics | None = None,
+        config: SessionConfig | None = None,
+    ) -> SurfaceSession:
+        """The session for a scene with ``surfaces`` (:class:`mpar_addon.scene.Scene`).
+
+        Contents: each surface's overlay; the scene's own overlay goes on the main wall (the
+        surface whose frame is the room frame).  ``calibration``: the projector model (default:
+        the scene's ``rig``); ``camera_intrinsics``: default the scene's camera, else the rig's.
+        Surfaces still without geometry (an IFC element not resolved, see
+        :func:`mpar_addon.bim.surfaces.resolve_scene_surfaces`) are refused.
+        """
+        calibration = calibration or scene.rig
+        if calibration is None:
+            raise ConfigError(
+                "projecting on several surfaces needs the projector's calibration (the scene's rig block)"
+            )
+        pending = [s.name for s in scene.surfaces if s.surface is None]
+        if pending:
+            raise ConfigError(f"surface {pending[0]!r} has no geometry yet (its IFC element was not read)")
+        surfaces = [s.surface for s in scene.surfaces]
+        contents = {s.name: s.overlay for s in scene.surfaces}
+        if scene.overlay.primitives:
+            main = [s.name for s in surfaces if np.array_equal(s.room3d_from_surface3d, np.eye(4))]
+            if not main:
+                raise ConfigError(
+                    "the scene's overlay is on the main wall, but no surface is the main wall (give one without origin_mm/x_axis/normal)"
+                )
+            contents[main[0]] = (
+                contents[main[0]].extend(scene.overlay) if contents[main[0]].primitives else scene.overlay
+            )
+        intr = camera_intrinsics or scene.camera_intrinsics or getattr(calibration, "camera", None)
+        return cls(
+            scene.layout,
+            surfaces,
+            contents,
+            calibration,
+            intr,
+            config or scene.session_config(),
+            scene.camera_distortion,
+        )
 
     def room3d_from_projector3d(self) -> np.ndarray | None:
         """The last good projector pose in the room (``None`` before the first)."""

@@ -205,3 +205,29 @@ def test_swapping_the_calibration_moves_the_content():
     session.set_calibration(shifted)
     b = session.step(frame, 0.01).projector_frame
     assert cv2.absdiff(a, b).max() > 0
+
+
+def test_the_worker_loop_runs_the_session_on_the_corner_source():
+    from types import SimpleNamespace
+
+    from mpar_addon.io.sinks import NullSink
+    from mpar_addon.sim.corner import CornerSimSource
+    from mpar_addon.worker.loop import run_loop
+
+    layout, surfaces = corner_scene()
+    source = CornerSimSource(frames=10, seed=2, sim_options={"supersample": 2})
+    session = SurfaceSession(layout, surfaces, corner_content(), source.sim.rig, source.sim.rig.camera)
+    # the loop's ground-truth check on the main wall (its tags alone: the others are not on it)
+    scene = SimpleNamespace(layout=layout.on_surface(""), projector_size=(1920, 1080))
+    res = run_loop(
+        source,
+        NullSink(),
+        session,
+        virtual_clock=True,
+        scene=scene,
+        status_interval_s=0,
+        handle_signals=False,
+    )
+    assert res.states["fresh"] == 10, res.states
+    errors = np.concatenate(res.errors_mm)
+    assert len(errors) > 100 and np.sqrt(np.mean(errors**2)) < 0.5

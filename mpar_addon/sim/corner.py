@@ -23,9 +23,16 @@ import numpy as np
 from ..rig import Intrinsics, RigModel, invert_rigid, look_at, rigid, rotation_xyz
 from ..surfaces import Surface, device_px_from_surface, main_wall, surface_id_map, tag_corners_room_mm
 from ..tags import Tag, TagLayout
-from .rig import SimRig
+from .rig import SimRig, SimSource
 
-__all__ = ["SurfaceSimRig", "corner_scene", "corner_pose", "CORNER_X_MM"]
+__all__ = [
+    "SurfaceSimRig",
+    "CornerSimSource",
+    "corner_scene",
+    "corner_pose",
+    "corner_trajectory",
+    "CORNER_X_MM",
+]
 
 #: The built-in corner: the main wall runs from x = 0 to the corner at x = CORNER_X_MM, where the
 #: side wall turns into the room (its face looks along room -x).
@@ -196,3 +203,54 @@ class SurfaceSimRig(SimRig):
         light += np.float32(self.ambient)
         light *= albedo[..., None]
         return self._expose(light)
+
+
+def corner_trajectory(
+    n: int, seed: int = 0, period_frames: int = 600, corner_x_mm: float = CORNER_X_MM
+) -> list[np.ndarray]:
+    """A smooth hand-held sweep of ``n`` ``room3d_from_projector3d`` poses looking into the corner:
+    around the bisector by up to 15 degrees, 1.7-2.3 m away, the aim drifting along both walls."""
+    rng = np.random.default_rng(seed)
+    phase = rng.uniform(0, 2 * math.pi, 4)
+    poses = []
+    for i in range(n):
+        a = 2 * math.pi * i / period_frames
+        azimuth = math.radians(45.0 + 15.0 * math.sin(a + phase[0]))
+        d = 2000.0 + 300.0 * math.sin(0.7 * a + phase[1])
+        target = np.array(
+            [
+                corner_x_mm - 150.0 - 100.0 * math.sin(1.3 * a + phase[2]),
+                1100.0 + 200.0 * math.sin(0.9 * a + phase[3]),
+                150.0,
+            ]
+        )
+        eye = target + d * np.array([-math.sin(azimuth), 0.0, math.cos(azimuth)])
+        jitter = rng.normal(0, 0.05, 3)
+        poses.append(look_at(eye, target) @ rigid(rotation_xyz(*jitter), [0.0, 0.0, 0.0]))
+    return poses
+
+
+class CornerSimSource(SimSource):
+    """:class:`~mpar_addon.sim.rig.SimSource` in front of several surfaces (default: the built-in
+    corner, :func:`corner_scene`, on :func:`corner_trajectory`).  ``truth()`` is the main wall's
+    (the room frame's z = 0 plane), as the single-wall source's."""
+
+    def __init__(
+        self,
+        spec: str = "",
+        layout: TagLayout | None = None,
+        surfaces: list[Surface] | None = None,
+        rig: RigModel | None = None,
+        frames: int = 300,
+        seed: int = 0,
+        fps: float = 60.0,
+        poses: list[np.ndarray] | None = None,
+        sim_options: dict | None = None,
+    ):
+        if (layout is None) != (surfaces is None):
+            raise ValueError("give both layout and surfaces, or neither (the built-in corner)")
+        if layout is None:
+            layout, surfaces = corner_scene()
+        super().__init__(spec, layout, rig, frames=0, seed=seed, fps=fps, poses=[], sim_options=sim_options)
+        self.sim = SurfaceSimRig(layout, surfaces, rig, seed=seed, **(sim_options or {}))
+        self.poses = poses if poses is not None else corner_trajectory(int(frames), seed)
