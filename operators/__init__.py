@@ -7,9 +7,9 @@ draw and depsgraph handlers (:mod:`.viewport`); ``unregister`` removes exactly t
 
 import bpy
 
-from . import ops, panels, props, viewport
+from . import ops, panels, props, surface_ops, viewport
 
-CLASSES = (*props.CLASSES, *ops.CLASSES, *panels.CLASSES)
+CLASSES = (*props.CLASSES, *ops.CLASSES, *surface_ops.CLASSES, *panels.CLASSES)
 
 _register_classes, _unregister_classes = bpy.utils.register_classes_factory(CLASSES)
 _registered = False

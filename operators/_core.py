@@ -45,6 +45,7 @@ __all__ = [
     "bim_model",
     "bim_wall_face",
     "bim_wall_scene",
+    "bim_surfaces",
     "bim_silhouettes",
     "bim_provenance",
     "bim_writeback",
@@ -82,6 +83,18 @@ def bim_wall_face():
     except ImportError as e:
         raise _unavailable("the IFC core", "bim.wall_face", e) from None
     return wall_face
+
+
+def bim_surfaces():
+    """``mpar_addon.bim.surfaces``: projection surfaces from IFC walls, slabs and columns."""
+    try:
+        if IN_EXTENSION:
+            from ..mpar_addon.bim import surfaces
+        else:
+            from mpar_addon.bim import surfaces
+    except ImportError as e:
+        raise _unavailable("the IFC core", "bim.surfaces", e) from None
+    return surfaces
 
 
 def bim_wall_scene():

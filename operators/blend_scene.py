@@ -42,7 +42,9 @@ def scene_of(scene=None):
     if rigs:
         adapters.rig_pose(rigs[0], wall)  # a rig behind the wall or turned away is an error here too
     ifc_path = _ifc_path(scene)
+    surfaces = _surfaces(scene, scene_mod)
     return scene_mod.Scene(
+        surfaces=surfaces,
         layout=layout,
         projector_size=model.projector.size,
         camera_intrinsics=model.camera,
@@ -54,6 +56,17 @@ def scene_of(scene=None):
         observers=observers,
         name=Path(bpy.data.filepath).stem if bpy.data.filepath else scene.name,
     )
+
+
+def _surfaces(scene, scene_mod) -> list:
+    """The scene's projection surfaces with their faces (``SceneSurface``); one the model cannot
+    give a face for is kept as its GlobalId alone (the worker then says so, and draws nothing there)."""
+    from . import surface_ops
+
+    entries = surface_ops.surface_entries(scene)
+    found, _notes = surface_ops.ifc_surfaces(scene, entries)
+    by_name = {s.name: s for s in found}
+    return [scene_mod.SceneSurface(e["name"], by_name.get(e["name"]), e["ifc_global_id"]) for e in entries]
 
 
 def scene_dict(scene=None) -> dict:

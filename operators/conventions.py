@@ -50,3 +50,6 @@ COLLECTION_RIG = "MPAR Rig"
 EYE_HEIGHT_M = 1.6
 #: offset of a tag's printed plane in front of the wall face, so renders never z-fight
 TAG_LIFT_M = 0.0002
+
+#: the scene's projection surfaces besides the wall: JSON ``[{"name", "ifc_global_id"}, ...]``
+SURFACES = "mpar_surfaces"

@@ -66,6 +66,7 @@ class MPAR_PT_ifc(_MparPanel, bpy.types.Panel):
                     box.prop(item, "use", text=f"{item.label} ({item.count})")
         col.operator("mpar.import_ifc", icon="IMPORT")
         col.operator("mpar.add_wall_from_ifc", icon="MOD_BUILD")
+        col.operator("mpar.add_surface", icon="MOD_BUILD")
         col.operator("mpar.record_pipe", icon="ADD")
         col.separator()
         col.prop(p, "silhouette_mode", expand=True)
