@@ -231,3 +231,24 @@ def test_the_worker_loop_runs_the_session_on_the_corner_source():
     assert res.states["fresh"] == 10, res.states
     errors = np.concatenate(res.errors_mm)
     assert len(errors) > 100 and np.sqrt(np.mean(errors**2)) < 0.5
+
+
+def test_the_sample_corner_scene_builds_a_session_that_registers():
+    from pathlib import Path
+
+    from mpar_addon.scene import load_scene
+    from mpar_addon.sim.corner import CornerSimSource
+
+    scene = load_scene(Path(__file__).resolve().parents[1] / "samples" / "corner_scene.json")
+    session = SurfaceSession.from_scene(scene)
+    assert [s.name for s in session.surfaces] == ["wall", "side"]
+    assert len(session.contents["wall"].primitives) == len(
+        scene.overlay.primitives
+    )  # the scene overlay: the main wall's
+    source = CornerSimSource(frames=1, seed=4, sim_options={"supersample": 2})
+    r = session.step(source.read().image, 0.0)
+    assert r.diag.state == "fresh" and r.diag.surfaces_seen == ["side", "wall"]
+    assert r.diag.as_dict()["markers_used"] == 0
+    scene.rig = None
+    with pytest.raises(ConfigError, match="needs the projector's calibration"):
+        SurfaceSession.from_scene(scene)
