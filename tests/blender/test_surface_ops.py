@@ -9,19 +9,10 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-import operators  # noqa: E402
 from mpar_addon.scene import load_scene  # noqa: E402
 from operators import conventions as cv  # noqa: E402
 from tests.bim.test_surfaces import corner_model  # noqa: E402
-from tests.blender.test_operators import expect_error  # noqa: E402
-
-
-@pytest.fixture(scope="module", autouse=True)
-def registered():
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    operators.register()
-    yield
-    operators.unregister()
+from tests.blender.test_operators import expect_error, registered  # noqa: E402, F401 - registered: the module's autouse fixture
 
 
 @pytest.fixture
