@@ -79,7 +79,9 @@ def test_from_points3d_follows_the_winding_and_refuses_bent_polygons():
     assert all(np.min(np.linalg.norm(room - p, axis=1)) < 1e-9 for p in pts)
     bent = pts.copy()
     bent[2, 0] += 20.0
-    with pytest.raises(GeometryError, match="'side' is not planar: corner [0-9] lies [0-9.]+ mm off its best-fit plane"):
+    with pytest.raises(
+        GeometryError, match="'side' is not planar: corner [0-9] lies [0-9.]+ mm off its best-fit plane"
+    ):
         Surface.from_points3d("side", bent)
     ceiling = Surface.from_points3d(
         "ceiling", [[0, 2400, 0], [1000, 2400, 0], [1000, 2400, 1000], [0, 2400, 1000]]
