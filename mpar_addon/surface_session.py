@@ -113,9 +113,10 @@ def estimate_camera_pose(
         corners_room_mm: ``{id: (4, 3)}`` room mm (:func:`mpar_addon.surfaces.tag_corners_room_mm`).
         detections: tags in ideal pinhole pixels (lens distortion already undone).
         intrinsics: the camera's.
-        reject_px: a tag whose worst corner lies further than ``max(reject_px, 4 x median)`` px
-            from the fit is dropped whole and the fit redone (worst first), as
-            :func:`mpar_addon.registration.fit_homography_robust` does on one plane.
+        reject_px: the worst-fitting tag is dropped whole (and the next one tried) while its
+            worst corner lies further than ``max(reject_px, 4 x median)`` px from the pose the
+            other tags give, the median over their worst corners: leave one out, since a
+            least-squares pose spreads one bad tag's error over all of them.
         guess: a previous ``camera3d_from_room3d`` to start from (a tracked rig moves little);
             a start that ends worse than ``warm_max_rms_px`` is redone from scratch.
 
