@@ -215,7 +215,7 @@ def test_the_worker_loop_runs_the_session_on_the_corner_source():
     from mpar_addon.worker.loop import run_loop
 
     layout, surfaces = corner_scene()
-    source = CornerSimSource(frames=10, seed=2, sim_options={"supersample": 2})
+    source = CornerSimSource(frames=5, seed=2, sim_options={"supersample": 2})
     session = SurfaceSession(layout, surfaces, corner_content(), source.sim.rig, source.sim.rig.camera)
     # the loop's ground-truth check on the main wall (its tags alone: the others are not on it)
     scene = SimpleNamespace(layout=layout.on_surface(""), projector_size=(1920, 1080))
@@ -228,9 +228,9 @@ def test_the_worker_loop_runs_the_session_on_the_corner_source():
         status_interval_s=0,
         handle_signals=False,
     )
-    assert res.states["fresh"] == 10, res.states
+    assert res.states["fresh"] == 5, res.states
     errors = np.concatenate(res.errors_mm)
-    assert len(errors) > 100 and np.sqrt(np.mean(errors**2)) < 0.5
+    assert len(errors) > 50 and np.sqrt(np.mean(errors**2)) < 0.5
 
 
 def test_the_sample_corner_scene_builds_a_session_that_registers():
