@@ -448,12 +448,15 @@ def estimate_camera_from_wall(
     reject_px: float = 1.5,
     model=None,
 ) -> PlaneFit:
-    """``camera_from_wall`` from every visible layout tag (ids not in the layout are ignored).
+    """``camera_from_wall`` from every visible layout tag on the main wall (ids not in the layout,
+    and tags on other surfaces, are ignored: this is a fit to one plane).
 
     ``model``: a fit callable (e.g. a warm-started :class:`PoseConstrainedModel` kept by a
     session); by default the pose-constrained fit when ``intrinsics`` are given, else the DLT.
     """
     tags = layout.corners_by_id()
+    if any(t.surface for t in layout.tags):  # a layout over several surfaces: the wall's own
+        tags = {t.id: tags[t.id] for t in layout.tags if not t.surface}
     ids, src, dst = [], [], []
     for i, c in zip(detections.ids, detections.corners, strict=True):
         t = tags.get(int(i))

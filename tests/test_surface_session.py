@@ -252,3 +252,14 @@ def test_the_sample_corner_scene_builds_a_session_that_registers():
     scene.rig = None
     with pytest.raises(ConfigError, match="needs the projector's calibration"):
         SurfaceSession.from_scene(scene)
+
+
+def test_the_single_wall_fit_leaves_tags_of_other_surfaces_out():
+    from mpar_addon.registration import estimate_camera_from_wall
+
+    layout, surfaces = corner_scene()
+    corners = tag_corners_room_mm(layout, surfaces)
+    truth = invert_rigid(bisector_room3d_from_projector3d() @ RIG.projector_from_camera3d)
+    dets = project(corners, truth, RIG.camera.K, [5, 6, 10, 11, 25, 26, 30, 31])
+    fit = estimate_camera_from_wall(layout, dets, RIG.camera)
+    assert sorted(fit.ids_used) == [5, 6, 10, 11] and fit.rms_px < 1e-3
