@@ -332,12 +332,14 @@ class MarkerTiles:
         """``(x0, y0, x1, y1)`` pixel boxes (quiet zone included) that content must not cover."""
         return [self._box(t) for t in self.tiles]
 
-    def stamp(self, frame: np.ndarray) -> np.ndarray:
-        """Put the shown tiles onto ``frame`` (projector BGR uint8) in place; counts a shown frame."""
+    def stamp(self, frame: np.ndarray, only: set[int] | None = None) -> np.ndarray:
+        """Put the shown tiles (or only those with ids in ``only``) onto ``frame`` (projector BGR
+        uint8) in place; counts a shown frame."""
         if frame.shape[:2] != (self.size[1], self.size[0]):
             raise GeometryError(f"frame {frame.shape[:2]} does not match the projector size {self.size}")
-        for x0, y0, x1, y1 in self.tile_boxes():
-            frame[y0:y1, x0:x1] = self._template[y0:y1, x0:x1]
+        for t, (x0, y0, x1, y1) in zip(self.tiles, self.tile_boxes(), strict=True):
+            if only is None or t.id in only:
+                frame[y0:y1, x0:x1] = self._template[y0:y1, x0:x1]
         self._frame += 1
         for t in self.tiles:
             self._history[t.id] = (t, self._frame)

@@ -14,6 +14,8 @@ Written by the Blender extension's "export scene" operator or by hand; read by
                  "gamma": 2.2, "distortion": [k1, k2, p1, p2, k3]},   (optional; the distortion
                                                                   also from the rig's camera_distortion)
       "rig": {RigModel.to_dict()},                                (optional: the simulator's rig)
+             with "projector_calibration": {ProjectorCalibration.to_dict()}  (optional: the
+                 calibrated projector, from python -m mpar_addon.calibrate projector)
       "wall": {"origin_m": [..], "x_axis": [..], "normal": [..]}, (optional: where the wall is in the world)
       "overlay": {"primitives": [...]} or "overlay_path": "pipes_overlay.json",
       "ifc": {"path": "demo_wall.ifc", "wall_global_id": "...", ...},   (optional: BIM content)
@@ -36,6 +38,7 @@ import numpy as np
 from .errors import ConfigError, MparError
 from .fileio import atomic_write_json, read_json
 from .overlay import OVERLAY, Overlay, load_overlay, overlay_from_dict, overlay_to_dict
+from .projector_calibration import ProjectorCalibration
 from .rig import Intrinsics, RigModel, lens_distortion
 from .schema import Anything, Bool, Int, List, Num, Obj, Rule, Str, check, nullable, rule_for_default
 from .session import SessionConfig
@@ -62,6 +65,7 @@ class Scene:
     camera_gamma: float = 2.2
     camera_distortion: np.ndarray | None = None
     rig: RigModel | None = None
+    projector_calibration: ProjectorCalibration | None = None
     wall: WallFrame | None = None
     overlay: Overlay = field(default_factory=Overlay)
     overlay_path: str | None = None
@@ -88,6 +92,11 @@ class Scene:
         d["camera"] = cam
         if self.rig is not None:
             d["rig"] = self.rig.to_dict()
+        if self.projector_calibration is not None:
+            cal = self.projector_calibration
+            if "rig" not in d:  # a rig block is needed to hold it: the calibrated rig itself
+                d["rig"] = RigModel(cal.camera, cal.projector, cal.projector_from_camera3d).to_dict()
+            d["rig"]["projector_calibration"] = cal.to_dict()
         if self.wall is not None:
             d["wall"] = self.wall.to_dict()
         if self.overlay_path:
@@ -157,6 +166,21 @@ RIG = Obj(
         "projector": INTRINSICS,
         "projector_from_camera3d": List(List(Num(-1e9, 1e9), length=4), length=4),
         "camera_distortion": DISTORTION,
+        "projector_calibration": nullable(
+            Obj(
+                {
+                    "projector": INTRINSICS,
+                    "projector_from_camera3d": List(List(Num(-1e9, 1e9), length=4), length=4),
+                    "camera": INTRINSICS,
+                    "rms_px": nullable(Num(0, 1e6)),
+                    "std": Obj(
+                        {k: Num(0, 1e9) for k in ("fx", "fy", "cx", "cy", "rotation_deg", "translation_mm")}
+                    ),
+                    "views": Int(0, 1_000_000),
+                },
+                required=("projector", "projector_from_camera3d", "camera"),
+            )
+        ),
     },
     required=("camera", "projector", "projector_from_camera3d"),
 )
@@ -313,6 +337,8 @@ def scene_from_dict(data, base_dir: Path | None = None, where: str = "scene") ->
         if not (math.isfinite(gamma) and 0.5 <= gamma <= 4.0):
             raise ConfigError(f"camera gamma {gamma} is out of range (0.5..4)")
         rig = RigModel.from_dict(data["rig"]) if data.get("rig") else None
+        cal_raw = (data.get("rig") or {}).get("projector_calibration")
+        projector_calibration = ProjectorCalibration.from_dict(cal_raw) if cal_raw else None
         # the calibration (python -m mpar_addon.calibrate) saves the rig's camera_distortion
         dist_raw = cam.get("distortion", (data.get("rig") or {}).get("camera_distortion"))
         distortion = lens_distortion(dist_raw)
@@ -351,6 +377,7 @@ def scene_from_dict(data, base_dir: Path | None = None, where: str = "scene") ->
         camera_gamma=gamma,
         camera_distortion=distortion,
         rig=rig,
+        projector_calibration=projector_calibration,
         wall=wall,
         overlay=overlay,
         overlay_path=overlay_path,

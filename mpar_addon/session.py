@@ -36,11 +36,13 @@ from typing import Protocol
 import cv2
 import numpy as np
 
+from .calibrated import CalibratedMode
 from .errors import ConfigError, GeometryError
 from .geometry import apply_homography, check_homography, normalize_homography
 from .motion.latency import LatencyMeter
 from .motion.predict import PointPredictor, PosePredictor
 from .overlay import DrawOp, Overlay, compile_overlay, rasterize
+from .projector_calibration import ProjectorCalibration
 from .projector_markers import MarkerTiles, Tile
 from .registration import (
     Detections,
@@ -89,6 +91,11 @@ class Diagnostics:
     #: the motion sensor's part in the prediction (:meth:`ProjectionSession.set_motion_fusion`):
     #: ``"fused"``, ``"aligning"``, ``"vision only: stalled"`` ...; ``""`` without a sensor
     motion: str = ""
+    #: where the projector's pose came from: ``"markers"`` (equation 2) or ``"calibrated"`` (the
+    #: camera pose and the projector calibration, :mod:`mpar_addon.calibrated`), and the
+    #: calibration's state in words
+    mode: str = "markers"
+    calibration: str = ""
 
     def as_dict(self) -> dict:
         def m(x):
@@ -112,6 +119,8 @@ class Diagnostics:
             "latency_source": self.latency_source,
             "display_time_s": self.display_time_s,
             "motion": self.motion,
+            "mode": self.mode,
+            "calibration": self.calibration,
         }
 
 
@@ -168,6 +177,10 @@ class ProjectionSession:
             calibration (``python -m mpar_addon.calibrate``), with its intrinsics: corners are
             measured in the frame as it is, then undistorted, so every homography of the session
             (``camera_from_wall``, ``camera_from_projector``) is in ideal pinhole pixels.
+        projector_calibration: the projector's calibration
+            (:class:`~mpar_addon.projector_calibration.ProjectorCalibration`); refused with a
+            ``ConfigError`` when made for another camera or resolution.  With it (or once
+            self-calibration converges) the projector's pose comes from the camera's alone.
     """
 
     def __init__(
@@ -178,6 +191,7 @@ class ProjectionSession:
         overlay: Overlay | OverlayProvider | None = None,
         config: SessionConfig | None = None,
         camera_distortion=None,
+        projector_calibration: ProjectorCalibration | None = None,
     ):
         if not layout.tags:
             raise ConfigError("the tag layout has no tags: nothing defines the wall frame")
@@ -193,6 +207,12 @@ class ProjectionSession:
         if w <= 0 or h <= 0:
             raise ConfigError(f"projector size must be positive, got {projector_size}")
         self.projector_size = (w, h)
+        if projector_calibration is not None:
+            projector_calibration.check_applies(self.intrinsics, (w, h))
+        if self.intrinsics is None and self.config.markers in ("check", "off"):
+            raise ConfigError(f"markers: {self.config.markers} needs the camera's intrinsics (its pose)")
+        self.calibrated = CalibratedMode(self.intrinsics, (w, h), projector_calibration, self.config)
+        self._mode = "markers"  # this frame's estimate: from the markers or from the calibration
         self.markers = MarkerTiles(
             (w, h),
             cell_px=self.config.marker_cell_px,
@@ -352,6 +372,7 @@ class ProjectionSession:
         tracked = False
         dets = None
         want_detect = not self._fit_hist or self._frames_since_detect + 1 >= self.config.detect_every
+        want_detect = want_detect or self.calibrated.expect_markers(t_now, self._latency()[0])
         if not want_detect:
             dets = self._track_refine(linear, gray.shape)
             tracked = dets is not None
@@ -386,6 +407,8 @@ class ProjectionSession:
             self._predictor.reset()
         if fit is not None:
             fcw, fcp, projector_from_wall = fit
+            if not self.calibrated.active:  # every marker-mode frame is a calibration view
+                self.calibrated.observe(fcw, fcp, t_now)
             self._last_good, self._last_good_t = projector_from_wall, t_now
             self._fit_hist = (self._fit_hist + [(fcw.dst_from_src, fcp.dst_from_src)])[-2:]
             state = "fresh"
@@ -430,6 +453,8 @@ class ProjectionSession:
             latency_source=latency_source,
             display_time_s=t_now + (latency_s or 0.0),
             motion="" if self._fusion is None else self._fusion.state,
+            mode=self._mode if state == "fresh" else "",
+            calibration=self.calibrated.status,
         )
         stage["draw"] = _ms(t0)
         if before_draw is not None:
@@ -454,7 +479,10 @@ class ProjectionSession:
                 eligible=lambda: self._spare_markers(fcp),
             )
             stage["predict"] += _ms(t_pred)
-        canvas, display = self._render(drawn, leave_out)
+        self.calibrated.latency_ready = latency_s is not None
+        check = self.calibrated.check_frame()
+        canvas, display = self._render(drawn, leave_out, check)
+        self.calibrated.next_frame(check, t_now)
         stage["draw"] += _ms(t0)
         self.frame_index += 1
         return StepResult(canvas, diag, display)
@@ -508,6 +536,9 @@ class ProjectionSession:
                 if latency_s is None or not self._predictor.ready:
                     return projector_from_wall
                 pred = self._predictor.predict(t_s + latency_s)
+                if self.calibrated.active:  # the projector's own pose at display time: no parallax
+                    out = self.calibrated.predicted(pred)
+                    return out if np.all(np.isfinite(out)) and self._plausible(out) else projector_from_wall
                 r_t = pred[:3, :3].T  # camera_from_wall3d's rotation: K [r1 r2 t] of the pose
                 cw = self._K @ np.column_stack((r_t[:, 0], r_t[:, 1], -r_t @ pred[:3, 3]))
             else:
@@ -587,6 +618,9 @@ class ProjectionSession:
             )
         except GeometryError as e:
             return None, f"wall: {e}"
+        self._mode = "calibrated" if self.calibrated.active else "markers"
+        if self.calibrated.active:
+            return self._estimate_calibrated(fcw, dets)
         try:
             fcp = self.markers.estimate_camera_from_projector(dets, cfg.reject_px)
         except GeometryError as e:
@@ -615,6 +649,23 @@ class ProjectionSession:
             return None, f"degenerate chain: {e}"
         if not self._plausible(projector_from_wall):
             return None, "estimate puts the wall behind the projector"
+        return (fcw, fcp, projector_from_wall), ""
+
+    def _estimate_calibrated(self, fcw: PlaneFit, dets: Detections):
+        """The projector's pose from the camera's and the calibration (no markers needed)."""
+        cfg = self.config
+        if fcw.count < cfg.min_wall_tags:
+            return None, f"only {fcw.count} wall tag(s) usable"
+        if fcw.rms_px > cfg.max_rms_px:
+            return None, f"fit too poor (wall {fcw.rms_px:.2f} px RMS)"
+        try:
+            fcp, projector_from_wall = self.calibrated.estimate(fcw, self.markers, dets)
+            check_homography(projector_from_wall)
+        except (GeometryError, np.linalg.LinAlgError) as e:
+            return None, f"calibrated: {e}"
+        if not self._plausible(projector_from_wall):
+            return None, "estimate puts the wall behind the projector"
+        self._rough = projector_from_wall
         return (fcw, fcp, projector_from_wall), ""
 
     def _confirmed(self, projector_from_wall: np.ndarray, t_now: float) -> bool:
@@ -678,10 +729,11 @@ class ProjectionSession:
         return self.markers.stamp(frame)
 
     def _render(
-        self, pose: np.ndarray | None, leave_out: int | None = None
+        self, pose: np.ndarray | None, leave_out: int | None = None, check: bool = False
     ) -> tuple[np.ndarray, DisplayList]:
         """The projector frame for ``pose`` (``None``: markers only), and it as a display list;
-        the marker ``leave_out`` (a latency probe) is left dark."""
+        the marker ``leave_out`` (a latency probe) is left dark.  In calibrated mode the markers
+        are shown only in a ``check`` frame, and only a few of them, off the content."""
         canvas = self._canvas
         canvas[:] = 0
         ops: list[DrawOp] = []
@@ -694,8 +746,11 @@ class ProjectionSession:
                 cv2.fillPoly(
                     canvas, [np.round(q * 16).astype(np.int32).reshape(-1, 1, 2)], (0, 0, 0), cv2.LINE_8, 4
                 )
-        self.markers.stamp(canvas)
-        tiles = list(self.markers.tiles)
+        only = None
+        if not self.calibrated.wants_markers():
+            only = self.calibrated.check_tiles(self.markers, canvas) if check else set()
+        self.markers.stamp(canvas, only)
+        tiles = [t for t in self.markers.tiles if only is None or t.id in only]
         if leave_out is not None:
             for t, (x0, y0, x1, y1) in zip(tiles, self.markers.tile_boxes(), strict=True):
                 if t.id == leave_out:
@@ -772,7 +827,8 @@ class ProjectionSession:
             cp = cp @ np.linalg.solve(hist[0][1], cp)
         h, w = shape
         tag_quads = apply_homography(cw, self._layout_corners_mm).reshape(-1, 4, 2)
-        tiles = self.markers.recent_tiles(self.markers.min_cooldown_frames)
+        need_markers = 0 if self.calibrated.active else 3  # calibrated: the pose needs no marker
+        tiles = [] if self.calibrated.active else self.markers.recent_tiles(self.markers.min_cooldown_frames)
         marker_quads = (
             apply_homography(cp, np.vstack([t.corners_px() for t in tiles])).reshape(-1, 4, 2)
             if tiles
@@ -787,7 +843,7 @@ class ProjectionSession:
             (pred[..., 0] > 4) & (pred[..., 0] < w - 5) & (pred[..., 1] > 4) & (pred[..., 1] < h - 5), axis=1
         )
         n_tags, n_markers = int((inside & is_tag_a).sum()), int((inside & ~is_tag_a).sum())
-        if n_tags < 4 or n_markers < 3:
+        if n_tags < 4 or n_markers < need_markers:
             return None
         k = self.config.max_track_tags
         if k and n_tags > k:
@@ -809,7 +865,7 @@ class ProjectionSession:
         ok &= verify_codes(linear, ids_a[inside], refined)  # and a quad showing another tag
         tags_ok = int((ok & is_tag_a[inside]).sum())
         markers_ok = int((ok & ~is_tag_a[inside]).sum())
-        if tags_ok < max(4, 0.5 * n_tags) or markers_ok < 3:
+        if tags_ok < max(4, 0.5 * n_tags) or markers_ok < need_markers:
             return None
         return Detections(ids_a[inside][ok], refined[ok])
 

@@ -32,6 +32,11 @@ SESSION_RANGES: dict[str, Rule] = {
     "display_latency_s": nullable(Num(0, 1, lo_open=True)),
     "camera_exposure_s": nullable(Num(0, 1)),
     "latency_probe_every": Int(6, 10_000),
+    "markers": Str(8, choices=("auto", "on", "check", "off")),
+    "self_calibrate_every_s": Num(0, 3600),
+    "marker_check_every": Int(2, 100_000),
+    "marker_check_tiles": Int(2, 1000),
+    "marker_check_mm": Num(0, 1000, lo_open=True),
 }
 
 
@@ -68,6 +73,14 @@ class SessionConfig:
         refinement (``None``: half the frame interval is assumed).
     latency_probe_every: while measuring, one projected marker blinks (is left out of 3 frames)
         every this many frames.
+    markers: what the projected markers are for once the projector is calibrated
+        (:mod:`mpar_addon.calibrated`): ``"on"`` every frame, ``"check"`` a brief sparse check,
+        ``"off"`` never; ``"auto"``: ``"check"`` when calibrated, else markers every frame.
+    self_calibrate: learn the projector's calibration from ordinary use (:mod:`mpar_addon.selfcal`)
+        while the markers are on; ``self_calibrate_every_s``: solve at most this often (s).
+    marker_check_every / marker_check_tiles / marker_check_mm: in ``"check"`` mode, one frame in
+        this many shows at most this many markers, and a disagreement with the calibration
+        beyond this many mm on the wall (twice in a row) brings the markers back.
     """
 
     hold_s: float = 0.5
@@ -94,6 +107,12 @@ class SessionConfig:
     predict_still_mm: float = 0.6
     camera_exposure_s: float | None = None
     latency_probe_every: int = 30
+    markers: str = "auto"
+    self_calibrate: bool = False
+    self_calibrate_every_s: float = 1.0
+    marker_check_every: int = 10
+    marker_check_tiles: int = 4
+    marker_check_mm: float = 3.0
 
     def __post_init__(self):
         if not (math.isfinite(self.hold_s) and self.hold_s >= 0):
@@ -127,6 +146,8 @@ class SessionConfig:
             raise ConfigError(
                 f"latency_probe_every must be an integer >= 6, got {self.latency_probe_every!r}"
             )
+        if self.markers not in ("auto", "on", "check", "off"):
+            raise ConfigError(f"markers must be 'auto', 'on', 'check' or 'off', got {self.markers!r}")
         if not isinstance(self.predict, bool):
             raise ConfigError(f"predict must be true or false, got {self.predict!r}")
         # the predictor checks its gains itself (ConfigError naming them)

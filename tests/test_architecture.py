@@ -12,7 +12,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 CORE = ROOT / "mpar_addon"
-BASE = ("errors", "fileio", "frames", "geometry", "rig", "wall", "tags")  # the geometric base
+# the geometric base
+BASE = ("errors", "fileio", "frames", "geometry", "rig", "projector_calibration", "wall", "tags")
 MAX_MODULE_LINES = 1000
 MAX_ENTRY_POINT_LINES = 250
 
@@ -153,7 +154,7 @@ def test_the_entry_point_is_small() -> None:
 #: room or the rooms below it.
 ROOMS = ("base", "motion", "sim", "loop", "io", "bim", "rf", "worker")
 LOOP = ("registration", "projector_markers", "overlay", "session", "session_config", "scene", "evaluate",
-        "calibrate", "schema", "tag_sheet")  # fmt: skip
+        "calibrate", "schema", "tag_sheet", "selfcal", "calibrated")  # fmt: skip
 
 
 def room_of(module: str) -> str:

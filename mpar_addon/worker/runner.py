@@ -135,6 +135,7 @@ def build_session(scene, st: Settings) -> tuple[ProjectionSession, dict[str, Any
         make_overlay(scene),
         cfg,
         camera_distortion=scene.camera_distortion,
+        projector_calibration=scene.projector_calibration,
     )
     if st.observer:
         match = [o for o in scene.observers if o.name == st.observer]
