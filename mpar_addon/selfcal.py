@@ -216,6 +216,9 @@ def resection(views: list[CalibrationView]) -> tuple[np.ndarray, np.ndarray] | N
     if len(q) < 6:
         return None
     qc, pc = q.mean(axis=0), p.mean(axis=0)
+    sv = np.linalg.svd(q - qc, compute_uv=False)
+    if sv[2] < 1e-3 * sv[0]:  # one plane (one view, or views of the same plane): no resection
+        return None
     qs = math.sqrt(3.0) / np.mean(np.linalg.norm(q - qc, axis=1))
     ps = math.sqrt(2.0) / np.mean(np.linalg.norm(p - pc, axis=1))
     tq = np.diag([qs, qs, qs, 1.0])

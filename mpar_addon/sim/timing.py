@@ -156,6 +156,8 @@ class TimedSimSource:
         rolling_shutter_s: readout time from the first row to the last (0: global shutter).
         t0_s: the first frame's timestamp (the trajectory's time).
         sim_options: keyword arguments of :class:`MotionRenderer`.
+        rig_changes: ``[(t_s, rig), ...]`` in time order: from ``t_s`` on the rig is ``rig`` (a
+            bump: the camera knocked against the projector; a zoom: other projector intrinsics).
     """
 
     virtual_clock = True
@@ -175,6 +177,7 @@ class TimedSimSource:
         seed: int = 0,
         t0_s: float = 0.0,
         sim_options: dict | None = None,
+        rig_changes: list | None = None,
     ):
         from ..frames import Frame  # local: keeps sim importable on its own
 
@@ -187,6 +190,7 @@ class TimedSimSource:
         self.layout = layout or default_layout()
         self.renderer = MotionRenderer(self.layout, rig, seed=seed, **(sim_options or {}))
         self.rig = self.renderer.rig
+        self._rigs = [(-math.inf, self.rig)] + [(float(t), r) for t, r in (rig_changes or [])]
         self.frames = int(frames)
         self.fps, self.exposure_s = float(fps), float(exposure_s)
         self.exposure_samples = int(exposure_samples)
@@ -206,8 +210,13 @@ class TimedSimSource:
     def timestamp_s(self, j: int) -> float:
         return self.t0_s + j / self.fps
 
+    def rig_at(self, t_s: float) -> RigModel:
+        """The rig at time ``t_s`` (see ``rig_changes``)."""
+        return [r for t, r in self._rigs if t <= t_s][-1]
+
     def truth_at(self, t_s: float) -> SimTruth:
         """The ground truth at time ``t_s``."""
+        self.renderer.rig = self.rig_at(t_s)
         return self.renderer.truth(self.trajectory.wall3d_from_projector3d(t_s))
 
     def truth(self) -> SimTruth | None:
@@ -266,7 +275,8 @@ class TimedSimSource:
         for tau in times:
             shown = self._shown_at(tau)
             pose = self.trajectory.wall3d_from_projector3d(tau)
-            key = (shown, pose.tobytes())
+            self.renderer.rig = self.rig_at(tau)
+            key = (shown, pose.tobytes(), id(self.renderer.rig))
             rad = cache.get(key)
             if rad is None:
                 rad = self.renderer.radiance(pose, self._shown[shown] if shown >= 0 else None)

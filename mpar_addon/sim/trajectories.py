@@ -50,7 +50,8 @@ class HandHeldTrajectory:
     The picture's centre walks along x over the middle of the tagged area, at up to
     ``walk_mm_s`` (a slow sine, a turn every ~8 s), with a vertical bob; the aim wobbles by up
     to ``wobble_deg`` (two incommensurate sines per axis, 0.2-0.5 Hz) and trembles by
-    ``tremor_deg`` (7-10 Hz).  Every frequency and phase is drawn from ``seed``.
+    ``tremor_deg`` (7-10 Hz); the distance to the wall sways by ``distance_sway_mm`` (0.1-0.2 Hz).
+    Every frequency and phase is drawn from ``seed``.
     """
 
     def __init__(
@@ -63,6 +64,7 @@ class HandHeldTrajectory:
         wobble_deg: float = 3.0,
         tremor_deg: float = 0.05,
         bob_mm: float = 2.0,
+        distance_sway_mm: float = 80.0,
     ):
         layout = layout or default_layout()
         self.rig = rig or RigModel.default()
@@ -84,7 +86,11 @@ class HandHeldTrajectory:
             (tremor_deg, 2 * math.pi * rng.uniform(7.0, 10.0), rng.uniform(0, 2 * math.pi)) for _ in range(3)
         ]
         self._bob = (bob_mm, 2 * math.pi * rng.uniform(1.6, 2.0), rng.uniform(0, 2 * math.pi))
-        self._dist = (80.0, 2 * math.pi * rng.uniform(0.1, 0.2), rng.uniform(0, 2 * math.pi))
+        self._dist = (
+            float(distance_sway_mm),
+            2 * math.pi * rng.uniform(0.1, 0.2),
+            rng.uniform(0, 2 * math.pi),
+        )
 
     @staticmethod
     def _s(term, t):
