@@ -78,6 +78,7 @@ class CalibratedMode:
         self._check_fails = 0
         self.last_check_mm: float | None = None
         self.events: list[tuple[float, str]] = []  # (time, what happened): bump, recovered, ...
+        self._note = ""  # why the markers came back, kept in the status until calibrated again
 
     # -- mode -----------------------------------------------------------------------------------
 
@@ -132,15 +133,15 @@ class CalibratedMode:
             if res.converged and res.calibration is not None:
                 self.calibration = res.calibration
                 self.status = "calibrated: " + res.message()
+                self._note = ""
                 self.events.append((t_s, "calibrated"))
                 if self.config.markers == "auto":
                     self.setting = "check"
             else:
-                self.status = res.message()
+                self.status = self._note + res.message()
         elif not enough:
-            self.status = f"projector not calibrated yet: {len(sc.views)} of {sc.config.min_views} views" + (
-                f"; {'; '.join(self.last_result.missing)}" if self.last_result else ""
-            )
+            missing = f"; {'; '.join(self.last_result.missing)}" if self.last_result else ""
+            self.status = f"{self._note}projector not calibrated yet: {len(sc.views)} of {sc.config.min_views} views{missing}"
 
     # -- calibrated mode ------------------------------------------------------------------------
 
@@ -177,12 +178,14 @@ class CalibratedMode:
     def _recalibrate(self, err_mm: float) -> None:
         """The check failed: back to marker mode; collect afresh (the old views are of the old rig)."""
         self.events.append((float(self._frame), f"check failed by {err_mm:.1f} mm"))
-        self.status = f"calibration check failed by {err_mm:.1f} mm on the wall (bumped?): markers back on"
+        self._note = f"calibration check failed by {err_mm:.1f} mm on the wall (bumped?): markers back on"
         self.calibration = None
         self._check_fails = 0
         if self.selfcal is not None:
             self.selfcal.clear()
-            self.status += ", recalibrating"
+            self._note += ", recalibrating"
+        self.status = self._note
+        self._note += "; "
         self.last_result = None
 
     def predicted(self, wall3d_from_camera3d: np.ndarray) -> np.ndarray:
