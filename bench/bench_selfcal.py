@@ -218,6 +218,36 @@ def handheld_convergence(
     return out
 
 
+def prediction(
+    rig: RigModel, cal: ProjectorCalibration, seed: int, frames: int = 150, warmup: int = 45
+) -> dict:
+    """Motion-to-photon error on the ordinary hand-held path at 67 ms, markers every frame
+    against calibrated without markers: the prediction to display time applies to both."""
+    layout = default_layout()
+    out = {}
+    for name, kw in (("markers", {}), ("calibrated, no markers", {"projector_calibration": cal})):
+        traj = _handheld(rig, seed, 3.0, 80.0)
+        src = TimedSimSource(traj, frames=frames, latency_s=0.067, layout=layout, rig=rig, seed=seed)
+        cfg = SessionConfig(display_latency_s=0.067, markers="off" if kw else "on")
+        session = ProjectionSession(layout, SIZE, rig.camera, None, cfg, **kw)
+        drawn = {}
+        for k, f in enumerate(src):
+            r = session.step(f.image, f.timestamp_s)
+            src.observe_output(r.projector_frame)
+            if r.diag.state == "fresh":
+                drawn[k] = r.diag.display_projector_from_wall
+        errs = []
+        for k, start in src.displayed():
+            if k < warmup or k not in drawn:
+                continue
+            true_h = projector_from_wall_at(rig, traj.wall3d_from_projector3d(start))
+            region = covered_tag_region(layout, true_h, SIZE)
+            if region is not None:
+                errs.append(wall_errors_mm(drawn[k], true_h, grid_in_polygon(region, 40.0)))
+        out[name] = summarize(np.concatenate(errs)) if errs else summarize(np.zeros(0))
+    return out
+
+
 def bumped(rig: RigModel, angle_deg: float = 1.0) -> RigModel:
     e = rig.projector_from_camera3d.copy()
     e[:3, :3] = rotation_xyz(0.0, angle_deg, 0.0) @ e[:3, :3]
@@ -383,6 +413,18 @@ def main() -> None:
                         f"  {label:30s} seed {seed}: {h['t_s']:.1f} s ({h['views']} views); fx {h['fx_pct']:+.3f} % "
                         f"cy {h['cy_px']:+.2f} px rot {h['rot_deg']:.4f} deg t {h['t_mm']:.3f} mm fit {h['fit_rms_px']:.3f} px"
                     )
+
+    if not args.skip_handheld:
+        print(
+            "\nprediction to display time, ordinary hand-held path, 67 ms (motion-to-photon on the wall, mm):"
+        )
+        name = "default" if "default" in rigs else next(iter(rigs))
+        cal = next((c for c in cals[name] if c is not None), None)
+        for seed in range(min(2, args.seeds)) if cal is not None else ():
+            for row, s in prediction(rigs[name], cal, seed).items():
+                print(
+                    f"  seed {seed} {row:24s} RMS {s['rms_mm']:.2f}  p95 {s['p95_mm']:.2f}  max {s['max_mm']:.2f}"
+                )
 
     if not args.skip_bump:
         print("\na bump (the camera's mount turned 1 deg at t = 3 s), markers: auto (check every 10 frames):")

@@ -14,6 +14,18 @@ result -- :class:`~mpar_addon.rig.Intrinsics` plus ``camera_distortion`` ``[k1, 
 and a ``camera_calibration`` report -- is merged into the rig JSON (other keys kept; a new file
 starts from :meth:`~mpar_addon.rig.RigModel.default`) and written atomically.
 
+The projector (``python -m mpar_addon.calibrate projector``): its intrinsics and where it sits
+on the rig, by self-calibration (:mod:`mpar_addon.selfcal`) from a recording of the rig moving in
+front of the tagged wall while the projector showed the session's markers in their fixed places
+(``session.adaptive_markers: false``), or from a views file the session saved::
+
+    python -m mpar_addon.calibrate projector --recording camera_frames/ --scene scene.json --save
+    python -m mpar_addon.calibrate projector --views views.json --scene scene.json
+
+``--recording`` is a folder of camera frames (in name order) or a video file; with ``--save``
+the calibration goes into the scene's ``rig`` block as ``projector_calibration`` (other keys
+kept).  Too little motion: one line naming the motion that is missing, exit status 2.
+
 Conventions: OpenCV pixels (integers at pixel centres), board frame = the layout's wall mm
 (x right, y up, z out of the board).
 """
@@ -318,7 +330,134 @@ def _board_from_args(args) -> TagLayout:
     return TagLayout.grid(cols, rows, args.pitch_mm, args.size_mm, first_id=args.first_id)
 
 
+def _recorded_frames(path: Path, fps: float):
+    """``(image, timestamp_s)`` of a folder of images (name order) or a video file."""
+    import re
+
+    if path.is_dir():
+        exts = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+        files = [p for p in path.iterdir() if p.suffix.lower() in exts]
+        files.sort(key=lambda p: [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", p.name)])
+        if not files:
+            raise ConfigError(f"recording {path}: no images in the folder")
+        for k, f in enumerate(files):
+            img = cv2.imread(str(f), cv2.IMREAD_COLOR)
+            if img is None:
+                raise ConfigError(f"recording {path}: {f.name} cannot be read as an image")
+            yield img, k / fps
+        return
+    if not path.is_file():
+        raise ConfigError(f"recording not found: {path}")
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise ConfigError(f"recording {path}: not a folder of images or a readable video file")
+    k = 0
+    try:
+        while True:
+            ok, img = cap.read()
+            if not ok:
+                break
+            yield img, k / fps
+            k += 1
+    finally:
+        cap.release()
+    if k == 0:
+        raise ConfigError(f"recording {path}: no frame could be read")
+
+
+def projector_main(argv: list[str]) -> int:
+    """``python -m mpar_addon.calibrate projector``: see the module docstring."""
+    ap = argparse.ArgumentParser(
+        prog="python -m mpar_addon.calibrate projector",
+        description="Calibrate the projector (intrinsics and its pose on the rig) from a recording of ordinary use.",
+    )
+    ap.add_argument("--scene", required=True, help="the scene (tag layout, camera, projector size)")
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--recording", help="camera frames: a folder of images or a video file")
+    src.add_argument("--views", help="a calibration views file saved by the session")
+    ap.add_argument("--fps", type=float, default=30.0, help="the recording's frame rate")
+    ap.add_argument("--save", action="store_true", help="write the calibration into the scene's rig block")
+    ap.add_argument("--views-out", help="also save the views collected from the recording (JSON)")
+    args = ap.parse_args(argv)
+    try:
+        from .scene import load_scene
+        from .selfcal import calibrate_projector, load_views, save_views
+        from .session import ProjectionSession
+
+        if not (math.isfinite(args.fps) and args.fps > 0):
+            raise ConfigError(f"--fps must be a positive number, got {args.fps}")
+        scene = load_scene(args.scene)
+        camera = scene.camera_intrinsics or (scene.rig.camera if scene.rig else None)
+        if camera is None:
+            raise ConfigError(
+                f"{args.scene}: the projector calibration needs the camera's intrinsics (camera.intrinsics)"
+            )
+        if args.views:
+            views, cam, size = load_views(args.views)
+            if cam.size != camera.size or size != tuple(scene.projector_size):
+                raise ConfigError(
+                    f"{args.views}: views of a {cam.width}x{cam.height} camera and a {size[0]}x{size[1]} projector, "
+                    f"the scene has {camera.width}x{camera.height} and {scene.projector_size[0]}x{scene.projector_size[1]}"
+                )
+        else:
+            cfg = scene.session_config()
+            cfg.adaptive_markers, cfg.self_calibrate, cfg.markers = False, True, "on"
+            cfg.detect_every, cfg.display_latency_s, cfg.predict = 1, 0.1, False
+            cfg.jump_mm = 1e5  # a recording may jump between views: every frame counts
+            cfg.self_calibrate_every_s = 1e9  # solved once, below
+            session = ProjectionSession(
+                scene.layout,
+                scene.projector_size,
+                camera,
+                None,
+                cfg,
+                camera_distortion=scene.camera_distortion,
+            )
+            n = 0
+            for img, t in _recorded_frames(Path(args.recording), args.fps):
+                if (img.shape[1], img.shape[0]) != camera.size:
+                    raise ConfigError(
+                        f"recording {args.recording}: frames are {img.shape[1]}x{img.shape[0]}, the scene's camera "
+                        f"{camera.width}x{camera.height}"
+                    )
+                session.step(img, t)
+                n += 1
+            views = session.calibrated.selfcal.views
+            print(f"{n} frames, {len(views)} distinct views with markers")
+            if args.views_out:
+                save_views(views, args.views_out, camera, scene.projector_size)
+        res = calibrate_projector(views, camera, scene.projector_size)
+        if not res.converged:
+            raise ConfigError(res.message())
+        print(res.message())
+        if args.save:
+            _save_projector_calibration(Path(args.scene), res.calibration)
+            print(f"saved into {args.scene} (rig.projector_calibration)")
+        return 0
+    except MparError as e:
+        print(f"calibrate projector: {e}", file=sys.stderr)
+        return 2
+
+
+def _save_projector_calibration(scene_path: Path, calibration) -> Path:
+    """Put ``calibration`` into the scene file's ``rig`` block (atomically; other keys kept)."""
+    from .fileio import read_json
+
+    data = read_json(scene_path, "scene file")
+    rig = data.get("rig")
+    if not isinstance(rig, dict):
+        rig = RigModel(
+            calibration.camera, calibration.projector, calibration.projector_from_camera3d
+        ).to_dict()
+        data["rig"] = rig
+    rig["projector_calibration"] = calibration.to_dict()
+    return atomic_write_json(scene_path, data)
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["projector"]:
+        return projector_main(argv[1:])
     ap = argparse.ArgumentParser(
         prog="python -m mpar_addon.calibrate",
         description="Calibrate the rig camera from photos of a tag board and save it into the rig JSON.",

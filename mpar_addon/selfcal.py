@@ -355,8 +355,11 @@ def _bundle_adjust(
 
 @dataclass
 class SelfCalConfig:
-    """What counts as converged (defaults: a third of the tolerances MPAR aims at: focal 0.3 %,
-    principal point 3 px, extrinsics 1 mm and 0.2 deg, reprojection 0.3 px)."""
+    """What counts as converged: the uncertainties below a third of the tolerances MPAR aims at
+    (focal 0.3 %, principal point 3 px, extrinsics 1 mm and 0.2 deg).  ``max_rms_px`` is a
+    consistency gate, not an accuracy one: views of one rig fit within the corner noise (0.3 px
+    on a still rig, ~1 px on a moving one, motion blur), views mixing two rigs (a bump while
+    collecting: 1 deg is tens of px) do not."""
 
     min_views: int = 8
     max_views: int = 40
@@ -364,7 +367,7 @@ class SelfCalConfig:
     max_centre_std_px: float = 1.0
     max_rotation_std_deg: float = 0.067
     max_translation_std_mm: float = 0.33
-    max_rms_px: float = 0.4
+    max_rms_px: float = 1.5
     min_tilt_span_deg: float = 5.0
     min_distance_span_mm: float = 150.0
     #: a new view is kept if its wall plane (as the camera sees it) differs from every kept
