@@ -279,3 +279,31 @@ def test_the_sim_block_keys_are_the_simulators_own(tmp_path):
     assert set(sim_rule().fields) == names
     ok = load_scene(_scene(tmp_path, sim={"noise_sigma": 1.5, "blur_px": 0.5, "supersample": 2}))
     assert ok.sim == {"noise_sigma": 1.5, "blur_px": 0.5, "supersample": 2}
+
+
+def test_projector_calibration_round_trips_in_the_rig_block(tmp_path):
+    import numpy as np
+
+    from mpar_addon.projector_calibration import ProjectorCalibration
+    from mpar_addon.rig import RigModel
+    from mpar_addon.sim.rig import default_layout
+
+    rig = RigModel.default()
+    d = {"mpar_scene": 1, "layout": default_layout().to_dict(), "rig": rig.to_dict()}
+    cal = ProjectorCalibration(rig.projector, rig.projector_from_camera3d, rig.camera, 0.2, {"fx": 0.4}, 12)
+    d["rig"]["projector_calibration"] = cal.to_dict()
+    (tmp_path / "s.json").write_text(json.dumps(d))
+    s = load_scene(tmp_path / "s.json")
+    assert s.projector_calibration is not None and s.projector_calibration.views == 12
+    assert np.allclose(s.projector_calibration.projector_from_camera3d, rig.projector_from_camera3d)
+    back = load_scene(save_scene(s, tmp_path / "t.json"))
+    assert back.projector_calibration.to_dict() == s.projector_calibration.to_dict()
+    d["rig"]["projector_calibration"]["views"] = -1
+    (tmp_path / "bad.json").write_text(json.dumps(d))
+    with pytest.raises(ConfigError, match="rig.projector_calibration.views must be"):
+        load_scene(tmp_path / "bad.json")
+    d["rig"]["projector_calibration"]["views"] = 3
+    d["rig"]["projector_calibration"]["projector_from_camera3d"][0][1] = 0.5  # not a rotation
+    (tmp_path / "bad.json").write_text(json.dumps(d))
+    with pytest.raises(ConfigError, match="rigid transform"):
+        load_scene(tmp_path / "bad.json")

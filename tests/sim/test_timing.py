@@ -95,3 +95,29 @@ def test_exposure_blurs_a_moving_rig_only_and_bad_settings():
     traj = moving
     with pytest.raises(ValueError, match="longer than the frame interval"):
         TimedSimSource(traj, exposure_s=0.05)
+
+
+def test_a_rig_change_mid_run_changes_the_truth_and_the_picture():
+    from mpar_addon.rig import RigModel, rotation_xyz
+
+    rig = RigModel.default()
+    e = rig.projector_from_camera3d.copy()
+    e[:3, :3] = rotation_xyz(0.0, 1.0, 0.0) @ e[:3, :3]
+    bumped = RigModel(rig.camera, rig.projector, e)
+    src = TimedSimSource(
+        make_trajectory("still"),
+        frames=4,
+        rig=rig,
+        rig_changes=[(0.05, bumped)],
+        sim_options={"noise_sigma": 0.0},
+    )
+    assert src.rig_at(0.0) is rig and src.rig_at(0.06) is bumped
+    before, after = src.truth_at(0.0), src.truth_at(0.1)
+    # the projector stays where it is; the camera on it turned: its view of the wall moved
+    assert np.allclose(before.projector_from_wall, after.projector_from_wall)
+    moved = apply_homography(after.camera_from_wall, np.array([[1800.0, 1000.0]])) - apply_homography(
+        before.camera_from_wall, np.array([[1800.0, 1000.0]])
+    )
+    assert np.linalg.norm(moved) > 10.0  # ~1 deg at ~830 px focal: ~14 px
+    frames = [f.image for f in src]
+    assert np.abs(frames[0].astype(int) - frames[3].astype(int)).mean() > 1.0

@@ -73,3 +73,12 @@ def test_constant_velocity_floor_is_exact_for_a_still_rig_and_close_for_a_short_
     h = HandHeldTrajectory(seed=0)
     p = constant_velocity_pose(h, 1.0, 1.001, RIG)
     assert np.linalg.norm(p[:3, 3] - h.wall3d_from_projector3d(1.001)[:3, 3]) < 1e-3
+
+
+def test_distance_sway_is_a_parameter():
+    near = [HandHeldTrajectory(seed=1).wall3d_from_projector3d(t)[2, 3] for t in np.linspace(0, 10, 41)]
+    far = [
+        HandHeldTrajectory(seed=1, distance_sway_mm=300.0).wall3d_from_projector3d(t)[2, 3]
+        for t in np.linspace(0, 10, 41)
+    ]
+    assert np.ptp(near) < 170.0 < np.ptp(far)
