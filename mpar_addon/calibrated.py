@@ -37,7 +37,61 @@ from .registration import PlaneFit
 from .rig import Intrinsics, pose_from_homography
 from .selfcal import SelfCalibrator, SelfCalResult, view_from_observations
 
-__all__ = ["CalibratedMode"]
+__all__ = ["CalibratedMode", "picture_uncertainty_mm"]
+
+#: a calibrated frame whose camera pose leaves the picture's corners uncertain on the wall by
+#: more than this (mm, one sigma) is not shown (few tags in one corner of the view: the pose
+#: would be extrapolated over the picture); marker mode has its coverage gate for the same reason
+MAX_PICTURE_SIGMA_MM = 1.0
+#: the tag corners' noise per axis assumed at least (px): the edge refinement's on a good frame
+MIN_CORNER_SIGMA_PX = 0.05
+
+
+def picture_uncertainty_mm(
+    camera: Intrinsics,
+    camera_from_wall3d: np.ndarray,
+    tags_wall_mm: np.ndarray,
+    sigma_px: float,
+    calibration: ProjectorCalibration,
+) -> float:
+    """One-sigma uncertainty (mm, the largest over the picture's corners and centre) of where the
+    projector's picture lands on the wall, from the camera pose's fit to ``tags_wall_mm``
+    ``(N, 2)`` corners with ``sigma_px`` of corner noise (first-order propagation)."""
+    import cv2
+
+    k = camera.K
+    r0, _ = cv2.Rodrigues(camera_from_wall3d[:3, :3])
+    t0 = camera_from_wall3d[:3, 3]
+    x = np.hstack([tags_wall_mm, np.zeros((len(tags_wall_mm), 1))])
+    w, h = calibration.projector.size
+    picture = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1], [(w - 1) / 2, (h - 1) / 2]], float)
+
+    def observe(params):
+        rot = cv2.Rodrigues(params[:3].reshape(3, 1))[0]
+        m = np.eye(4)
+        m[:3, :3], m[:3, 3] = rot, params[3:]
+        c = x @ rot.T + params[3:]
+        px = (c[:, :2] / c[:, 2:]) * [k[0, 0], k[1, 1]] + [k[0, 2], k[1, 2]]
+        wall = apply_homography(np.linalg.inv(calibration.projector_from_wall(m)), picture)
+        return px.reshape(-1), wall.reshape(-1)
+
+    p0 = np.concatenate([r0.reshape(3), t0])
+    steps = np.array([1e-5] * 3 + [1e-2] * 3)
+    jp, jw = [], []
+    for i in range(6):
+        d = np.zeros(6)
+        d[i] = steps[i]
+        a, wa = observe(p0 + d)
+        b, wb = observe(p0 - d)
+        jp.append((a - b) / (2 * steps[i]))
+        jw.append((wa - wb) / (2 * steps[i]))
+    jp, jw = np.array(jp).T, np.array(jw).T
+    try:
+        cov = sigma_px**2 * np.linalg.inv(jp.T @ jp)
+    except np.linalg.LinAlgError:
+        return float("inf")
+    var = np.einsum("ij,jk,ik->i", jw, cov, jw).reshape(-1, 2).sum(axis=1)
+    return float(np.sqrt(max(var.max(), 0.0)))
 
 
 class CalibratedMode:
@@ -79,6 +133,8 @@ class CalibratedMode:
         self.last_check_mm: float | None = None
         self.events: list[tuple[float, str]] = []  # (time, what happened): bump, recovered, ...
         self._note = ""  # why the markers came back, kept in the status until calibrated again
+        self.max_picture_sigma_mm = MAX_PICTURE_SIGMA_MM
+        self.last_picture_sigma_mm: float | None = None
 
     # -- mode -----------------------------------------------------------------------------------
 
@@ -150,6 +206,14 @@ class CalibratedMode:
         the marker check when check markers are in ``dets``.  Raises ``GeometryError``."""
         cal = self.calibration
         camera_from_wall3d = pose_from_homography(self.camera, fcw.dst_from_src)
+        if fcw.src_points is not None:
+            sigma = max(MIN_CORNER_SIGMA_PX, float(fcw.rms_px) / math.sqrt(2.0))  # rms_px is 2D
+            mm = picture_uncertainty_mm(self.camera, camera_from_wall3d, fcw.src_points, sigma, cal)
+            self.last_picture_sigma_mm = mm
+            if not mm <= self.max_picture_sigma_mm:
+                raise GeometryError(
+                    f"the tags in view ({fcw.count}) leave the picture uncertain by {mm:.2f} mm on the wall"
+                )
         projector_from_wall = cal.projector_from_wall(camera_from_wall3d)
         camera_from_projector = normalize_homography(fcw.dst_from_src @ np.linalg.inv(projector_from_wall))
         if self.setting == "check":

@@ -127,3 +127,25 @@ def test_markers_setting_is_checked():
         SessionConfig.from_dict({"markers": "sometimes"})
     with pytest.raises(ConfigError, match="self_calibrate"):
         SessionConfig.from_dict({"self_calibrate": "yes"})
+
+
+def test_few_tags_in_one_corner_of_the_view_are_not_extrapolated_over_the_picture():
+    from mpar_addon.calibrated import picture_uncertainty_mm
+    from mpar_addon.geometry import apply_homography
+    from mpar_addon.rig import invert_rigid, plane_homography
+
+    rig = RigModel.default()
+    cal = calibration_of(rig)
+    layout = default_layout()
+    pose = random_pose(np.random.default_rng(5), layout, rig)
+    camera_from_wall3d = invert_rigid(pose @ rig.projector_from_camera3d)
+    corners = layout.all_corners_mm().reshape(-1, 4, 2)
+    px = apply_homography(plane_homography(rig.camera, camera_from_wall3d), corners.reshape(-1, 2)).reshape(
+        -1, 4, 2
+    )
+    inside = np.all((px > 0) & (px < rig.camera.size), axis=(1, 2))
+    all_tags = corners[inside].reshape(-1, 2)
+    one_tag = corners[np.flatnonzero(inside)[:1]].reshape(-1, 2)
+    many = picture_uncertainty_mm(rig.camera, camera_from_wall3d, all_tags, 0.05, cal)
+    few = picture_uncertainty_mm(rig.camera, camera_from_wall3d, one_tag, 0.05, cal)
+    assert many < 0.2 < 1.0 < few  # the session refuses a calibrated frame beyond 1 mm (one sigma)
