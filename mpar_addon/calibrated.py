@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 
 from .errors import GeometryError
@@ -57,8 +58,6 @@ def picture_uncertainty_mm(
     """One-sigma uncertainty (mm, the largest over the picture's corners and centre) of where the
     projector's picture lands on the wall, from the camera pose's fit to ``tags_wall_mm``
     ``(N, 2)`` corners with ``sigma_px`` of corner noise (first-order propagation)."""
-    import cv2
-
     k = camera.K
     r0, _ = cv2.Rodrigues(camera_from_wall3d[:3, :3])
     t0 = camera_from_wall3d[:3, 3]
@@ -263,8 +262,6 @@ class CalibratedMode:
     def check_tiles(self, markers, canvas: np.ndarray) -> set[int]:
         """Ids of the tiles a check frame shows: up to ``marker_check_tiles``, clear of content
         (the canvas is black there), spread over the picture's corners first."""
-        import cv2
-
         h, w = canvas.shape[:2]
         flat = canvas.reshape(h, w * 3)
         clear = []

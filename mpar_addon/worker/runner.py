@@ -304,7 +304,13 @@ def run(st: Settings) -> dict[str, Any]:
     sink_stats = closed["sink_stats"]
     if not res.got_any and not (res.stopped_by_signal or res.quit_requested):
         raise SourceError(f"source {st.source!r} opened but gave no frames")
-    return summarize_loop(res, sink_stats)
+    summary = summarize_loop(res, sink_stats)
+    cal = getattr(session, "calibrated", None)  # the projector's calibration state (docs/CALIBRATION.md)
+    if cal is not None and cal.status:
+        summary["projector_calibration"] = {"status": cal.status}
+        if cal.calibration is not None:  # --summary-json keeps it: rig.projector_calibration of a scene
+            summary["projector_calibration"]["calibration"] = cal.calibration.to_dict()
+    return summary
 
 
 def _median(values: deque[float] | list[float]) -> float:
@@ -378,6 +384,8 @@ def print_summary(s: dict) -> None:
         print(
             f"motion-to-photon error (the content when shown vs where it belongs then): RMS {e['rms_mm']:.3f} mm, p95 {e['p95_mm']:.3f} mm, max {e['max_mm']:.3f} mm"
         )
+    if s.get("projector_calibration"):
+        print(f"projector calibration: {s['projector_calibration']['status']}")
     lat = s.get("display_latency") or {}
     if lat.get("ms") is not None:
         print(f"display latency (camera timestamp -> light): {lat['ms']:.1f} ms ({lat['source']})")
