@@ -141,6 +141,16 @@ def calibrate_from_views(rig: RigModel, seed: int, max_poses: int = 20) -> dict:
         out["model_px"] = model_error_px(cal, rig, poses)
         out["std"] = res.std
         out["calibration"] = cal
+        # the cost of one solve on these views, against one 1920x1080x3 warpPerspective
+        src = np.zeros((SIZE[1], SIZE[0], 3), np.uint8)
+        t = time.perf_counter()
+        for _ in range(5):
+            cv2.warpPerspective(src, np.eye(3), SIZE)
+        warp_ms = (time.perf_counter() - t) / 5 * 1e3
+        t = time.perf_counter()
+        session.calibrated.selfcal.solve()
+        out["solve_ms"] = (time.perf_counter() - t) * 1e3
+        out["solve_over_warp"] = out["solve_ms"] / warp_ms
     return out
 
 
@@ -370,6 +380,10 @@ def main() -> None:
             )
     ok = [r for r in rows if r.get("converged")]
     print(f"  converged: {len(ok)}/{len(rows)}; poses needed {_spread([r['poses'] for r in ok])}")
+    print(
+        f"  one solve: {_spread([r['solve_ms'] for r in ok])} ms = {_spread([r['solve_over_warp'] for r in ok])} "
+        "x one 1920x1080x3 warpPerspective"
+    )
     for key, label in (("fx_pct", "|fx| %"), ("fy_pct", "|fy| %"), ("cx_px", "|cx| px"), ("cy_px", "|cy| px"),
                        ("rot_deg", "rotation deg"), ("t_mm", "translation mm"), ("fit_rms_px", "fit reprojection px"),
                        ("model_px", "model vs truth px")):  # fmt: skip

@@ -23,7 +23,8 @@ Estimation (:func:`calibrate_projector`):
    corner of every view, with an analytic Jacobian; points beyond 5 x RMS (at least 1 px) are
    dropped once and the fit redone.  The camera poses are taken as measured (each rests on tens
    of tag corners at ~0.06 px).
-3. **Uncertainty.**  Leave-one-view-out jackknife of the bundle adjustment: it includes the
+3. **Uncertainty.**  Jackknife of the bundle adjustment (delete-a-group: the views in at most
+   10 interleaved groups, each left out in turn): it includes the
    per-view errors the camera pose puts into all of a view's points (which the formal
    ``(J^T J)^-1`` would treat as independent).
 4. **Convergence test** (:class:`SelfCalConfig`): enough views, each axis of motion covered,
@@ -344,7 +345,7 @@ def _bundle_adjust(
         if not improved:
             break
         r, j = problem.residuals(k, e, jac=True)
-        if rel < 1e-12:
+        if rel < 1e-9:  # the cost no longer moves (its 9th digit): converged
             break
     return k, e, cost
 
@@ -413,6 +414,9 @@ def _spans(views: list[CalibrationView]) -> dict:
 MOTION_LEFT_RIGHT = "tilt the rig left/right (aim it at the wall's left and right parts)"
 MOTION_UP_DOWN = "tilt the rig up/down (aim it higher and lower on the wall)"
 MOTION_DISTANCE = "move closer to and further from the wall"
+
+
+JACKKNIFE_GROUPS = 10
 
 
 def _std_from_jackknife(samples: list[tuple[np.ndarray, np.ndarray]], k: np.ndarray, e: np.ndarray) -> dict:
@@ -495,10 +499,14 @@ def calibrate_projector(
         k, e, _ = _bundle_adjust(problem, k, e)
     r = problem.residuals(k, e)
     rms = float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2) * 2.0))  # RMS of the 2D error
+    # delete-a-group jackknife over at most JACKKNIFE_GROUPS groups of views (interleaved in
+    # time, so each group spans the motion): the same estimate as leaving out one view at a
+    # time, at a bounded cost
+    groups = min(len(views), JACKKNIFE_GROUPS)
     samples = []
-    for i in range(len(views)):
-        sub = problem.subset(problem.view != i)
-        ki, ei, _ = _bundle_adjust(sub, k, e, iterations=15)
+    for g in range(groups):
+        sub = problem.subset(problem.view % groups != g)
+        ki, ei, _ = _bundle_adjust(sub, k, e, iterations=10)
         samples.append((ki, ei))
     std = _std_from_jackknife(samples, k, e)
     # an uncertain parameter names the motion that would pin it down
