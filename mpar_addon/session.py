@@ -752,7 +752,7 @@ class ProjectionSession:
         self.markers.stamp(canvas, only)
         tiles = [t for t in self.markers.tiles if only is None or t.id in only]
         if leave_out is not None:
-            for t, (x0, y0, x1, y1) in zip(tiles, self.markers.tile_boxes(), strict=True):
+            for t, (x0, y0, x1, y1) in zip(self.markers.tiles, self.markers.tile_boxes(), strict=True):
                 if t.id == leave_out:
                     canvas[y0:y1, x0:x1] = 0
             tiles = [t for t in tiles if t.id != leave_out]
