@@ -35,7 +35,7 @@ from .errors import GeometryError
 from .geometry import apply_homography, normalize_homography
 from .projector_calibration import ProjectorCalibration
 from .registration import PlaneFit
-from .rig import Intrinsics, pose_from_homography
+from .rig import Intrinsics, invert_rigid, pose_from_homography
 from .selfcal import SelfCalibrator, SelfCalResult, view_from_observations
 
 __all__ = ["CalibratedMode", "picture_uncertainty_mm"]
@@ -253,11 +253,7 @@ class CalibratedMode:
 
     def predicted(self, wall3d_from_camera3d: np.ndarray) -> np.ndarray:
         """``projector_from_wall`` for a predicted camera pose (4x4 ``wall3d_from_camera3d``)."""
-        r = wall3d_from_camera3d[:3, :3]
-        camera_from_wall3d = np.eye(4)
-        camera_from_wall3d[:3, :3] = r.T
-        camera_from_wall3d[:3, 3] = -r.T @ wall3d_from_camera3d[:3, 3]
-        return self.calibration.projector_from_wall(camera_from_wall3d)
+        return self.calibration.projector_from_wall(invert_rigid(wall3d_from_camera3d))
 
     def check_tiles(self, markers, canvas: np.ndarray) -> set[int]:
         """Ids of the tiles a check frame shows: up to ``marker_check_tiles``, clear of content
