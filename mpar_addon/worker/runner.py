@@ -135,6 +135,7 @@ def build_session(scene, st: Settings) -> tuple[ProjectionSession, dict[str, Any
         make_overlay(scene),
         cfg,
         camera_distortion=scene.camera_distortion,
+        projector_calibration=scene.projector_calibration,
     )
     if st.observer:
         match = [o for o in scene.observers if o.name == st.observer]
@@ -325,6 +326,11 @@ def run(st: Settings) -> dict[str, Any]:
     if not res.got_any and not (res.stopped_by_signal or res.quit_requested):
         raise SourceError(f"source {st.source!r} opened but gave no frames")
     summary = summarize_loop(res, sink_stats)
+    cal = getattr(session, "calibrated", None)  # the projector's calibration state (docs/CALIBRATION.md)
+    if cal is not None and cal.status:
+        summary["projector_calibration"] = {"status": cal.status}
+        if cal.calibration is not None:  # --summary-json keeps it: rig.projector_calibration of a scene
+            summary["projector_calibration"]["calibration"] = cal.calibration.to_dict()
     if "motion" in closed:
         summary["motion_sensor"] = closed["motion"]
     return summary
@@ -401,6 +407,8 @@ def print_summary(s: dict) -> None:
         print(
             f"motion-to-photon error (the content when shown vs where it belongs then): RMS {e['rms_mm']:.3f} mm, p95 {e['p95_mm']:.3f} mm, max {e['max_mm']:.3f} mm"
         )
+    if s.get("projector_calibration"):
+        print(f"projector calibration: {s['projector_calibration']['status']}")
     lat = s.get("display_latency") or {}
     if lat.get("ms") is not None:
         print(f"display latency (camera timestamp -> light): {lat['ms']:.1f} ms ({lat['source']})")
