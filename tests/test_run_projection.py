@@ -282,3 +282,41 @@ def test_the_site_set_up_mode_prints_the_measured_latency(root):
     line = r.stdout.strip().splitlines()[-1]
     assert line.startswith("camera-to-light latency: ")
     assert abs(float(line.split()[2]) - 80.0) <= 4.0, line
+
+
+def test_a_scene_of_several_surfaces_runs_the_calibrated_projector_on_the_corner(root, tmp_path):
+    """``samples/corner_scene.json``: two walls at 90 degrees, tags on both; the worker draws
+    each wall's content through the calibrated projector (no markers) and the simulator's truth
+    on the main wall holds to well under a millimetre."""
+    out = tmp_path / "summary.json"
+    r = run(root, str(root / "samples" / "corner_scene.json"), "--frames", "6", "--sink", "null",
+            "--no-progress", "--summary-json", str(out))  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    s = json.loads(out.read_text())
+    assert s["states"]["fresh"] >= 5, s["states"]
+    e = s["registration_error_mm"]
+    assert e["n"] > 0 and e["rms_mm"] < 0.5 and e["max_mm"] < 2.0, e
+
+
+@pytest.mark.parametrize(
+    "extra, words",
+    [
+        (["--eye", "1500,1200,1600"], "--observer/--eye (observer-dependent content) is not available with a scene of several surfaces"),
+        (["--motion", "sim"], "--motion (motion sensor fusion) is not available with a scene of several surfaces"),
+        (["--source", "sim:handheld"], "--source sim:handheld (the timed single-wall simulator; use --source sim) is not available"),
+    ],
+)  # fmt: skip
+def test_what_only_the_single_wall_session_does_is_refused_with_surfaces(root, extra, words):
+    r = run(
+        root,
+        str(root / "samples" / "corner_scene.json"),
+        "--frames",
+        "2",
+        "--sink",
+        "null",
+        "--no-progress",
+        *extra,
+    )
+    assert r.returncode == 2
+    lines = [line for line in r.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and words in lines[0] and "Traceback" not in r.stderr, r.stderr

@@ -615,7 +615,8 @@ def open_source(spec: str, **opts: Any) -> Source:
     """Turn a ``--source`` string into a source.
 
     * ``sim`` (or ``sim:...``): the simulated rig, :class:`mpar_addon.sim.rig.SimSource` (``opts`` go
-      to it, the part after ``sim:`` as ``spec``).
+      to it, the part after ``sim:`` as ``spec``); with ``surfaces`` (a scene's), the rig in front
+      of all of them, :class:`mpar_addon.sim.corner.CornerSimSource`.
     * ``0``, ``1``...: a camera index; ``/dev/videoN``: a camera device.
     * ``rtsp://``, ``http(s)://``, ``udp://``...: a stream URL (live).
     * a folder: :class:`FolderSource` of its images.
@@ -631,9 +632,16 @@ def open_source(spec: str, **opts: Any) -> Source:
         )
     if spec == "sim" or spec.startswith("sim:"):
         try:
+            from ..sim.corner import CornerSimSource
             from ..sim.rig import SimSource
         except ImportError as exc:
             raise SourceError(f"the 'sim' source is not available: {exc}") from exc
+        if opts.get("surfaces"):  # a scene of several surfaces: the rig in front of all of them
+            kw = filter_kwargs(CornerSimSource, opts)
+            kw["surfaces"] = [s.surface for s in opts["surfaces"]]
+            if spec.startswith("sim:"):
+                kw["spec"] = spec[4:]
+            return CornerSimSource(**kw)
         kw = filter_kwargs(SimSource, opts)
         if spec.startswith("sim:"):
             kw["spec"] = spec[4:]

@@ -14,6 +14,7 @@ Summary times are milliseconds (medians over the last
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
 import sys
@@ -127,7 +128,11 @@ def build_session(scene, st: Settings) -> tuple[ProjectionSession, dict[str, Any
             sim_options.setdefault("camera_distortion", scene.camera_distortion)
         src_opts = {"layout": scene.layout, "rig": rig, "frames": frames, "seed": st.seed}
         src_opts["sim_options"] = sim_options
+        if scene.surfaces:  # the simulated rig in front of all of them (a corner)
+            src_opts["surfaces"] = scene.surfaces
         intrinsics = scene.camera_intrinsics or rig.camera
+    if scene.surfaces:
+        return _surface_session(scene, st, cfg, intrinsics, is_sim), src_opts, frames, is_sim
     session = ProjectionSession(
         scene.layout,
         scene.projector_size,
@@ -147,6 +152,42 @@ def build_session(scene, st: Settings) -> tuple[ProjectionSession, dict[str, Any
     if st.eye is not None:
         session.set_eye(np.asarray(st.eye, dtype=np.float64))  # checked by Settings
     return session, src_opts, frames, is_sim
+
+
+def _surface_session(scene, st: Settings, cfg, intrinsics, is_sim: bool):
+    """The session for a scene with ``surfaces`` (docs/SURFACES.md): the calibrated projector
+    draws each surface's content, no projected markers.  The projector model is the scene's
+    projector calibration (``rig.projector_calibration``), else its ``rig`` block; a surface
+    named by an IFC element without usable geometry is one warning line and nothing drawn there.
+    What only the single-wall session does is refused in one line."""
+    from ..bim.surfaces import resolve_scene_surfaces
+    from ..surface_session import SurfaceSession
+    from .loop import WARNING_PREFIX
+
+    refused = [
+        (bool(st.observer) or st.eye is not None, "--observer/--eye (observer-dependent content)"),
+        (st.motion is not None, "--motion (motion sensor fusion)"),
+        (st.measure_latency, "--measure-latency"),
+        (
+            timed_sim_spec(st.source),
+            f"--source {st.source} (the timed single-wall simulator; use --source sim)",
+        ),
+    ]
+    for bad, what in refused:
+        if bad:
+            raise ConfigError(f"{what} is not available with a scene of several surfaces")
+    for note in resolve_scene_surfaces(scene):
+        print(WARNING_PREFIX + note, file=sys.stderr)
+    if not scene.surfaces:
+        raise ConfigError("none of the scene's surfaces has usable geometry: nothing to project on")
+    calibration = scene.projector_calibration or scene.rig or (RigModel.default() if is_sim else None)
+    return SurfaceSession.from_scene(scene, calibration, intrinsics, cfg)
+
+
+def timed_sim_spec(spec: str) -> bool:
+    """Whether ``spec`` names the timed simulator (``sim:NAME[:LATENCY_MS]``)."""
+    parts = spec.split(":")
+    return len(parts) >= 2 and parts[0] == "sim" and parts[1] in TIMED_TRAJECTORIES
 
 
 #: ``--source sim:NAME[:LATENCY_MS]``: the timed simulator on that trajectory, showing each
@@ -318,7 +359,7 @@ def run(st: Settings) -> dict[str, Any]:
             session,
             frames=frames,
             virtual_clock=isinstance(source, SimulatedSource) and source.virtual_clock,
-            scene=scene if is_sim else None,
+            scene=_truth_scene(scene) if is_sim else None,
             status_interval_s=st.status_interval_s,
             before_step=before_step,
         )
@@ -334,6 +375,14 @@ def run(st: Settings) -> dict[str, Any]:
     if "motion" in closed:
         summary["motion_sensor"] = closed["motion"]
     return summary
+
+
+def _truth_scene(scene):
+    """The scene the loop's ground-truth check reads: the main wall's tags only (the simulator's
+    truth is the main wall's ``projector_from_wall``)."""
+    if not scene.surfaces:
+        return scene
+    return dataclasses.replace(scene, layout=scene.layout.on_surface(""))
 
 
 def _median(values: deque[float] | list[float]) -> float:
