@@ -35,16 +35,26 @@ are :mod:`mpar_addon.rf.detections`.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import cv2
 import numpy as np
 
 from ..errors import GeometryError
 from ..geometry import apply_homography
-from .detections import Detection, DetectParams, _radius_estimate
+from .detections import Detection, DetectParams, _radius_with_sigma, merge_runs
 from .fusion import MapGeometry, WallMap
 from .lines import _depth_estimate, _ridges, _segments, _support
-from .map_fields import _FIELDS, _RIDGE_FIELDS, _background, _fields, _noise, _ridge_pixels
+from .map_fields import (
+    _FIELDS,
+    _RIDGE_FIELDS,
+    NOISE_TILE_PX,
+    _background,
+    _fields,
+    _noise,
+    _ridge_pixels,
+    _tile_noise,
+)
 from .points import _points
 
 __all__ = ["detect", "detect_map", "MapDetector"]
@@ -53,7 +63,8 @@ __all__ = ["detect", "detect_map", "MapDetector"]
 def _pooled_inputs(acc: np.ndarray, rule: str, bbox, geometry: MapGeometry, params: DetectParams):
     """Crop the map's accumulators to ``bbox`` and sum-pool them to the working resolution.
 
-    Returns ``(value, weight, depth | None, depth_weight | None, wall_from_work, work_mm)``.
+    Returns ``(value, weight, depth | None, depth_weight | None, wall_from_work, work_mm, origin)``,
+    ``origin`` the window's first pixel on the absolute working grid.
     """
     f = max(1, int(round(params.work_mm_per_px / geometry.mm_per_px)))
     gh, gw = acc.shape[:2]
@@ -86,6 +97,7 @@ def _pooled_inputs(acc: np.ndarray, rule: str, bbox, geometry: MapGeometry, para
         depth_w,
         geometry.wall_from_map @ map_from_work,
         geometry.mm_per_px * f,
+        (x0 // f, y0 // f),
     )
 
 
@@ -164,13 +176,13 @@ def _detect_acc(acc, rule, bbox, geometry: MapGeometry, params: DetectParams, be
     prep = _pooled_inputs(acc, rule, bbox, geometry, params)
     if prep is None:
         return []
-    v, w, depth, depth_w, wall_from_work, s_mm = prep
+    v, w, depth, depth_w, wall_from_work, s_mm, origin = prep
     seen = w > params.min_weight
     if seen.sum() < 16:
         return []
     m = seen.astype(np.float32)
     F = _fields(v, w, depth, depth_w, _background(v * m, m, params.background_sigma_mm / s_mm), params, s_mm)
-    sigma_n, sigma_c = _noise(F)
+    sigma_n, sigma_c = _noise(F, origin)
     if not (sigma_n > 0 and sigma_c > 0):
         return []
     return _extract(
@@ -195,7 +207,10 @@ def _extract(
         ends_mm = apply_homography(wall_from_work, ends_px)
         if (ends_mm[1, 0], ends_mm[1, 1]) < (ends_mm[0, 0], ends_mm[0, 1]):
             ends_mm = ends_mm[::-1].copy()
-        depth_est, src, width_mm = _depth_estimate(ridge, members, s_mm, sm_px, beam, params)
+        length_mm = float(np.linalg.norm(ends_mm[1] - ends_mm[0]))
+        depth_est, src, width_mm, depth_sigma, width_sigma = _depth_estimate(
+            ridge, members, s_mm, sm_px, beam, params, length_mm
+        )
         if width_mm / 2.3548 < params.min_sigma_ratio * beam[0]:
             continue  # narrower than the beam can make
         line_ends.append(ends_mm)
@@ -205,47 +220,66 @@ def _extract(
             1.0, _support((ridge.xy[members] - ends_px[0]) @ (d / max(float(np.hypot(d[0], d[1])), 1e-9)))
         )
         conf = float(np.clip(support * (1.0 - math.exp(-(snr - params.ridge_snr + 1.0) / 4.0)), 0.0, 1.0))
-        radius = _radius_estimate(width_mm, depth_est, beam)
+        radius, radius_sigma = _radius_with_sigma(width_mm, depth_est, beam, width_sigma)
         dets.append(
-            Detection("line", ends_mm, depth_est, conf, snr, width_mm, src, f"L{len(dets) + 1}", radius)
+            Detection(
+                "line",
+                ends_mm,
+                depth_est,
+                conf,
+                snr,
+                width_mm,
+                src,
+                f"L{len(dets) + 1}",
+                radius,
+                depth_sigma,
+                radius_sigma,
+            )  # fmt: skip
         )
     dets += _points(F, R["peak"], sigma_c, wall_from_work, s_mm, sm_px, line_ends, params, beam)
     return dets
 
 
 class MapDetector:
-    """Detection that follows a growing map cheaply.
+    """Detection that follows a growing map at a cost that does not grow with it.
 
     A full pass (:func:`detect_map`) costs in proportion to the scanned area; a new scan only
-    changes the map inside its footprint.  So between full passes (every ``full_every`` updates,
-    and whenever asked without ``changed``) the clutter background is recomputed on its coarse
-    grid over the observed area, and the fine fields only over the footprint and where the
-    background moved (one ``sigma`` around it, plus the smoothing's and Hessian's reach), into
-    cached whole-map arrays; ridge, line and point extraction then runs on the
-    cache with the noise levels of the last full pass.  A full pass also runs when the observed
-    area has grown by a quarter since the last one (the noise estimate of a young map is poor).  Full passes and the incremental updates
-    use crops aligned to the background's coarse grid, so a region recomputed incrementally holds
-    exactly what a full pass computes; outside it, the background's change (under ``exp(-1/2)``
-    of its peak change) is picked up at the next full pass.  Needs the map at the
-    detector's working resolution (``mm_per_px == work_mm_per_px``); otherwise every pass is full.
+    changes the map inside its footprint.  After a first full pass (and whenever asked without
+    ``changed``), each update recomputes only around what changed: the clutter background on its
+    coarse grid under the footprint, blurred over the footprint's reach; the fine fields (smoothing,
+    Hessian, ridge pixels) over the footprint and where the background moved (one ``sigma``
+    around it, plus the smoothing's and Hessian's reach), into cached whole-map arrays; the noise
+    of the tiles there (``map_fields.NOISE_TILE_PX``; the noise is the median over all tiles, so a
+    constant false-alarm rate without a pass over the map); and lines and points in a window of
+    ``extract_reach_mm`` around it.  The detections there replace the cached ones lying wholly
+    inside the window; a cached line that reaches out of it is kept, joined with the window's
+    piece of the same run.  A region recomputed incrementally holds exactly what a full pass
+    computes (crops aligned to the background's coarse grid); outside it, the background's
+    change (under ``exp(-1/2)`` of its peak change) waits for the next full pass.
+    ``full_every``: a full pass every that many updates (``None``: only when asked).  Needs the
+    map at the detector's working resolution (``mm_per_px == work_mm_per_px``); otherwise every
+    pass is full.
     """
 
     def __init__(
         self,
         params: DetectParams | None = None,
         beam: tuple[float, float] = (5.0, 0.12),
-        full_every: int = 15,
+        full_every: int | None = None,
+        extract_reach_mm: float = 200.0,
     ):
         self.params = params or DetectParams()
         self.beam = beam
-        self.full_every = int(full_every)
+        self.full_every = None if full_every is None else int(full_every)
+        self.extract_reach_mm = float(extract_reach_mm)
         self._F: dict | None = None
         self._R: dict = {}
         self._coarse = np.zeros((0, 0, 2), np.float32)
         self._key = None
         self._noise = (float("nan"), float("nan"))
+        self._tiles: dict = {}
+        self._dets: list[Detection] = []
         self._since_full = 0
-        self._area_at_full = 0
         self.last_pass = ""
 
     def detect(self, wall_map: WallMap, changed: tuple[int, int, int, int] | None = None) -> list[Detection]:
@@ -259,11 +293,12 @@ class MapDetector:
         if f != 1:
             self.last_pass = "full"
             return _detect_acc(wall_map.accumulators, wall_map.rule, bbox, g, self.params, self.beam)
-        area = (bbox[2] - bbox[0]) * (bbox[3] - bbox[1])
-        stale = self._since_full >= self.full_every or area > 1.25 * self._area_at_full
+        stale = self.full_every is not None and self._since_full >= self.full_every
         if changed is None or self._F is None or key != self._key or stale:
-            return self._full(wall_map, bbox, key)
-        return self._partial(wall_map, bbox, changed)
+            self._dets = self._full(wall_map, bbox, key)
+        else:
+            self._dets = self._partial(wall_map, bbox, changed)
+        return list(self._dets)
 
     def _crop(self, box, shape, halo: int) -> tuple[int, int, int, int]:
         # aligned to 4 px (the background's coarse grid) and clipped to the map
@@ -332,7 +367,8 @@ class MapDetector:
         x0, y0, x1, y1 = box
         self._pool(wall_map, box)
         F = self._compute(wall_map, box, box)
-        self._noise = _noise(F)
+        self._tiles = _tile_noise(F, (x0, y0))
+        self._noise = _noise(F, (x0, y0))
         if not all(v > 0 for v in self._noise):
             return []
         R = _ridge_pixels(F, *self._noise, self.params)
@@ -341,7 +377,6 @@ class MapDetector:
         for k in _RIDGE_FIELDS:
             self._R[k][y0:y1, x0:x1] = R[k]
         self._since_full = 0
-        self._area_at_full = (bbox[2] - bbox[0]) * (bbox[3] - bbox[1])
         self.last_pass = "full"
         return self._extract(wall_map, bbox)
 
@@ -354,25 +389,79 @@ class MapDetector:
         qx0, qy0, qx1, qy1 = self._crop(changed, g.shape, reach)
         box = self._crop((qx0, qy0, qx1, qy1), g.shape, fine)
         x0, y0, x1, y1 = box
-        b = self._crop(bbox, g.shape, 8)
-        F = self._compute(wall_map, box, (min(b[0], x0), min(b[1], y0), max(b[2], x1), max(b[3], y1)))
+        # the background's blur reaches 3 sigma: blurring the coarse grid over the box grown by
+        # that gives, inside the box, what a blur over the whole map gives
+        b = self._crop(box, g.shape, int(math.ceil(3 * p.background_sigma_mm / g.mm_per_px)) + 4)
+        F = self._compute(wall_map, box, b)
         R = _ridge_pixels(F, *self._noise, p)
         sl = (slice(qy0 - y0, qy1 - y0), slice(qx0 - x0, qx1 - x0))
         for k in _FIELDS:
             self._F[k][qy0:qy1, qx0:qx1] = F[k][sl]
         for k in _RIDGE_FIELDS:
             self._R[k][qy0:qy1, qx0:qx1] = R[k][sl]
+        # the tiles' noise where the fields changed; the map's noise: the median over all tiles
+        t = NOISE_TILE_PX
+        tb = (
+            qx0 // t * t,
+            qy0 // t * t,
+            min(g.shape[1], -(-qx1 // t) * t),
+            min(g.shape[0], -(-qy1 // t) * t),
+        )
+        sub = {k: self._F[k][tb[1] : tb[3], tb[0] : tb[2]] for k in ("r", "inner", "lam_lo")}
+        for ty in range(tb[1] // t, -(-tb[3] // t)):
+            for tx in range(tb[0] // t, -(-tb[2] // t)):
+                self._tiles.pop((ty, tx), None)
+        self._tiles.update(_tile_noise(sub, (tb[0], tb[1])))
+        if len(self._tiles) >= 3:
+            v = np.array(list(self._tiles.values()))
+            self._noise = (float(np.median(v[:, 0])), float(np.median(v[:, 1])))
         self._since_full += 1
         self.last_pass = "partial"
-        return self._extract(wall_map, bbox)
+        # lines and points in a window around the change, joined with the cached ones
+        r = int(math.ceil(self.extract_reach_mm / g.mm_per_px))
+        wx0, wy0, wx1, wy1 = self._crop(changed, g.shape, r)
+        ob = self._crop(bbox, g.shape, 8)
+        wx0, wy0, wx1, wy1 = max(wx0, ob[0]), max(wy0, ob[1]), min(wx1, ob[2]), min(wy1, ob[3])
+        if (wx0, wy0, wx1, wy1) == ob:
+            return self._extract(wall_map, bbox)
+        new = self._extract(wall_map, bbox, (wx0, wy0, wx1, wy1))
+        return _join_window(self._dets, new, g, (wx0, wy0, wx1, wy1), p)
 
-    def _extract(self, wall_map: WallMap, bbox) -> list[Detection]:
+    def _extract(self, wall_map: WallMap, bbox, window=None) -> list[Detection]:
         sigma_n, sigma_c = self._noise
         if not (sigma_n > 0 and sigma_c > 0):
             return []
-        x0, y0, x1, y1 = self._crop(bbox, wall_map.geometry.shape, 8)
+        x0, y0, x1, y1 = self._crop(bbox, wall_map.geometry.shape, 8) if window is None else window
         F = {k: a[y0:y1, x0:x1] for k, a in self._F.items()}
         R = {k: a[y0:y1, x0:x1] for k, a in self._R.items()}
         s = wall_map.geometry.mm_per_px
         wall_from_work = wall_map.geometry.wall_from_map @ np.array([[1.0, 0, x0], [0, 1.0, y0], [0, 0, 1.0]])
         return _extract(F, R, sigma_c, wall_from_work, s, self.params, self.beam)
+
+
+def _join_window(
+    old: list[Detection], new: list[Detection], g: MapGeometry, window, params
+) -> list[Detection]:
+    """The cached detections with those of the map ``window`` (px) put in: cached ones lying
+    wholly inside it are replaced; a cached line reaching out of it is kept and joined with the
+    window's piece of the same run (:func:`~mpar_addon.rf.detections.merge_runs`)."""
+    x0, y0, x1, y1 = window
+    c = apply_homography(g.wall_from_map, np.array([[x0 - 0.5, y1 - 0.5], [x1 - 0.5, y0 - 0.5]], float))
+    lo, hi = c.min(axis=0) + 1.0, c.max(axis=0) - 1.0
+
+    def inside(d):
+        return bool(np.all((d.points_mm >= lo) & (d.points_mm <= hi)))
+
+    keep = [d for d in old if not inside(d)]
+    lines = merge_runs([d for d in keep + new if d.kind == "line"], params)
+    lines.sort(key=lambda d: -d.length_mm)
+    pts = [d for d in keep if d.kind == "point"] + [d for d in new if d.kind == "point"]
+    out = [replace(d, id=f"L{i + 1}") for i, d in enumerate(lines)]
+    taken: list[Detection] = []
+    for q in sorted(pts, key=lambda d: -d.snr):
+        if any(
+            float(np.linalg.norm(q.points_mm[0] - t.points_mm[0])) < params.point_clearance_mm for t in taken
+        ):
+            continue
+        taken.append(q)
+    return out + [replace(d, id=f"P{i + 1}") for i, d in enumerate(taken)]

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..geometry import as_points2
 
-__all__ = ["DetectParams", "Detection", "polyline_distance", "sample_segment"]
+__all__ = ["DetectParams", "Detection", "polyline_distance", "sample_segment", "same_run", "absorb"]
 
 
 @dataclass(frozen=True)
@@ -43,6 +43,7 @@ class DetectParams:
     min_sigma_ratio: float = 0.6
     depth_min_mm: float = 0.0
     depth_max_mm: float = 300.0
+    depth_step_mm: float = 5.75
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,11 @@ class Detection:
         id: ``"L1"``, ``"P1"``: stable for a given map.
         radius_mm: the target's radius estimated from the width left after the beam's own
             spread at that depth (coarse: +-50 %; NaN when the depth is unknown).
+        depth_sigma_mm, radius_sigma_mm: one-sigma uncertainties of ``depth_mm`` and
+            ``radius_mm`` (NaN when unknown).
+
+    ``depth_mm`` is the depth of the reflection, the target's near surface (a radar's echo comes
+    from the first interface); its centre is :attr:`center_depth_mm` = depth + radius.
     """
 
     kind: str
@@ -71,6 +77,19 @@ class Detection:
     depth_source: str = "sensor"
     id: str = ""
     radius_mm: float = float("nan")
+    depth_sigma_mm: float = float("nan")
+    radius_sigma_mm: float = float("nan")
+
+    @property
+    def center_depth_mm(self) -> float:
+        """Depth of the target's centre (axis of a pipe): near-surface depth + radius (NaN if
+        either is unknown)."""
+        return self.depth_mm + self.radius_mm
+
+    @property
+    def center_depth_sigma_mm(self) -> float:
+        """One-sigma uncertainty of :attr:`center_depth_mm` (depth and radius errors independent)."""
+        return math.hypot(self.depth_sigma_mm, self.radius_sigma_mm)
 
     @property
     def center_mm(self) -> np.ndarray:
@@ -109,6 +128,8 @@ class Detection:
             "snr": round(self.snr, 3),
             "width_mm": round(self.width_mm, 2),
             "radius_mm": None if not math.isfinite(self.radius_mm) else round(self.radius_mm, 1),
+            "depth_sigma_mm": _r(self.depth_sigma_mm, 2),
+            "radius_sigma_mm": _r(self.radius_sigma_mm, 1),
         }
 
     @classmethod
@@ -124,7 +145,64 @@ class Detection:
             str(d.get("depth_source", "sensor")),
             str(d.get("id", "")),
             float("nan") if d.get("radius_mm") is None else float(d["radius_mm"]),
+            float("nan") if d.get("depth_sigma_mm") is None else float(d["depth_sigma_mm"]),
+            float("nan") if d.get("radius_sigma_mm") is None else float(d["radius_sigma_mm"]),
         )
+
+
+def _r(x: float, nd: int):
+    return None if not math.isfinite(x) else round(float(x), nd)
+
+
+def same_run(a: Detection, b: Detection, tol_mm: float, tol_deg: float, min_overlap: float = 0.3) -> bool:
+    """Two line detections are pieces of one straight run: parallel within ``tol_deg``, ``b``'s
+    stretch beside ``a`` within ``tol_mm`` of ``a``'s line, and overlapping (or within
+    ``tol_mm`` end to end) over at least ``min_overlap`` of the shorter one."""
+    ua, ub = a.direction, b.direction
+    if abs(float(ua @ ub)) < math.cos(math.radians(tol_deg)):
+        return False
+    la, lb = a.length_mm, b.length_mm
+    rel = b.points_mm - a.points_mm[0]
+    t = rel @ ua
+    n = rel @ np.array([-ua[1], ua[0]])
+    lo, hi = max(min(t), -tol_mm), min(max(t), la + tol_mm)
+    if hi - lo < min_overlap * min(la, lb) - 1e-9 and hi - lo < 0:
+        return False
+    if hi < lo:
+        return False
+    mid = 0.5 * (lo + hi)
+    # b's line at the overlap's middle, across a's line
+    if abs(t[1] - t[0]) < 1e-9:
+        across = float(abs(n).max())
+    else:
+        across = float(abs(n[0] + (n[1] - n[0]) * (mid - t[0]) / (t[1] - t[0])))
+    return across <= tol_mm and (hi - lo) >= min(min_overlap * min(la, lb), tol_mm)
+
+
+def absorb(a: Detection, b: Detection) -> Detection:
+    """``a`` with its extent grown along its line to cover ``b``'s (``a``'s other estimates kept)."""
+    from dataclasses import replace
+
+    u = a.direction
+    t = np.concatenate([(a.points_mm - a.points_mm[0]) @ u, (b.points_mm - a.points_mm[0]) @ u])
+    return replace(a, points_mm=a.points_mm[0] + np.outer([t.min(), t.max()], u))
+
+
+def merge_runs(lines: list[Detection], params: DetectParams) -> list[Detection]:
+    """Line detections with the pieces of one run joined: strongest first, a weaker piece along
+    a kept one (:func:`same_run`, within twice the line tolerance or the response's sigma) grows
+    the kept one's extent (:func:`absorb`) and is dropped."""
+    kept: list[Detection] = []
+    tol_deg = 2 * params.angle_tol_deg / 3
+    for d in sorted(lines, key=lambda d: -d.snr):
+        for i, k in enumerate(kept):
+            tol = max(params.line_tol_mm * 2.0, max(k.width_mm, d.width_mm) / 2.3548)
+            if same_run(k, d, tol, tol_deg) or same_run(d, k, tol, tol_deg):
+                kept[i] = absorb(k, d)
+                break
+        else:
+            kept.append(d)
+    return kept
 
 
 def sample_segment(points_mm: np.ndarray, step_mm: float = 2.0) -> np.ndarray:
@@ -157,11 +235,31 @@ def polyline_distance(points_mm: np.ndarray, polyline_mm: np.ndarray) -> np.ndar
 
 def _radius_estimate(width_mm: float, depth_mm: float, beam: tuple[float, float]) -> float:
     """Radius from the response's FWHM: ``sigma^2 = beam(depth)^2 + (r / 2)^2`` (the simulator's model)."""
+    return _radius_with_sigma(width_mm, depth_mm, beam)[0]
+
+
+#: relative uncertainty of a scanner's beam model (a beam measured on one wall, used on another)
+BEAM_MODEL_REL_SIGMA = 0.25
+
+
+def _radius_with_sigma(
+    width_mm: float, depth_mm: float, beam: tuple[float, float], width_sigma_mm: float = 0.0
+) -> tuple[float, float]:
+    """Radius from the FWHM (``sigma^2 = beam(depth)^2 + (r / 2)^2``) and its one-sigma
+    uncertainty: the width's own spread and the beam model's (``BEAM_MODEL_REL_SIGMA``)
+    propagated through ``r = 2 sqrt(sigma^2 - beam^2)``; the radius is clipped to 3..100 mm and
+    its uncertainty to at most that range."""
     if not math.isfinite(depth_mm):
-        return float("nan")
+        return float("nan"), float("nan")
     sig = width_mm / 2.3548
-    sig_beam = beam[0] + beam[1] * depth_mm
-    return float(np.clip(2.0 * math.sqrt(max(sig**2 - sig_beam**2, 0.0)), 3.0, 100.0))
+    sig_beam = beam[0] + beam[1] * max(depth_mm, 0.0)
+    r = 2.0 * math.sqrt(max(sig**2 - sig_beam**2, 0.0))
+    rc = float(np.clip(r, 3.0, 100.0))
+    ds = width_sigma_mm / 2.3548
+    # dr/dsig = 4 sig / r, dr/dbeam = 4 beam / r (r floored at 3 mm where the width is all beam)
+    r_eff = max(r, 3.0)
+    sr = math.hypot(4 * sig / r_eff * ds, 4 * sig_beam / r_eff * BEAM_MODEL_REL_SIGMA * sig_beam)
+    return rc, float(min(sr, 100.0))
 
 
 def _true_sigma(measured: np.ndarray, smooth: float, background: float, dims: int) -> np.ndarray:

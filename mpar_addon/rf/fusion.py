@@ -232,7 +232,10 @@ class MapGeometry:
 
     @property
     def map_from_wall(self) -> np.ndarray:
-        return np.linalg.inv(self.wall_from_map)
+        """3x3: wall mm -> map pixels (the inverse of :attr:`wall_from_map`, in closed form)."""
+        x0, _, _, y1 = self.rect_mm
+        s = self.mm_per_px
+        return np.array([[1.0 / s, 0.0, -x0 / s - 0.5], [0.0, -1.0 / s, y1 / s - 0.5], [0.0, 0.0, 1.0]])
 
     def to_dict(self) -> dict:
         return {"rect_mm": list(self.rect_mm), "mm_per_px": self.mm_per_px}

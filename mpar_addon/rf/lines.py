@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from .detections import DetectParams, _true_sigma
+from .detections import BEAM_MODEL_REL_SIGMA, DetectParams, _true_sigma
 
 __all__ = []
 
@@ -341,13 +341,22 @@ def _segments(ridge: _Ridge, params: DetectParams, s_mm: float) -> list:
 
 
 def _depth_estimate(
-    ridge: _Ridge, idx: np.ndarray, s_mm: float, smooth_px: float, beam, params
-) -> tuple[float, str, float]:
-    """Depth (from the depth channel, else from the width), its source, and the FWHM in mm."""
-    sig_px = float(
-        _true_sigma(np.median(ridge.sigma_px[idx]), smooth_px, params.background_sigma_mm / s_mm, 1)
-    )
+    ridge: _Ridge, idx: np.ndarray, s_mm: float, smooth_px: float, beam, params, length_mm: float = 0.0
+) -> tuple[float, str, float, float, float]:
+    """Depth (from the depth channel, else from the width), its source, the FWHM in mm, and the
+    one-sigma uncertainties of the depth and of the FWHM.
+
+    The uncertainties are the spread of the samples along the run over the root of the number of
+    independent looks at it (run length over the response's width), with a floor: the depth
+    channel's quantisation (``params.depth_step_mm / sqrt(12)``), or for the width-based depth
+    the beam model's uncertainty.
+    """
+    sig_all = _true_sigma(ridge.sigma_px[idx], smooth_px, params.background_sigma_mm / s_mm, 1)
+    sig_px = float(np.median(sig_all))
     width_mm = 2.3548 * sig_px * s_mm
+    n_eff = max(1.0, length_mm / max(width_mm, 4.0 * s_mm))
+    mad_w = 1.4826 * float(np.median(np.abs(sig_all - sig_px))) * 2.3548 * s_mm
+    width_sigma = mad_w / math.sqrt(n_eff)
     d = ridge.depth[idx]
     w = ridge.weight[idx]
     ok = np.isfinite(d) & (w > 0)
@@ -356,9 +365,21 @@ def _depth_estimate(
         o = np.argsort(d[ok], kind="stable")
         cw = np.cumsum(w[ok][o])
         depth = float(d[ok][o][np.searchsorted(cw, 0.5 * cw[-1])])
-        return depth, "sensor", width_mm
+        spread = 1.4826 * float(np.median(np.abs(d[ok] - depth)))
+        sigma = math.hypot(spread / math.sqrt(n_eff), params.depth_step_mm / math.sqrt(12.0))
+        return depth, "sensor", width_mm, sigma, width_sigma
     sigma0, per_mm = beam
     if per_mm > 0:
         depth = (sig_px * s_mm - sigma0) / per_mm
-        return float(np.clip(depth, params.depth_min_mm, params.depth_max_mm)), "width", width_mm
-    return float("nan"), "none", width_mm
+        sigma = (
+            math.hypot(width_sigma / 2.3548, BEAM_MODEL_REL_SIGMA * (sigma0 + per_mm * max(depth, 0.0)))
+            / per_mm
+        )
+        return (
+            float(np.clip(depth, params.depth_min_mm, params.depth_max_mm)),
+            "width",
+            width_mm,
+            float(sigma),
+            width_sigma,
+        )
+    return float("nan"), "none", width_mm, float("nan"), width_sigma

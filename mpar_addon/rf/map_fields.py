@@ -96,12 +96,40 @@ def _fields(v, w, depth, depth_w, background, params: DetectParams, s_mm: float)
     }  # fmt: skip
 
 
-def _noise(F: dict) -> tuple[float, float]:
-    """Robust noise of the response and of its across-ridge curvature over the inner pixels."""
+NOISE_TILE_PX = 32
+
+
+def _noise(F: dict, origin: tuple[int, int] = (0, 0)) -> tuple[float, float]:
+    """Robust noise of the response and of its across-ridge curvature: the median over tiles
+    (``NOISE_TILE_PX`` square, on the grid of absolute pixel ``origin + index``) of each tile's
+    MAD over its inner pixels (:func:`_tile_noise`), so that a tile full of pipes moves it little;
+    with under three such tiles, the MAD over all inner pixels."""
+    tiles = _tile_noise(F, origin)
+    if len(tiles) >= 3:
+        v = np.array(list(tiles.values()))
+        return float(np.median(v[:, 0])), float(np.median(v[:, 1]))
     inner = F["inner"]
     if inner.sum() < 16:
         return float("nan"), float("nan")
     return _mad_sigma(F["r"][inner]), _mad_sigma(F["lam_lo"][inner])
+
+
+def _tile_noise(F: dict, origin=(0, 0), box=None, min_px: int = NOISE_TILE_PX**2 // 4) -> dict:
+    """``{(tile row, tile column): (response MAD, curvature MAD)}`` of the tiles lying wholly in
+    the window (``box`` = ``(x0, y0, x1, y1)`` px of ``F``, default all) with at least ``min_px``
+    inner pixels; tiles are on the absolute grid (``origin`` = ``F``'s pixel (0, 0))."""
+    t = NOISE_TILE_PX
+    h, w = F["r"].shape
+    ox, oy = origin
+    x0, y0, x1, y1 = box if box is not None else (0, 0, w, h)
+    out = {}
+    for ty in range(-(-(oy + y0) // t), (oy + y1) // t):
+        for tx in range(-(-(ox + x0) // t), (ox + x1) // t):
+            sl = (slice(ty * t - oy, (ty + 1) * t - oy), slice(tx * t - ox, (tx + 1) * t - ox))
+            m = F["inner"][sl]
+            if np.count_nonzero(m) >= min_px:
+                out[(ty, tx)] = (_mad_sigma(F["r"][sl][m]), _mad_sigma(F["lam_lo"][sl][m]))
+    return out
 
 
 _RIDGE_FIELDS = ("ridge", "ridge_cc", "ox", "oy", "angle", "snr", "sigma", "peak")

@@ -53,17 +53,21 @@ from ..overlay import Overlay, Polyline, Raster, Text
 from ..rig import Intrinsics
 from ..tags import TagLayout
 from ..wall import WallFrame
+from .channels import DetectionChannels, band_summary
 from .design import Comparison, DesignedElement, compare_with_design
-from .detect import MapDetector
 from .detections import Detection, DetectParams
 from .fusion import MapGeometry, TwoFrameFusion, WallMap, interframe_homography, sensor_window
+from .records import add_simple_pset, detections_to_records
 from .sensor import (
     ScanGeometry,
     ScannerSpec,
     ScannerTagDetector,
     SensorFrame,
+    given_pose_geometry,
+    pose_sigma_mm,
     scan_geometry,
     scanner_polygon_mm,
+    validate_bands,
     validate_sensor_image,
 )
 
@@ -190,6 +194,8 @@ class ScanPipeline:
         started_utc: str | None = None,
         max_tilt_deg: float = 20.0,
         max_gap_mm: float = 25.0,
+        depth_bands: int | None = None,
+        max_pose_sigma_mm: float = 10.0,
     ):
         if not isinstance(camera, Intrinsics):
             raise ConfigError(f"camera must be mpar_addon.rig.Intrinsics, got {type(camera).__name__}")
@@ -229,10 +235,22 @@ class ScanPipeline:
         self.last_timestamp_s: float | None = None
         self._detections: list[Detection] = []
         self._detections_at = -1  # n_fused when last detected
-        self.detector = MapDetector(
-            self.detect_params, (self.spec.beam_sigma0_mm, self.spec.beam_sigma_per_mm)
+        if depth_bands is not None and int(depth_bands) < 0:
+            raise ConfigError(f"depth_bands must be >= 0, got {depth_bands}")
+        if fusion == "two_frame" and depth_bands:
+            raise ConfigError("depth bands need the global map (fusion='map')")
+        # depth bands: fixed here, or by the first frame that carries them (None)
+        self.depth_bands = None if depth_bands is None else int(depth_bands)
+        if fusion == "two_frame":
+            self.depth_bands = 0
+        self.channels = (
+            DetectionChannels(self.spec, self.map.geometry, rule, self.detect_params, self.depth_bands)
+            if self.depth_bands is not None
+            else None
         )
-        self._changed: tuple[int, int, int, int] | None = None  # map px written since the last detection
+        self.max_pose_sigma_mm = float(max_pose_sigma_mm)
+        self.pose_sources: Counter[str] = Counter()
+        self._pose_sigmas: list[float] = []
         self._prev_reg: tuple[np.ndarray, np.ndarray, dict | None] | None = (
             None  # two-frame's last aligned frame
         )
@@ -308,25 +326,9 @@ class ScanPipeline:
             stage["fusion"] = _ms(t0)
             if msg:
                 return self._skip("no_registration", msg, t, stage)
-        try:
-            image = validate_sensor_image(sensor_frame.image, self.spec)
-            depth = None
-            if sensor_frame.depth_mm is not None:
-                depth = validate_sensor_image(sensor_frame.depth_mm, self.spec, "sensor depth channel")
-            conf = float(sensor_frame.confidence)
-            if not (math.isfinite(conf) and 0.0 <= conf <= 1.0):
-                raise ScanError(f"sensor frame confidence {conf} is not in 0..1")
-        except ScanError as e:
-            return self._skip("bad_sensor_frame", str(e), t, stage)
-        if not math.isfinite(t):
-            return self._skip("timestamp", "sensor frame has no valid timestamp", t, stage)
-        if self.last_timestamp_s is not None and t <= self.last_timestamp_s:
-            return self._skip(
-                "timestamp",
-                f"timestamp {t:.6f} s is not after the last fused frame ({self.last_timestamp_s:.6f} s)",
-                t,
-                stage,
-            )
+        checked = self._check_frame(sensor_frame, t, stage)
+        if isinstance(checked, ScanResult):
+            return checked
 
         t0 = time.perf_counter()
         corners = self._tag_corners(camera)
@@ -354,8 +356,52 @@ class ScanPipeline:
             return self._skip("implausible_pose", f"scanner pose rejected: {e}", t, stage, corners)
         stage["chain"] = _ms(t0)
 
+        res = self._fuse(geom, checked, t, stage, corners)
+        if res.fused:
+            self.pose_sources["tag"] += 1
+        return res
+
+    def _check_frame(self, sensor_frame: SensorFrame, t: float, stage: dict):
+        """The frame's arrays validated ``(image, depth, bands, band_depth, confidence)``, or the
+        skip's :class:`ScanResult`."""
+        try:
+            image = validate_sensor_image(sensor_frame.image, self.spec)
+            depth = None
+            if sensor_frame.depth_mm is not None:
+                depth = validate_sensor_image(sensor_frame.depth_mm, self.spec, "sensor depth channel")
+            conf = float(sensor_frame.confidence)
+            if not (math.isfinite(conf) and 0.0 <= conf <= 1.0):
+                raise ScanError(f"sensor frame confidence {conf} is not in 0..1")
+            bands = band_depth = None
+            if sensor_frame.bands is not None:
+                k = len(sensor_frame.bands) if self.depth_bands is None else self.depth_bands
+                if k == 0:
+                    raise ScanError("sensor frame carries depth bands, this scan fuses none (depth_bands=0)")
+                bands = validate_bands(sensor_frame.bands, self.spec, k)
+                if sensor_frame.band_depth_mm is not None:
+                    band_depth = validate_bands(
+                        sensor_frame.band_depth_mm, self.spec, k, "sensor band depths"
+                    )
+            elif self.depth_bands:
+                raise ScanError(f"sensor frame has no depth bands, this scan fuses {self.depth_bands}")
+        except ScanError as e:
+            return self._skip("bad_sensor_frame", str(e), t, stage)
+        if not math.isfinite(t):
+            return self._skip("timestamp", "sensor frame has no valid timestamp", t, stage)
+        if self.last_timestamp_s is not None and t <= self.last_timestamp_s:
+            return self._skip(
+                "timestamp",
+                f"timestamp {t:.6f} s is not after the last fused frame ({self.last_timestamp_s:.6f} s)",
+                t,
+                stage,
+            )
+        return image, depth, bands, band_depth, conf
+
+    def _fuse(self, geom: ScanGeometry, checked: tuple, t: float, stage: dict, corners=None, pose_weight=1.0):
+        """Fuse a validated frame placed by ``geom``; then detection (incremental)."""
+        image, depth, bands, band_depth, conf = checked
         t0 = time.perf_counter()
-        weight = self._window * np.float32(conf)
+        weight = self._window * np.float32(conf * pose_weight)
         if self.two_frame is not None:
             if geom.projector_from_image is None:
                 return self._skip(
@@ -363,10 +409,17 @@ class ScanPipeline:
                 )
             ok = self.two_frame.add(image, geom.projector_from_image, weight, depth, t)
         else:
+            if self.channels is None:  # the first frame decides: depth bands or not
+                self.depth_bands = 0 if bands is None else len(bands)
+                self.channels = DetectionChannels(
+                    self.spec, self.map.geometry, self.rule, self.detect_params, self.depth_bands
+                )
             ok = self.map.add(image, geom.wall_from_image, weight, depth, t)
+            if ok and bands is not None:
+                self.channels.add_bands(bands, band_depth, geom.wall_from_image, weight, t)
             if ok:
                 r = self.map.last_roi
-                self._changed = _union(self._changed, r)
+                self.channels.mark_changed(r)
                 self._live_changed = _union(self._live_changed, r)
         stage["fusion"] = stage.get("fusion", 0.0) + _ms(t0)
         if not ok:
@@ -379,6 +432,85 @@ class ScanPipeline:
             self._detect(incremental=True)
         stage["detect"] = _ms(t0)
         return ScanResult("fused", "", "", t, geom, corners, self._detections, stage)
+
+    def process_pose(
+        self,
+        sensor_frame: SensorFrame | np.ndarray,
+        timestamp_s: float | None = None,
+        *,
+        wall_from_sensor: np.ndarray | None = None,
+        camera_from_sensor: np.ndarray | None = None,
+        camera_from_wall: np.ndarray | None = None,
+        projector_from_camera: np.ndarray | None = None,
+        sigma_mm: float | None = None,
+        sigma_deg: float | None = None,
+        covariance: np.ndarray | None = None,
+        source: str = "tracker",
+    ) -> ScanResult:
+        """Fuse one sensed frame placed by any tracker (robot arm, total station, the rig's own
+        tracking) instead of the scanner's tag.
+
+        Args:
+            sensor_frame: as for :meth:`process`.
+            timestamp_s: the frame's time (default: the sensor frame's).
+            wall_from_sensor: 3x3 rigid, sensor mm -> wall mm (the sensing plane on the wall),
+                or a 4x4 ``wall3d_from_sensor3d`` (refused when tilted or off the wall beyond
+                the pipeline's ``max_tilt_deg`` / ``max_gap_mm``).
+            camera_from_sensor: instead, 3x3 sensor mm -> camera px, with ``camera_from_wall``.
+            camera_from_wall, projector_from_camera: this frame's registration, for equation 5's
+                ``projector_from_image`` (optional with ``wall_from_sensor``).
+            sigma_mm, sigma_deg: the pose's one-sigma uncertainty on the wall (position per
+                axis, rotation about the normal); or ``covariance``: 3x3 of (x mm, y mm, angle
+                rad).  Required.
+            source: a name for the log (``pose_sources`` counts frames by it).
+
+        The uncertainty weights the fusion: the frame's weight is multiplied by
+        ``1 / (1 + s^2 / b^2)``, ``s`` the placement's rms error over the arena (position and
+        rotation times the arena's rms radius), ``b`` the beam's sigma at the near end of the
+        depth range (an error well under the beam blurs nothing); a pose with ``s`` over
+        ``max_pose_sigma_mm`` is skipped (``pose_uncertain``).
+
+        Raises:
+            ConfigError: no uncertainty given, or a negative / non-finite one; neither or both
+                of ``wall_from_sensor`` and ``camera_from_sensor``.
+        """
+        s_eff = pose_sigma_mm(self.spec, sigma_mm, sigma_deg, covariance)
+        if (wall_from_sensor is None) == (camera_from_sensor is None):
+            raise ConfigError("process_pose needs exactly one of wall_from_sensor and camera_from_sensor")
+        stage: dict[str, float] = {}
+        if not isinstance(sensor_frame, SensorFrame):
+            sensor_frame = SensorFrame(
+                sensor_frame, float("nan") if timestamp_s is None else float(timestamp_s)
+            )
+        t = float(sensor_frame.timestamp_s if timestamp_s is None else timestamp_s)
+        checked = self._check_frame(sensor_frame, t, stage)
+        if isinstance(checked, ScanResult):
+            return checked
+        t0 = time.perf_counter()
+        try:
+            geom = given_pose_geometry(
+                self.spec, wall_from_sensor, camera_from_sensor, camera_from_wall, projector_from_camera,
+                self.max_tilt_deg, self.max_gap_mm,
+            )  # fmt: skip
+        except (ScanError, GeometryError) as e:
+            stage["chain"] = _ms(t0)
+            return self._skip("implausible_pose", f"scanner pose rejected: {e}", t, stage)
+        stage["chain"] = _ms(t0)
+        if s_eff > self.max_pose_sigma_mm:
+            return self._skip(
+                "pose_uncertain",
+                f"pose uncertain by {s_eff:.1f} mm over the arena (limit {self.max_pose_sigma_mm:g})",
+                t, stage, None, geom,
+            )  # fmt: skip
+        if projector_from_camera is not None and camera_from_wall is not None:
+            m = normalize_homography(projector_from_camera) @ normalize_homography(camera_from_wall)
+            self._last_projector_from_wall = m / m[2, 2]
+        b = float(self.spec.beam_sigma_mm(self.spec.depth_range_mm[0]))
+        res = self._fuse(geom, checked, t, stage, None, 1.0 / (1.0 + (s_eff / b) ** 2))
+        if res.fused:
+            self.pose_sources[str(source)] += 1
+            self._pose_sigmas.append(s_eff)
+        return res
 
     def _tag_corners(self, camera) -> np.ndarray | None:
         if camera is None:
@@ -431,9 +563,12 @@ class ScanPipeline:
 
     def _detect(self, incremental: bool = False) -> None:
         # live: only what the last scans changed is recomputed; results: a full pass
-        changed = self._changed if incremental and self.two_frame is None else None
-        self._detections = self.detector.detect(self.fused_map(), changed)
-        self._changed = None
+        if self.channels is None:
+            self._detections = []
+        elif incremental and self.two_frame is None:
+            self._detections = self.channels.detect_live(self.map)
+        else:
+            self._detections = self.channels.detect_full(self.fused_map())
         self._detections_at = self.n_fused if not incremental else -1
 
     def detections(self) -> list[Detection]:
@@ -649,6 +784,13 @@ class ScanPipeline:
                 "pose_method": self.pose_method,
                 "image": map_image,
             },
+            "detection_channels": band_summary(self.channels) if self.channels is not None else [],
+            "pose": {
+                "frames_by_source": dict(sorted(self.pose_sources.items())),
+                "tracker_sigma_mm_median": (
+                    round(float(np.median(self._pose_sigmas)), 3) if self._pose_sigmas else None
+                ),
+            },
             "detections": dets,
             "comparisons": [c.to_dict() for c in comps],
         }
@@ -783,47 +925,13 @@ class ScanPipeline:
             )  # fmt: skip
             # time, confidence and sensor are in the write-back's MPAR_Detection already
             extra = {k: v for k, v in pset.items() if k not in ("ScanTime", "Confidence", "Sensor")}
-            _add_simple_pset(f, element, "MPAR_RFScan", extra)
+            add_simple_pset(f, element, "MPAR_RFScan", extra)
             rec["global_id"] = element.GlobalId
         self.save_map_image(map_path)
         wb.save_ifc_atomic(f, ifc_out)
         if log_path is not None:
             self.write_log(log_path, map_ref)
         return records
-
-
-def _add_simple_pset(f, element, name: str, values: dict) -> None:
-    """Attach a property set of simple values (text, reals, integers; ``None`` and ``""`` left out)."""
-    import ifcopenshell.guid
-
-    props = []
-    for key, v in values.items():
-        if v is None or v == "":
-            continue
-        if isinstance(v, bool):
-            nominal = f.create_entity("IfcBoolean", bool(v))
-        elif isinstance(v, int):
-            nominal = f.create_entity("IfcInteger", int(v))
-        elif isinstance(v, float):
-            nominal = f.create_entity("IfcReal", float(v))
-        else:
-            nominal = f.create_entity("IfcLabel", str(v))
-        props.append(f.create_entity("IfcPropertySingleValue", Name=str(key), NominalValue=nominal))
-    owner = element.OwnerHistory
-    pset = f.create_entity(
-        "IfcPropertySet",
-        GlobalId=ifcopenshell.guid.new(),
-        OwnerHistory=owner,
-        Name=name,
-        HasProperties=tuple(props),
-    )
-    f.create_entity(
-        "IfcRelDefinesByProperties",
-        GlobalId=ifcopenshell.guid.new(),
-        OwnerHistory=owner,
-        RelatedObjects=(element,),
-        RelatingPropertyDefinition=pset,
-    )
 
 
 def replay(recording, pipeline: ScanPipeline | None = None, **pipeline_kw) -> ScanPipeline:
@@ -887,58 +995,6 @@ def run_simulated_scan(n_frames: int = 300, seed: int = 0, **pipeline_kw) -> tup
             f.wall_points_px,
         )
     return p, sim
-
-
-def detections_to_records(
-    comparisons: list[Comparison],
-    wall_frame: WallFrame,
-    sensor: str,
-    scan_time_utc: str | None,
-    map_image: str | None,
-    timestamp_s: float | None = None,
-) -> list[dict]:
-    """One write-back record per detection (world metres, IFC-ready), in detection order.
-
-    Record: ``{"name", "ifc_class", "kind", "axis_world_m" (N, 3) list, "radius_m", "psets":
-    {"MPAR_RFScan": {...}}, "designed_guid"}``; lines are ``IfcPipeSegment``, points
-    ``IfcBuildingElementProxy``; the axis lies at the estimated depth behind the wall face.
-    """
-    out = []
-    for c in comparisons:
-        d = c.detection
-        if d is None:
-            continue
-        depth = d.depth_mm if math.isfinite(d.depth_mm) else 0.0
-        pts = np.hstack([d.points_mm, np.full((len(d.points_mm), 1), -depth)])
-        world = wall_frame.to_world_m(pts)
-        pset = {
-            "ScanTime": scan_time_utc
-            if scan_time_utc is not None
-            else f"t={timestamp_s or 0.0:.3f} s (session clock)",
-            "Confidence": round(float(d.confidence), 4),
-            "Sensor": sensor,
-            "DetectionId": d.id,
-            "Kind": d.kind,
-            "DepthMm": None if not math.isfinite(d.depth_mm) else round(float(d.depth_mm), 2),
-            "DepthSource": d.depth_source,
-            "SignalToNoise": round(float(d.snr), 3),
-            "RadiusEstimateMm": None if not math.isfinite(d.radius_mm) else round(float(d.radius_mm), 1),
-            "Status": c.status,
-            "DesignedElement": c.element.name if c.element else "",
-            "FusedMapImage": map_image or "",
-        }
-        out.append(
-            {
-                "name": f"MPAR scan {d.id}",
-                "ifc_class": "IfcPipeSegment" if d.kind == "line" else "IfcBuildingElementProxy",
-                "kind": d.kind,
-                "axis_world_m": np.round(world, 6).tolist(),
-                "radius_m": round((d.radius_mm if math.isfinite(d.radius_mm) else 10.0) * 1e-3, 5),
-                "psets": {"MPAR_RFScan": pset},
-                "designed_guid": c.element.guid if c.element else None,
-            }
-        )
-    return out
 
 
 def _union(a, b):

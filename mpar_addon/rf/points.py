@@ -12,7 +12,7 @@ import math
 import numpy as np
 
 from ..geometry import apply_homography
-from .detections import Detection, _radius_estimate, _true_sigma, polyline_distance
+from .detections import Detection, _radius_with_sigma, _true_sigma, polyline_distance
 
 __all__ = []
 
@@ -66,6 +66,21 @@ def _points(
             d_est, src = float(np.clip(d_est, params.depth_min_mm, params.depth_max_mm)), "width"
         conf = float(np.clip(1.0 - math.exp(-(snr - params.point_snr + 1.0) / 4.0), 0.0, 1.0))
         width = 2.3548 * sig_px * s_mm
-        radius = _radius_estimate(width, d_est, beam)
-        pts.append(Detection("point", p_mm, d_est, conf, snr, width, src, f"P{len(pts) + 1}", radius))
+        radius, radius_sigma = _radius_with_sigma(width, d_est, beam)
+        depth_sigma = params.depth_step_mm if src == "sensor" else 15.0
+        pts.append(
+            Detection(
+                "point",
+                p_mm,
+                d_est,
+                conf,
+                snr,
+                width,
+                src,
+                f"P{len(pts) + 1}",
+                radius,
+                depth_sigma,
+                radius_sigma,
+            )
+        )
     return pts

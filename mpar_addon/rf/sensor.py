@@ -60,6 +60,11 @@ __all__ = [
     "scanner_polygon_mm",
     "rigid2d_fit",
     "validate_sensor_image",
+    "depth_band_edges",
+    "given_pose_geometry",
+    "pose_sigma_mm",
+    "validate_bands",
+    "reduce_raw_cube",
 ]
 
 
@@ -120,8 +125,20 @@ class ScannerSpec:
                 f"scanner tag_id {self.tag_id} is reserved for projected markers "
                 f"({PROJECTOR_ID_RANGE.start}..{PROJECTOR_ID_RANGE.stop - 1}); use e.g. 530..539"
             )
-        if not (self.beam_sigma0_mm > 0 and self.beam_sigma_per_mm >= 0):
-            raise ConfigError("scanner beam_sigma0_mm must be > 0 and beam_sigma_per_mm >= 0")
+        if not (
+            math.isfinite(self.beam_sigma0_mm)
+            and math.isfinite(self.beam_sigma_per_mm)
+            and self.beam_sigma0_mm > 0
+            and self.beam_sigma_per_mm >= 0
+        ):
+            raise ConfigError(
+                "scanner beam model is not physical: beam_sigma0_mm must be > 0 and beam_sigma_per_mm >= 0, "
+                f"got {self.beam_sigma0_mm} and {self.beam_sigma_per_mm}"
+            )
+
+    def beam_sigma_mm(self, depth_mm):
+        """Lateral response width (Gaussian sigma, mm) of a thin target at ``depth_mm`` (scalar or array)."""
+        return self.beam_sigma0_mm + self.beam_sigma_per_mm * np.asarray(depth_mm, dtype=np.float64)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -197,12 +214,19 @@ class SensorFrame:
         timestamp_s: sensor clock, seconds.
         depth_mm: optional ``(H, W)`` float32 depth of the strongest reflection behind each pixel.
         confidence: 0..1 weight of the whole frame in the fusion (e.g. lower while calibrating).
+        bands: optional ``(K, H, W)`` float32 amplitude per depth band (the raw 3D image reduced
+            over each band of :func:`depth_band_edges`, e.g. by :func:`reduce_raw_cube`), so that
+            a deep weak target is seen in its own band and not under a stronger echo at another
+            depth (which the max over depth keeps).
+        band_depth_mm: optional ``(K, H, W)`` float32 depth of the maximum within each band.
     """
 
     image: np.ndarray
     timestamp_s: float
     depth_mm: np.ndarray | None = None
     confidence: float = 1.0
+    bands: np.ndarray | None = None
+    band_depth_mm: np.ndarray | None = None
 
 
 def validate_sensor_image(image, spec: ScannerSpec, name: str = "sensor frame") -> np.ndarray:
@@ -219,6 +243,82 @@ def validate_sensor_image(image, spec: ScannerSpec, name: str = "sensor frame") 
         bad = int(np.count_nonzero(~np.isfinite(arr)))
         raise ScanError(f"{name} contains {bad} NaN or infinite values")
     return arr
+
+
+def validate_bands(bands, spec: ScannerSpec, n_bands: int, name: str = "sensor depth bands") -> np.ndarray:
+    """Return ``bands`` as a finite ``(n_bands, H, W)`` float32 array or raise ``ScanError``."""
+    try:
+        arr = np.asarray(bands, dtype=np.float32)
+    except (TypeError, ValueError):
+        raise ScanError(f"{name} is not a numeric array") from None
+    if arr.shape != (n_bands, *spec.shape):
+        raise ScanError(f"{name} have shape {arr.shape}, expected {(n_bands, *spec.shape)} (K, H, W)")
+    if not np.all(np.isfinite(arr)):
+        raise ScanError(f"{name} contain {int(np.count_nonzero(~np.isfinite(arr)))} NaN or infinite values")
+    return arr
+
+
+def depth_band_edges(spec: ScannerSpec, n_bands: int) -> np.ndarray:
+    """``(n_bands + 1,)`` mm: equal depth bands over the spec's ``depth_range_mm``."""
+    if int(n_bands) < 1:
+        raise ConfigError(f"depth bands must be >= 1, got {n_bands}")
+    return np.linspace(spec.depth_range_mm[0], spec.depth_range_mm[1], int(n_bands) + 1)
+
+
+def reduce_raw_cube(cube, spec: ScannerSpec, n_bands: int = 5, timestamp_s: float = 0.0) -> SensorFrame:
+    """A raw 3D image ``[x][y][z]`` (the Walabot SDK's ``GetRawImage``, 0..255) as a :class:`SensorFrame`.
+
+    The reduction the Walabot adapter documents: amplitude = max over depth / 255, depth = depth
+    of that maximum (the ``z`` samples spread evenly over ``depth_range_mm``), and per depth band
+    of :func:`depth_band_edges` the max within the band / 255 and the depth of it.  Image
+    convention of this module (columns x, row 0 at y max).
+
+    Args:
+        cube: ``(W, H, D)`` array (x, y, z), D >= 2, finite.
+        spec: the scanner (``image_size`` is ``(W, H)``).
+        n_bands: depth bands (0: none).
+        timestamp_s: the frame's time.
+
+    Raises:
+        ScanError: wrong shape (the message names it), NaN or infinite voxels.
+    """
+    try:
+        c = np.asarray(cube, dtype=np.float32)
+    except (TypeError, ValueError):
+        raise ScanError("raw cube is not a numeric array") from None
+    w, h = spec.image_size
+    if c.ndim != 3 or c.shape[:2] != (w, h) or c.shape[2] < 2:
+        raise ScanError(
+            f"raw cube has shape {c.shape}, expected ({w}, {h}, D >= 2) [x][y][z] for scanner {spec.name!r}"
+        )
+    if not np.all(np.isfinite(c)):
+        raise ScanError(f"raw cube contains {int(np.count_nonzero(~np.isfinite(c)))} NaN or infinite voxels")
+    d = c.shape[2]
+    z0, z1 = spec.depth_range_mm
+    zs = z0 + np.arange(d) * ((z1 - z0) / (d - 1))
+    img = np.ascontiguousarray(np.transpose(c, (1, 0, 2))[::-1])  # (H, W, D): rows from y max down
+
+    def reduce(block, zz):
+        k = np.argmax(block, axis=2)
+        return np.take_along_axis(block, k[..., None], axis=2)[..., 0] / 255.0, zz[k]
+
+    amp, depth = reduce(img, zs)
+    bands = band_depth = None
+    if n_bands:
+        edges = depth_band_edges(spec, n_bands)
+        bands = np.zeros((n_bands, h, w), np.float32)
+        band_depth = np.zeros((n_bands, h, w), np.float32)
+        for b in range(n_bands):
+            sel = (zs >= edges[b] - 1e-9) & ((zs < edges[b + 1] - 1e-9) | (b == n_bands - 1))
+            if not sel.any():  # a band finer than the samples: its nearest slice
+                sel = (
+                    np.abs(zs - 0.5 * (edges[b] + edges[b + 1]))
+                    == np.abs(zs - 0.5 * (edges[b] + edges[b + 1])).min()
+                )
+            bands[b], band_depth[b] = reduce(img[..., sel], zs[sel])
+    return SensorFrame(
+        amp.astype(np.float32), float(timestamp_s), depth.astype(np.float32), 1.0, bands, band_depth
+    )
 
 
 def sensor_from_image(spec: ScannerSpec) -> np.ndarray:
@@ -464,6 +564,119 @@ def scan_geometry(
         rms,
         scale,
         tag_pose,
+    )
+
+
+def pose_sigma_mm(
+    spec: ScannerSpec,
+    sigma_mm: float | None = None,
+    sigma_deg: float | None = None,
+    covariance: np.ndarray | None = None,
+) -> float:
+    """The rms placement error (mm) over the scanner's arena of a pose known to ``sigma_mm``
+    (position, per axis) and ``sigma_deg`` (rotation about the wall's normal), or to a 3x3
+    ``covariance`` of (x mm, y mm, angle rad): ``sqrt(var_x + var_y + var_angle * R^2)``, R the
+    arena's rms radius.
+
+    Raises:
+        ConfigError: no uncertainty at all, a negative or non-finite one, a covariance that is
+            not 3x3 symmetric positive semi-definite.
+    """
+    dx, dy = spec.pixel_mm
+    w, h = spec.image_size
+    r2 = ((w * dx) ** 2 + (h * dy) ** 2) / 12.0  # mean squared radius of the arena's area
+    if covariance is not None:
+        c = np.asarray(covariance, dtype=np.float64)
+        if c.shape != (3, 3) or not np.all(np.isfinite(c)):
+            raise ConfigError(f"pose covariance must be a finite 3x3 (x mm, y mm, angle rad), got {c.shape}")
+        if (
+            not np.allclose(c, c.T, atol=1e-9 * max(1.0, float(np.abs(c).max())))
+            or np.linalg.eigvalsh(c).min() < -1e-12
+        ):
+            raise ConfigError("pose covariance must be symmetric positive semi-definite")
+        return float(math.sqrt(max(c[0, 0] + c[1, 1] + c[2, 2] * r2, 0.0)))
+    if sigma_mm is None or sigma_deg is None:
+        raise ConfigError(
+            "pose without uncertainty: a tracker's pose needs sigma_mm and sigma_deg (or covariance)"
+        )
+    s, a = float(sigma_mm), float(sigma_deg)
+    if not (math.isfinite(s) and math.isfinite(a) and s >= 0 and a >= 0):
+        raise ConfigError(
+            f"pose uncertainty must be finite and >= 0, got sigma_mm={sigma_mm}, sigma_deg={sigma_deg}"
+        )
+    return float(math.sqrt(2 * s**2 + math.radians(a) ** 2 * r2))
+
+
+def given_pose_geometry(
+    spec: ScannerSpec,
+    wall_from_sensor: np.ndarray | None = None,
+    camera_from_sensor: np.ndarray | None = None,
+    camera_from_wall: np.ndarray | None = None,
+    projector_from_camera: np.ndarray | None = None,
+    max_tilt_deg: float = 20.0,
+    max_gap_mm: float = 25.0,
+    max_scale_error: float = 0.05,
+) -> ScanGeometry:
+    """:class:`ScanGeometry` of a scanner placed by a tracker (method ``"given"``).
+
+    ``wall_from_sensor``: 3x3 rigid (sensor mm -> wall mm), or a 4x4 ``wall3d_from_sensor3d``
+    (its tilt and its gap off the wall are checked against ``max_tilt_deg`` / ``max_gap_mm``,
+    then it is taken flat); or ``camera_from_sensor`` (3x3) with ``camera_from_wall``, whose
+    product ``inv(camera_from_wall) @ camera_from_sensor`` must be rigid within
+    ``max_scale_error``.  ``camera_from_sensor`` and equation 5's ``projector_from_image`` are
+    computed when the registration is given, else ``None``.
+
+    Raises:
+        ScanError: the pose is not a rigid placement flat on the wall.
+        GeometryError: NaN, singular or wrongly shaped matrices.
+    """
+    tilt = gap = float("nan")
+    if wall_from_sensor is not None:
+        m = np.asarray(wall_from_sensor, dtype=np.float64)
+        if m.shape == (4, 4):
+            if not np.all(np.isfinite(m)):
+                raise GeometryError("wall3d_from_sensor3d has NaN or infinite entries")
+            tilt = math.degrees(math.acos(float(np.clip(m[2, 2], -1.0, 1.0))))
+            gap = float(m[2, 3])
+            if tilt > max_tilt_deg:
+                raise ScanError(f"scanner tilted {tilt:.1f} deg against the wall (limit {max_tilt_deg:g})")
+            if abs(gap) > max_gap_mm:
+                raise ScanError(f"scanner sensing plane {gap:.1f} mm off the wall (limit {max_gap_mm:g})")
+            a = math.atan2(m[1, 0], m[0, 0])
+            m = np.array(
+                [[math.cos(a), -math.sin(a), m[0, 3]], [math.sin(a), math.cos(a), m[1, 3]], [0, 0, 1.0]]
+            )
+        elif m.shape != (3, 3):
+            raise GeometryError(f"wall_from_sensor must be 3x3 or 4x4, got {m.shape}")
+        if not np.all(np.isfinite(m)):
+            raise GeometryError("wall_from_sensor has NaN or infinite entries")
+        wall_from_sensor = m
+    else:
+        if camera_from_wall is None:
+            raise GeometryError("camera_from_sensor needs camera_from_wall to place the scan on the wall")
+        wall_from_sensor = _unit22(
+            _inv3(normalize_homography(camera_from_wall)) @ normalize_homography(camera_from_sensor)
+        )
+    r = wall_from_sensor[:2, :2]
+    sv = np.linalg.svd(r, compute_uv=False)
+    if (
+        abs(wall_from_sensor[2, 0]) + abs(wall_from_sensor[2, 1]) > 1e-6
+        or abs(sv[0] - 1) > max_scale_error
+        or abs(sv[1] - 1) > max_scale_error
+        or np.linalg.det(r) <= 0
+    ):
+        raise ScanError(
+            f"wall_from_sensor is not a rigid placement on the wall (singular values {sv[0]:.3f}, {sv[1]:.3f})"
+        )
+    cfs = pfi = None
+    s_from_i = sensor_from_image(spec)
+    if camera_from_wall is not None:
+        cfw = normalize_homography(camera_from_wall)
+        cfs = _unit22(cfw @ wall_from_sensor)
+        if projector_from_camera is not None:
+            pfi = _unit22(normalize_homography(projector_from_camera) @ cfs @ s_from_i)  # equation 5
+    return ScanGeometry(
+        "given", wall_from_sensor, cfs, _unit22(wall_from_sensor @ s_from_i), pfi, tilt, gap, float("nan")
     )
 
 

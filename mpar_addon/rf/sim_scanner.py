@@ -103,7 +103,8 @@ def pipes_from_list(items: Sequence[dict]) -> list[HiddenPipe]:
 class SimulatedScanner:
     """An RF image model of hidden elements under the scanner's arena.
 
-    For a thin target at depth ``D`` the amplitude is ``reflectivity * exp(-D / attenuation_mm)``
+    A target's echo comes from its near surface: at depth ``D`` = centre depth - radius, which the
+    depth channel reports.  For a thin target at depth ``D`` the amplitude is ``reflectivity * exp(-D / attenuation_mm)``
     times a size factor, spread laterally as a Gaussian of ``spec.beam_sigma0_mm +
     spec.beam_sigma_per_mm * D`` (widened by the pipe's radius).  Responses add; the depth channel
     reports the depth of the strongest contributor.  Then come the static wall clutter (a sum of
@@ -177,7 +178,8 @@ class SimulatedScanner:
         return self.baseline + self.clutter * (np.cos(phase) @ self._clutter_amp)
 
     def response(self, wall_points_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Noise-free target response and dominant depth at wall points ``(N, 2)`` -> ``(N,)``, ``(N,)``."""
+        """Noise-free target response and dominant depth (of the near surface) at wall points
+        ``(N, 2)`` -> ``(N,)``, ``(N,)``."""
         n = len(wall_points_mm)
         total = np.zeros(n)
         best = np.zeros(n)
@@ -190,7 +192,7 @@ class SimulatedScanner:
                 t = np.zeros(n) if l2 == 0 else np.clip(((wall_points_mm - a[:2]) @ ab) / l2, 0.0, 1.0)
                 closest = a + t[:, None] * (b - a)
                 d_lat = np.linalg.norm(wall_points_mm - closest[:, :2], axis=1)
-                d = -closest[:, 2]
+                d = np.maximum(-closest[:, 2] - pipe.radius_mm, 0.5)  # the echo of its near surface
                 r = self._amplitude(d, pipe.radius_mm, pipe.reflectivity) * np.exp(
                     -0.5 * (d_lat / self._sigma(d, pipe.radius_mm)) ** 2
                 )
@@ -198,7 +200,7 @@ class SimulatedScanner:
                 upd = r > best
                 best[upd], depth[upd] = r[upd], d[upd]
         for tgt in self.targets:
-            d = -tgt.center_mm[2]
+            d = max(-tgt.center_mm[2] - tgt.radius_mm, 0.5)
             dist = np.linalg.norm(wall_points_mm - tgt.center_mm[:2], axis=1)
             amp = self._amplitude(np.array(d), tgt.radius_mm, tgt.reflectivity)
             r = amp * np.exp(-0.5 * (dist / self._sigma(np.array(d), tgt.radius_mm)) ** 2)

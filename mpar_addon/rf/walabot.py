@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from ..errors import ScanError
-from .sensor import ScannerSpec, SensorFrame
+from .sensor import ScannerSpec, SensorFrame, reduce_raw_cube
 
 __all__ = ["WalabotAdapter"]
 
@@ -31,8 +31,10 @@ class WalabotAdapter:
     The SDK's ``WalabotAPI`` module is imported by :meth:`open` only, so MPAR imports and runs
     without it.  The arena is set from the spec (cartesian, cm): x and y from ``arena_x_mm`` /
     ``arena_y_mm`` at the spec's pixel spacing, z from ``depth_range_mm``.  Each :meth:`read`
-    triggers a scan and takes the 3D raw image (0..255 per voxel): the amplitude image is its
-    maximum over depth / 255 and the depth channel the depth of that maximum.
+    triggers a scan and takes the 3D raw image (0..255 per voxel), reduced by
+    :func:`~mpar_addon.rf.sensor.reduce_raw_cube`: the amplitude image is its maximum over depth /
+    255, the depth channel the depth of that maximum, and ``n_bands`` depth bands (each the max
+    within the band / 255, and the depth of it) let the pipeline detect on depth slices.
 
     ``flip_x`` / ``flip_y`` adapt the device's axes to the image convention of
     :mod:`mpar_addon.rf.sensor` (seen from the room: column = x right, row 0 = y max) if a mount
@@ -47,12 +49,14 @@ class WalabotAdapter:
         flip_x: bool = False,
         flip_y: bool = False,
         clock=time.monotonic,
+        n_bands: int = 5,
     ):
         self.spec = spec or ScannerSpec(name="walabot")
         self.threshold = float(threshold)
         self.calibration_timeout_s = float(calibration_timeout_s)
         self.flip_x, self.flip_y = bool(flip_x), bool(flip_y)
         self.clock = clock
+        self.n_bands = int(n_bands)
         self._wb = None
 
     def open(self) -> None:
@@ -100,19 +104,15 @@ class WalabotAdapter:
             raise ScanError(
                 f"Walabot raw image is {sx} x {sy}, the scanner spec expects {self.spec.image_size}"
             )
-        k = np.argmax(cube, axis=2)
-        amp = np.take_along_axis(cube, k[..., None], axis=2)[..., 0] / 255.0
-        z0, z1 = self.spec.depth_range_mm
-        depth = z0 + k * ((z1 - z0) / max(sz - 1, 1))
-        # [x][y] with y increasing -> rows from y max down, columns x.
-        amp, depth = amp.T[::-1], depth.T[::-1]
-        if self.flip_x:
-            amp, depth = amp[:, ::-1], depth[:, ::-1]
-        if self.flip_y:
-            amp, depth = amp[::-1], depth[::-1]
-        return SensorFrame(
-            np.ascontiguousarray(amp, np.float32), t, np.ascontiguousarray(depth, np.float32), 1.0
-        )
+        f = reduce_raw_cube(cube, self.spec, self.n_bands, t)
+        if self.flip_x or self.flip_y:
+            ax = [a for a, on in ((-1, self.flip_x), (-2, self.flip_y)) if on]
+
+            def flip(a):
+                return None if a is None else np.ascontiguousarray(np.flip(a, axis=ax))
+
+            f = SensorFrame(flip(f.image), t, flip(f.depth_mm), 1.0, flip(f.bands), flip(f.band_depth_mm))
+        return f
 
     def close(self) -> None:
         wb, self._wb = self._wb, None

@@ -154,9 +154,11 @@ def test_incremental_detector_matches_full_pass():
     assert det.last_pass == "full"
     inc = det.detect(m, rois[-1])
     assert det.last_pass == "partial"
-    assert [(d.kind, np.round(d.points_mm, 3).tolist()) for d in inc] == [
-        (d.kind, np.round(d.points_mm, 3).tolist()) for d in full
-    ]
+    # the window around the change is re-extracted and joined with the cached runs: the same
+    # detections, ends within a fraction of a millimetre (a joined run's ends are the union)
+    assert [d.kind for d in inc] == [d.kind for d in full]
+    for a, b in zip(inc, full, strict=True):
+        np.testing.assert_allclose(a.points_mm, b.points_mm, atol=0.25)
     # a map at another resolution than the detector's works, by full passes
     m2, _, _, _ = _swept_map(n=60, seed=1, mm_per_px=2.0)
     det2 = MapDetector()

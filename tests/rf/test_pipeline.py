@@ -300,10 +300,20 @@ def test_bim_save(sweep, tmp_path):
     )
     water = next(r for r in records if r["psets"]["MPAR_RFScan"]["DesignedElement"] == "water")
     assert water["designed_guid"] == "abc" and water["ifc_class"] == "IfcPipeSegment"
-    # the axis lies behind the wall face by the estimated depth
+    # the axis lies at the pipe's centre: the measured near-surface depth plus the radius
     d0 = p.detections()[0]
+    assert np.isfinite(d0.radius_mm) and d0.radius_mm >= 3.0
     np.testing.assert_allclose(
-        wall.to_wall_mm(np.asarray(records[0]["axis_world_m"]))[:, 2], -d0.depth_mm, atol=0.01
+        wall.to_wall_mm(np.asarray(records[0]["axis_world_m"]))[:, 2],
+        -(d0.depth_mm + d0.radius_mm),
+        atol=0.01,
+    )
+    rf = ue.get_psets(f.by_guid(records[0]["global_id"]))["MPAR_RFScan"]
+    assert rf["AxisDepthMm"] == pytest.approx(d0.depth_mm + d0.radius_mm, abs=0.01)
+    assert rf["DepthMm"] == pytest.approx(d0.depth_mm, abs=0.01)
+    assert (
+        rf["AxisDepthSigmaMm"] == pytest.approx(d0.center_depth_sigma_mm, abs=0.01)
+        and rf["AxisDepthSigmaMm"] > 0
     )
     log = json.loads((tmp_path / "out.json").read_text())
     assert log["map"]["image"] == "out_rfmap.png"

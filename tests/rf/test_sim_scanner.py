@@ -50,10 +50,12 @@ def test_response_peaks_on_the_pipe_and_falls_with_depth():
     assert r1.max() > 1.5 * r2.max()
     width = lambda r: np.sum(r > 0.5 * r.max())  # noqa: E731
     assert width(r2) > width(r1)
-    assert d1[20] == pytest.approx(20.0)
+    assert d1[20] == pytest.approx(20.0 - 8.0)  # the near surface
     # a point target
     r3, d3 = SimulatedScanner(SPEC, [], [HiddenTarget(np.array([0.0, 30.0, -25.0]), 10.0)]).response(pts)
-    assert pts[np.argmax(r3), 1] == pytest.approx(30.0, abs=5.1) and d3[np.argmax(r3)] == pytest.approx(25.0)
+    assert pts[np.argmax(r3), 1] == pytest.approx(30.0, abs=5.1) and d3[np.argmax(r3)] == pytest.approx(
+        25.0 - 10.0
+    )
 
 
 def test_sense_frame_shapes_and_determinism():
@@ -67,7 +69,7 @@ def test_sense_frame_shapes_and_determinism():
     quiet = SimulatedScanner(SPEC, [pipe], noise_sigma=0, clutter=0, spike_rate=0, gain_jitter=0)
     img = quiet.sense(_at(0, 0), 0.0).image
     assert np.argmax(img.mean(axis=1)) == 10
-    assert abs(float(np.median(quiet.sense(_at(0, 0), 0.0).depth_mm[10])) - 30) < 5
+    assert abs(float(np.median(quiet.sense(_at(0, 0), 0.0).depth_mm[10])) - (30 - 8)) < 5
 
 
 def test_raster_sweep():
