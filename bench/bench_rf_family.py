@@ -197,7 +197,7 @@ def picture(path: Path, p: ScanPipeline, pipes, title: str) -> None:
         img = cv2.resize(m.to_bgr(), None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)
         px = np.diag([2.0, 2.0, 1.0]) @ g.map_from_wall
 
-        def P(pts):
+        def P(pts, px=px):
             return np.round(apply_homography(px, np.asarray(pts, float))).astype(np.int32).reshape(-1, 1, 2)
 
         for pipe in pipes:
@@ -330,7 +330,7 @@ def report(runs, args, all_ms, wall_s) -> None:
     un = next((r for r in runs if r["model"] == "unseen"), None)
     if un and "three" in un:
         cells = ", ".join(
-            f"{q['name']}: {'found %.1f mm, centre depth err %+.1f mm (sigma %.1f)' % (q['dist'], q['depth_err'], q['depth_sigma']) if q['found'] else 'MISSED'}"
+            f"{q['name']}: {'found {:.1f} mm, centre depth err {:+.1f} mm (sigma {:.1f})'.format(q['dist'], q['depth_err'], q['depth_sigma']) if q['found'] else 'MISSED'}"
             for q in un["three"]["pipes"]
         )
         print(f"  unseen scanner, three-pipe sweep: {cells}; false {un['three']['false']}")

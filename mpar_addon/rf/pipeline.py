@@ -33,9 +33,7 @@ log and model, byte for byte on one machine (no wall-clock time is written unles
 
 from __future__ import annotations
 
-import csv
 import datetime as _dt
-import io
 import json
 import math
 import time
@@ -57,7 +55,7 @@ from .channels import DetectionChannels, band_summary
 from .design import Comparison, DesignedElement, compare_with_design
 from .detections import Detection, DetectParams
 from .fusion import MapGeometry, TwoFrameFusion, WallMap, interframe_homography, sensor_window
-from .records import add_simple_pset, detections_to_records
+from .records import add_simple_pset, detections_to_records, log_csv_text
 from .sensor import (
     ScanGeometry,
     ScannerSpec,
@@ -803,38 +801,7 @@ class ScanPipeline:
             return atomic_write_json(path, log)
         if path.suffix.lower() != ".csv":
             raise ConfigError(f"scan log {path} must end in .json or .csv")
-        cols = [
-            "id", "kind", "x0_mm", "y0_mm", "x1_mm", "y1_mm", "angle_deg", "length_mm", "depth_mm",
-            "depth_source", "confidence", "snr", "width_mm", "status", "element", "scan_time_utc", "sensor",
-        ]  # fmt: skip
-        buf = io.StringIO()
-        w = csv.writer(buf, lineterminator="\n")
-        w.writerow(cols)
-        for d in log["detections"]:
-            p = d["points_mm"]
-            end = p[-1]
-            w.writerow(
-                [
-                    d["id"],
-                    d["kind"],
-                    p[0][0],
-                    p[0][1],
-                    end[0],
-                    end[1],
-                    d["angle_deg"],
-                    d["length_mm"],
-                    "" if d["depth_mm"] is None else d["depth_mm"],
-                    d["depth_source"],
-                    d["confidence"],
-                    d["snr"],
-                    d["width_mm"],
-                    d["status"] or "",
-                    d["element"] or "",
-                    log["scan_time_utc"] or "",
-                    log["sensor"],
-                ]  # fmt: skip
-            )
-        return atomic_write_text(path, buf.getvalue())
+        return atomic_write_text(path, log_csv_text(log))
 
     def summary(self) -> list[str]:
         """Human-readable lines: frames, then one line per detection with its design status."""

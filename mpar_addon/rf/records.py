@@ -9,6 +9,8 @@ IFC element.
 
 from __future__ import annotations
 
+import csv
+import io
 import math
 
 import numpy as np
@@ -16,7 +18,7 @@ import numpy as np
 from ..wall import WallFrame
 from .design import Comparison
 
-__all__ = ["detections_to_records", "add_simple_pset"]
+__all__ = ["detections_to_records", "add_simple_pset", "log_csv_text"]
 
 
 def detections_to_records(
@@ -116,3 +118,40 @@ def add_simple_pset(f, element, name: str, values: dict) -> None:
 
 def _round(x: float, nd: int):
     return None if not math.isfinite(x) else round(float(x), nd)
+
+
+def log_csv_text(log: dict) -> str:
+    """The scan log (:meth:`~mpar_addon.rf.pipeline.ScanPipeline.log_dict`) as CSV: one row per
+    detection (depths of the near surface, mm)."""
+    cols = [
+        "id", "kind", "x0_mm", "y0_mm", "x1_mm", "y1_mm", "angle_deg", "length_mm", "depth_mm",
+        "depth_source", "confidence", "snr", "width_mm", "status", "element", "scan_time_utc", "sensor",
+    ]  # fmt: skip
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(cols)
+    for d in log["detections"]:
+        p = d["points_mm"]
+        end = p[-1]
+        w.writerow(
+            [
+                d["id"],
+                d["kind"],
+                p[0][0],
+                p[0][1],
+                end[0],
+                end[1],
+                d["angle_deg"],
+                d["length_mm"],
+                "" if d["depth_mm"] is None else d["depth_mm"],
+                d["depth_source"],
+                d["confidence"],
+                d["snr"],
+                d["width_mm"],
+                d["status"] or "",
+                d["element"] or "",
+                log["scan_time_utc"] or "",
+                log["sensor"],
+            ]  # fmt: skip
+        )
+    return buf.getvalue()
