@@ -126,6 +126,7 @@ def evaluate(dets, pipes) -> dict:
                 found=True,
                 dist=best[0],
                 depth_err=d.center_depth_mm - p.mean_depth_mm(),
+                surface_err=d.depth_mm - (p.mean_depth_mm() - p.radius_mm),
                 depth_sigma=d.center_depth_sigma_mm,
                 radius_err=d.radius_mm - p.radius_mm,
                 length=d.length_mm,
@@ -231,9 +232,12 @@ def main(argv=None) -> int:
     ap.add_argument("--no-unseen", action="store_true")
     ap.add_argument("--no-three", action="store_true", help="skip the three-pipe sweep per model")
     ap.add_argument("--out", default="out/bench_rf_family")
+    ap.add_argument("--long", type=int, default=0, help="only the cost over one sweep of this many frames")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.long:
+        return long_sweep(args.long, args.step_mm)
     spec = ScannerSpec(name="walabot (spec)")
     t_start = time.perf_counter()
     runs = []
@@ -285,6 +289,61 @@ def main(argv=None) -> int:
     return 0
 
 
+def long_sweep(n: int, step_mm: float) -> int:
+    """The scan path's cost over one long sweep (the map growing throughout): per-frame median in
+    early, middle and late windows, each against a reference measured in the same window: one
+    ``warpPerspective`` of the 21 x 21 image into 1920 x 1080 by equation 5's homography
+    (``projector_from_image = projector_from_wall @ wall_from_sensor @ sensor_from_image``, a
+    projector ~2 m from the wall)."""
+    spec = ScannerSpec(name="walabot (spec)")
+    model = CubeModel("spec beam", layer_amp=0.3, layer_depth_mm=70.0)
+    w_mm = n * step_mm / 8.0  # eight passes
+    rect = (-0.5 * w_mm, -300.0, 0.5 * w_mm, 300.0)
+    pipes = [
+        HiddenPipe(np.array([[-w_mm, 100.0, -30.0], [w_mm, 120.0, -30.0]]), 8.0, "water d30"),
+        HiddenPipe(np.array([[-w_mm, -150.0, -75.0], [w_mm, -120.0, -75.0]]), 14.0, "drain d75"),
+    ] + [HiddenPipe(np.array([[x, -900.0, -50.0], [x + 30, 900.0, -50.0]]), 10.0, f"riser {i}")
+         for i, x in enumerate(np.arange(rect[0] + 200, rect[2], 400.0))]  # fmt: skip
+    poses, times = raster_sweep(rect, n, 600.0 / 7, seed=5)
+    scanner = CubeScanner(spec, model, pipes, seed=5)
+    p = ScanPipeline(
+        _camera(), spec, map_rect_mm=(rect[0] - 150, -450.0, rect[2] + 150, 450.0), depth_bands=5
+    )
+    from mpar_addon.rf.sensor import sensor_from_image
+
+    projector_from_wall = np.array([[0.9, 0.004, 960.0], [0.002, -0.9, 540.0], [1e-6, 2e-6, 1.0]])
+    ref_img = np.random.default_rng(1).random(spec.shape).astype(np.float32)
+    ms, cpu, ref = [], [], []
+    for k in range(n):
+        frame = reduce_raw_cube(scanner.sense_cube(poses[k]), spec, 5, float(times[k]))
+        h = projector_from_wall @ poses[k] @ sensor_from_image(spec)
+        t0 = time.perf_counter()
+        cv2.warpPerspective(ref_img, h / h[2, 2], (1920, 1080))
+        ref.append((time.perf_counter() - t0) * 1e3)
+        c0, t0 = time.thread_time(), time.perf_counter()
+        p.process_pose(frame, wall_from_sensor=poses[k], sigma_mm=0.5, sigma_deg=0.3)
+        ms.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.thread_time() - c0) * 1e3)
+    w = max(1, n // 10)
+    print(
+        f"scan path over one {n}-frame sweep ({w_mm:.0f} x 600 mm, map {p.map.geometry.shape[1]} x {p.map.geometry.shape[0]} px, 5 depth bands):"
+    )
+    for name, a in (("early", 0), ("middle", n // 2 - w // 2), ("late", n - w)):
+        sl = slice(a, a + w)
+        m, r = float(np.median(ms[sl])), float(np.median(ref[sl]))
+        print(
+            f"  {name:6s} frames {a:5d}-{a + w - 1:5d}: median {m:6.2f} ms (thread CPU {np.median(cpu[sl]):5.2f} ms, mean {np.mean(ms[sl]):6.2f}), "
+            f"reference eq. 5 warp {r:6.2f} ms, ratio {m / r:.2f}"
+        )
+    ev = evaluate(p.detections(), pipes)
+    print(
+        f"  pipes found {sum(q['found'] for q in ev['pipes'])}/{len(ev['pipes'])}, mean centreline distance "
+        f"{np.mean([q['dist'] for q in ev['pipes'] if q['found']]):.2f} mm, false {ev['false']}"
+    )
+    print(f"reproduce: .venv/bin/python bench/bench_rf_family.py --long {n}")
+    return 0
+
+
 def report(runs, args, all_ms, wall_s) -> None:
     fam = [r for r in runs if r["model"] != "unseen"]
     print()
@@ -299,10 +358,14 @@ def report(runs, args, all_ms, wall_s) -> None:
             continue
         found = [q for q in sel if q["found"]]
         de = [abs(q["depth_err"]) for q in found]
+        se = [abs(q["surface_err"]) for q in found]
+        re_ = [abs(q["radius_err"]) for q in found]
         print(
             f"  {lo:3.0f}-{min(hi, 100):3.0f} mm: {len(found)}/{len(sel)} = {len(found) / len(sel):6.1%}   "
             f"centreline dist median {np.median([q['dist'] for q in found]) if found else float('nan'):.2f} mm, "
-            f"|centre depth err| median {np.median(de) if de else float('nan'):.1f} mm"
+            f"|centre depth err| median {np.median(de) if de else float('nan'):.1f} mm "
+            f"(near surface {np.median(se) if se else float('nan'):.1f}, radius {np.median(re_) if re_ else float('nan'):.1f}), "
+            f"p90 {np.percentile(de, 90) if de else float('nan'):.1f} mm"
         )
     le80 = [q for q in rows if q["depth"] <= 80]
     gt80 = [q for q in rows if q["depth"] > 80]

@@ -29,11 +29,11 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .detect import MapDetector
-from .detections import Detection, DetectParams, merge_runs, polyline_distance
+from .detections import Detection, DetectParams, _radius_with_sigma, merge_runs, polyline_distance
 from .fusion import MapGeometry, WallMap
 from .sensor import ScannerSpec, depth_band_edges
 
-__all__ = ["DetectionChannels", "params_for_beam", "merge_detections"]
+__all__ = ["DetectionChannels", "params_for_beam", "merge_detections", "estimate_beam_scale"]
 
 
 def params_for_beam(base: DetectParams, beam_sigma_mm: float) -> DetectParams:
@@ -75,6 +75,7 @@ class DetectionChannels:
         params: base detector settings (``smooth_sigma_mm`` etc. are raised per channel).
         n_bands: depth bands (0: none, the main map at two scales).
         full_every: incremental passes between full passes of each channel's detector (None: none).
+        coarse_mm_per_px: the grid of the bands whose beam sigma is at least 1.25 times it.
     """
 
     def __init__(
@@ -85,6 +86,7 @@ class DetectionChannels:
         params: DetectParams,
         n_bands: int = 0,
         full_every: int | None = None,
+        coarse_mm_per_px: float = 8.0,
     ):
         self.spec = spec
         self.params = params
@@ -96,8 +98,13 @@ class DetectionChannels:
             edges = depth_band_edges(spec, self.n_bands)
             for b in range(self.n_bands):
                 z = 0.5 * (edges[b] + edges[b + 1])
-                self.bands.append(WallMap(geometry, rule))
-                det = MapDetector(params_for_beam(params, float(spec.beam_sigma_mm(z))), beam, full_every)
+                sig = float(spec.beam_sigma_mm(z))
+                # a wide beam needs no fine grid: 8 mm pixels from a sigma of 10 mm (a quarter of
+                # the work; the ridge is still ~3 px wide and Steger's fit sub-pixel)
+                px = coarse_mm_per_px if sig >= 2.5 * coarse_mm_per_px / 2 else geometry.mm_per_px
+                g = geometry if px == geometry.mm_per_px else MapGeometry(geometry.rect_mm, px)
+                self.bands.append(WallMap(g, rule))
+                det = MapDetector(replace(params_for_beam(params, sig), work_mm_per_px=px), beam, full_every)
                 self.channels.append(_Channel(f"band {edges[b]:.0f}-{edges[b + 1]:.0f} mm", z, b, det))
         else:
             z0, z1 = spec.depth_range_mm
@@ -106,6 +113,8 @@ class DetectionChannels:
                 det = MapDetector(params_for_beam(params, float(spec.beam_sigma_mm(z))), beam, full_every)
                 self.channels.append(_Channel(f"scale of {z:.0f} mm", z, None, det))
         self._next = 0
+        #: the beam's width over the spec's, measured in the data by the last pass
+        self.beam_scale = 1.0
 
     def add_bands(self, bands, band_depth, wall_from_image, weight, timestamp_s) -> bool:
         """Fuse one frame's ``(K, H, W)`` bands (and their depths) into the band maps."""
@@ -134,14 +143,43 @@ class DetectionChannels:
         if c.changed is not None or c.detector.last_pass == "":
             c.dets = c.detector.detect(self._map(c, main), c.changed)
             c.changed = None
-        return merge_detections([ch.dets for ch in self.channels], self.params)
+        return self._finish(merge_detections([ch.dets for ch in self.channels], self.params))
 
     def detect_full(self, main: WallMap) -> list[Detection]:
         """A full pass on every channel; merged detections (what logs, saves and the model get)."""
         for c in self.channels:
             c.dets = c.detector.detect(self._map(c, main), None)
             c.changed = None
-        return merge_detections([ch.dets for ch in self.channels], self.params)
+        return self._finish(merge_detections([ch.dets for ch in self.channels], self.params))
+
+    def _finish(self, dets: list[Detection]) -> list[Detection]:
+        """Radii re-estimated with the beam measured in the data (:func:`estimate_beam_scale`)."""
+        self.beam_scale = estimate_beam_scale(dets, self.spec)
+        if self.beam_scale == 1.0:
+            return dets
+        beam = (self.spec.beam_sigma0_mm * self.beam_scale, self.spec.beam_sigma_per_mm * self.beam_scale)
+        out = []
+        for d in dets:
+            r, sr = _radius_with_sigma(d.width_mm, d.depth_mm, beam)
+            out.append(replace(d, radius_mm=r, radius_sigma_mm=sr))
+        return out
+
+
+def estimate_beam_scale(dets: list[Detection], spec: ScannerSpec, min_radius_mm: float = 6.0) -> float:
+    """How much wider (> 1) or narrower the beam is than the spec's, from the data: ridge widths
+    across depth.  Each line with a depth gives an upper bound of the beam at its depth (its
+    width less that of a pipe of ``min_radius_mm``, the thinnest pipe expected); the thinnest
+    relative to the spec's beam is taken, clipped to 0.5..2.  Needs two lines or more, else 1."""
+    ratios = []
+    for d in dets:
+        if d.kind != "line" or not math.isfinite(d.depth_mm) or d.depth_source != "sensor":
+            continue
+        sig = d.width_mm / 2.3548
+        beam = math.sqrt(max(sig**2 - (0.5 * min_radius_mm) ** 2, 0.25 * sig**2))
+        ratios.append(beam / float(spec.beam_sigma_mm(max(d.depth_mm, 0.0))))
+    if len(ratios) < 2:
+        return 1.0
+    return float(np.clip(min(ratios), 0.5, 2.0))
 
 
 def _crossing_stub(d: Detection, lines: list[Detection], params: DetectParams) -> bool:

@@ -266,7 +266,7 @@ class MapDetector:
         params: DetectParams | None = None,
         beam: tuple[float, float] = (5.0, 0.12),
         full_every: int | None = None,
-        extract_reach_mm: float = 200.0,
+        extract_reach_mm: float = 160.0,
     ):
         self.params = params or DetectParams()
         self.beam = beam
@@ -399,19 +399,20 @@ class MapDetector:
             self._F[k][qy0:qy1, qx0:qx1] = F[k][sl]
         for k in _RIDGE_FIELDS:
             self._R[k][qy0:qy1, qx0:qx1] = R[k][sl]
-        # the tiles' noise where the fields changed; the map's noise: the median over all tiles
+        # the noise of the tiles whose centre the scan covered (where the map changed most; a
+        # sweep visits them all); the map's noise: the median over all tiles
         t = NOISE_TILE_PX
-        tb = (
-            qx0 // t * t,
-            qy0 // t * t,
-            min(g.shape[1], -(-qx1 // t) * t),
-            min(g.shape[0], -(-qy1 // t) * t),
-        )
-        sub = {k: self._F[k][tb[1] : tb[3], tb[0] : tb[2]] for k in ("r", "inner", "lam_lo")}
-        for ty in range(tb[1] // t, -(-tb[3] // t)):
-            for tx in range(tb[0] // t, -(-tb[2] // t)):
+        cx0, cy0, cx1, cy1 = changed
+        for ty in range(max(0, (cy0 - t // 2) // t + 1), min(g.shape[0] // t, (cy1 - t // 2 - 1) // t + 1)):
+            for tx in range(
+                max(0, (cx0 - t // 2) // t + 1), min(g.shape[1] // t, (cx1 - t // 2 - 1) // t + 1)
+            ):
+                sub = {
+                    k: self._F[k][ty * t : (ty + 1) * t, tx * t : (tx + 1) * t]
+                    for k in ("r", "inner", "lam_lo")
+                }
                 self._tiles.pop((ty, tx), None)
-        self._tiles.update(_tile_noise(sub, (tb[0], tb[1])))
+                self._tiles.update(_tile_noise(sub, (tx * t, ty * t)))
         if len(self._tiles) >= 3:
             v = np.array(list(self._tiles.values()))
             self._noise = (float(np.median(v[:, 0])), float(np.median(v[:, 1])))

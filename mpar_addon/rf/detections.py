@@ -95,7 +95,7 @@ class Detection:
     def center_mm(self) -> np.ndarray:
         return self.points_mm.mean(axis=0)
 
-    @property
+    @functools.cached_property
     def direction(self) -> np.ndarray:
         """Unit 2-vector along a line (x >= 0 half-plane); ``(0, 0)`` for a point."""
         if self.kind != "line":
@@ -103,7 +103,7 @@ class Detection:
         d = self.points_mm[1] - self.points_mm[0]
         return d / max(float(np.linalg.norm(d)), 1e-12)
 
-    @property
+    @functools.cached_property
     def length_mm(self) -> float:
         return float(np.linalg.norm(self.points_mm[-1] - self.points_mm[0]))
 
@@ -194,8 +194,12 @@ def merge_runs(lines: list[Detection], params: DetectParams) -> list[Detection]:
     the kept one's extent (:func:`absorb`) and is dropped."""
     kept: list[Detection] = []
     tol_deg = 2 * params.angle_tol_deg / 3
+    cos_tol = math.cos(math.radians(tol_deg))
     for d in sorted(lines, key=lambda d: -d.snr):
+        u = d.direction
         for i, k in enumerate(kept):
+            if abs(float(k.direction[0] * u[0] + k.direction[1] * u[1])) < cos_tol:
+                continue  # not parallel: cheap test first
             tol = max(params.line_tol_mm * 2.0, max(k.width_mm, d.width_mm) / 2.3548)
             if same_run(k, d, tol, tol_deg) or same_run(d, k, tol, tol_deg):
                 kept[i] = absorb(k, d)

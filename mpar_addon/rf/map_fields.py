@@ -128,7 +128,7 @@ def _tile_noise(F: dict, origin=(0, 0), box=None, min_px: int = NOISE_TILE_PX**2
             sl = (slice(ty * t - oy, (ty + 1) * t - oy), slice(tx * t - ox, (tx + 1) * t - ox))
             m = F["inner"][sl]
             if np.count_nonzero(m) >= min_px:
-                out[(ty, tx)] = (_mad_sigma(F["r"][sl][m]), _mad_sigma(F["lam_lo"][sl][m]))
+                out[(ty, tx)] = (_mad_sigma(F["r"][sl][m], 256), _mad_sigma(F["lam_lo"][sl][m], 256))
     return out
 
 

@@ -783,6 +783,7 @@ class ScanPipeline:
                 "image": map_image,
             },
             "detection_channels": band_summary(self.channels) if self.channels is not None else [],
+            "beam_scale_estimate": None if self.channels is None else round(self.channels.beam_scale, 3),
             "pose": {
                 "frames_by_source": dict(sorted(self.pose_sources.items())),
                 "tracker_sigma_mm_median": (
