@@ -18,7 +18,8 @@ Printed:
   map against the truth (phase correlation);
 * per-frame cost of the scan path by stage (median ms, wall clock and thread CPU), against a
   reference measured in the same run: one ``cv2.warpPerspective`` of the 21 x 21 image into a
-  1920 x 1080 frame (the paper's per-frame warp);
+  1920 x 1080 frame by equation 5's ``projector_from_image`` of the frame (the paper's per-frame
+  warp);
 * the picture ``<out>/rf_fused_map.png``: fused maps (global map | two-frame) with detections
   (solid, coloured by agreement with the as-designed model) and ground truth (white, dashed).
 
@@ -103,7 +104,7 @@ def match_pipes(dets, pipes, max_dist_mm=30.0, max_angle_deg=10.0):
             out[j] = dict(
                 dist=dist,
                 angle=c.angle_deg,
-                depth_err=d.depth_mm - pipes[j].mean_depth_mm(),
+                depth_err=d.center_depth_mm - pipes[j].mean_depth_mm(),
                 cover=cover,
                 conf=d.confidence,
                 id=d.id,
@@ -239,8 +240,11 @@ def main(argv=None) -> int:
             timing["tag_detect_full"].append((time.perf_counter() - t0) * 1e3)
         if corners is not None:
             corner_err.append(np.linalg.norm(corners - f.scanner_corners_true, axis=1).mean())
+        # the paper's per-frame warp: equation 5's projector_from_image of this frame's estimates
+        # (projector_from_camera @ camera_from_sensor @ sensor_from_image), into 1920 x 1080
+        eq5 = f.projector_from_camera @ f.camera_from_wall @ f.wall_from_sensor @ s_from_i
         t0 = time.perf_counter()
-        cv2.warpPerspective(ref_img, default.map.geometry.map_from_wall, (1920, 1080))
+        cv2.warpPerspective(ref_img, eq5 / eq5[2, 2], (1920, 1080))
         timing["reference"].append((time.perf_counter() - t0) * 1e3)
         inputs.append(
             (corners, f.sensor, f.timestamp_s, f.camera_from_wall, f.projector_from_camera, f.wall_points_px)
@@ -483,17 +487,26 @@ def bench_live(n: int, seed: int, out_dir: Path) -> dict[str, bool]:
     centre = np.array([(SWEEP_RECT[0] + SWEEP_RECT[2]) / 2, (SWEEP_RECT[1] + SWEEP_RECT[3]) / 2])
     t_run = time.perf_counter()
     load0 = os.getloadavg()
+    s_from_i = sensor_from_image(p.spec)
+    eq5 = None
     for image, t in src:
         k = src.index
-        t0 = time.perf_counter()
-        cv2.warpPerspective(ref_img, p.map.geometry.map_from_wall, (1920, 1080))
-        reference.append((time.perf_counter() - t0) * 1e3)
+        if eq5 is not None:  # equation 5 of the last frame (this frame's is known after its step)
+            t0 = time.perf_counter()
+            cv2.warpPerspective(ref_img, eq5, (1920, 1080))
+            reference.append((time.perf_counter() - t0) * 1e3)
         t0 = time.perf_counter()
         st = live.step(image, t, src.sensor_frame(t))
         step_ms = (time.perf_counter() - t0) * 1e3
         src.observe_output(st.projector_frame.copy())
         session_ms.append(step_ms - st.stage_ms["total"])
         draw_ms.append(st.diag.stage_ms.get("draw", float("nan")))
+        if st.scan.geometry is not None and st.scan.geometry.projector_from_image is not None:
+            eq5 = st.scan.geometry.projector_from_image
+        elif (wfs := src.wall_from_sensor_true()) is not None:
+            truth = src.truth()
+            h = truth.projector_from_wall @ wfs @ s_from_i
+            eq5 = h / h[2, 2]
         if st.scan.fused:
             rows.append(st.stage_ms)
             if k > n // 2:  # the picture: a frame whose picture is centred near the scanned area
