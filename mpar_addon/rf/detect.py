@@ -454,7 +454,16 @@ def _join_window(
         return bool(np.all((d.points_mm >= lo) & (d.points_mm <= hi)))
 
     keep = [d for d in old if not inside(d)]
-    lines = merge_runs([d for d in keep + new if d.kind == "line"], params)
+    # only lines near the window can join the window's: the others pass as they are
+    reach = 4 * params.max_gap_mm
+
+    def near(d):
+        return bool(
+            np.all(d.points_mm.max(axis=0) >= lo - reach) and np.all(d.points_mm.min(axis=0) <= hi + reach)
+        )
+
+    far = [d for d in keep if d.kind == "line" and not near(d)]
+    lines = far + merge_runs([d for d in keep + new if d.kind == "line" and near(d)], params)
     lines.sort(key=lambda d: -d.length_mm)
     pts = [d for d in keep if d.kind == "point"] + [d for d in new if d.kind == "point"]
     out = [replace(d, id=f"L{i + 1}") for i, d in enumerate(lines)]

@@ -191,21 +191,35 @@ def absorb(a: Detection, b: Detection) -> Detection:
 def merge_runs(lines: list[Detection], params: DetectParams) -> list[Detection]:
     """Line detections with the pieces of one run joined: strongest first, a weaker piece along
     a kept one (:func:`same_run`, within twice the line tolerance or the response's sigma) grows
-    the kept one's extent (:func:`absorb`) and is dropped."""
-    kept: list[Detection] = []
+    the kept one's extent (:func:`absorb`) and is dropped.  Pairs are screened at once by
+    direction and by their boxes (grown by the tolerance), so only neighbours are compared."""
+    if len(lines) < 2:
+        return list(lines)
+    order = sorted(range(len(lines)), key=lambda i: -lines[i].snr)
+    ls = [lines[i] for i in order]
     tol_deg = 2 * params.angle_tol_deg / 3
-    cos_tol = math.cos(math.radians(tol_deg))
-    for d in sorted(lines, key=lambda d: -d.snr):
-        u = d.direction
+    u = np.array([d.direction for d in ls])
+    ends = np.array([d.points_mm for d in ls])  # (n, 2, 2)
+    tol = np.maximum(params.line_tol_mm * 2.0, np.array([d.width_mm for d in ls]) / 2.3548)
+    lo, hi = ends.min(axis=1) - tol[:, None], ends.max(axis=1) + tol[:, None]
+    cand = np.abs(u @ u.T) >= math.cos(math.radians(tol_deg))
+    cand &= np.all(lo[:, None, :] <= hi[None, :, :], axis=2) & np.all(
+        lo[None, :, :] <= hi[:, None, :], axis=2
+    )
+    kept: list[Detection] = []
+    members: list[list[int]] = []
+    for j, d in enumerate(ls):
         for i, k in enumerate(kept):
-            if abs(float(k.direction[0] * u[0] + k.direction[1] * u[1])) < cos_tol:
-                continue  # not parallel: cheap test first
-            tol = max(params.line_tol_mm * 2.0, max(k.width_mm, d.width_mm) / 2.3548)
-            if same_run(k, d, tol, tol_deg) or same_run(d, k, tol, tol_deg):
+            if not cand[j, members[i]].any():
+                continue
+            t = max(params.line_tol_mm * 2.0, max(k.width_mm, d.width_mm) / 2.3548)
+            if same_run(k, d, t, tol_deg) or same_run(d, k, t, tol_deg):
                 kept[i] = absorb(k, d)
+                members[i].append(j)
                 break
         else:
             kept.append(d)
+            members.append([j])
     return kept
 
 
