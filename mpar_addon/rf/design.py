@@ -67,6 +67,38 @@ class Comparison:
     angle_deg: float = float("nan")
     depth_diff_mm: float = float("nan")
 
+    @property
+    def is_disagreement(self) -> bool:
+        """``"missing"``, ``"offset"`` or ``"unexpected"`` (what an issue report is made of)."""
+        return self.status in ("missing", "offset", "unexpected")
+
+    @property
+    def element_guid(self) -> str | None:
+        """The designed element's GlobalId, if matched or missing and the design gave one."""
+        return self.element.guid if self.element is not None else None
+
+    @property
+    def position_mm(self) -> np.ndarray:
+        """``(2,)`` wall mm where it is: the detection's centre, else the designed element's
+        (its points' mean)."""
+        if self.detection is not None:
+            return self.detection.center_mm
+        return self.element.points_2d.mean(axis=0)
+
+    @property
+    def points_mm(self) -> np.ndarray:
+        """``(N, 2)`` wall mm: the detection's ends (or centre), else the designed element's points."""
+        return self.detection.points_mm if self.detection is not None else self.element.points_2d
+
+    @property
+    def depth_mm(self) -> float:
+        """Depth of the centre behind the wall face (mm): the detection's (near surface + radius,
+        or the near surface if the radius is unknown), else the designed element's; NaN if unknown."""
+        if self.detection is not None:
+            d = self.detection
+            return d.center_depth_mm if math.isfinite(d.radius_mm) else d.depth_mm
+        return self.element.depth_mm if self.element.depth_mm is not None else float("nan")
+
     def to_dict(self) -> dict:
         def r(x):
             return None if not math.isfinite(x) else round(float(x), 2)
@@ -75,10 +107,12 @@ class Comparison:
             "status": self.status,
             "detection": self.detection.id if self.detection else None,
             "element": self.element.name if self.element else None,
-            "element_guid": self.element.guid if self.element else None,
+            "element_guid": self.element_guid,
             "offset_mm": r(self.offset_mm),
             "angle_deg": r(self.angle_deg),
             "depth_diff_mm": r(self.depth_diff_mm),
+            "position_mm": [round(float(v), 2) for v in self.position_mm],
+            "depth_mm": r(self.depth_mm),
         }
 
 
@@ -131,7 +165,9 @@ def compare_with_design(
         used_e.add(j)
         det, el = detections[i], designed[j]
         ok = dist <= tol_mm and (det.kind != "line" or ang <= tol_deg)
-        dd = det.depth_mm - el.depth_mm if el.depth_mm is not None else float("nan")
+        # the design gives centres: compare the detection's centre depth (near surface + radius)
+        det_depth = det.center_depth_mm if math.isfinite(det.radius_mm) else det.depth_mm
+        dd = det_depth - el.depth_mm if el.depth_mm is not None else float("nan")
         out.append(Comparison("agrees" if ok else "offset", det, el, dist, ang, dd))
     for i, det in enumerate(detections):
         if i not in used_d:

@@ -39,3 +39,23 @@ def test_compare_with_design():
     offset = next(c for c in out.values() if c.status == "offset")
     assert offset.offset_mm == pytest.approx(40.0, abs=0.5) and math.isnan(offset.depth_diff_mm)
     assert isinstance(agree, Comparison) and agree.to_dict()["element_guid"] == "g1"
+
+
+def test_disagreements_carry_what_an_issue_report_needs():
+    pipe = Detection("line", np.array([[0.0, 0.0], [400.0, 0.0]]), 30.0, 0.9, 10, 20, radius_mm=8.0)
+    stray = Detection("line", np.array([[0.0, 300.0], [300.0, 0.0]]), 40.0, 0.9, 10, 20)
+    design = [
+        DesignedElement("water", np.array([[0.0, 45.0, -38.0], [400.0, 45.0, -38.0]]), guid="0abcGUID"),
+        DesignedElement("gone", np.array([[0.0, 200.0, -50.0], [400.0, 200.0, -50.0]]), guid="1defGUID"),
+    ]
+    by = {c.status: c for c in compare_with_design([pipe, stray], design)}
+    assert sorted(by) == ["missing", "offset", "unexpected"] and all(c.is_disagreement for c in by.values())
+    off, miss, new = by["offset"], by["missing"], by["unexpected"]
+    assert off.element_guid == "0abcGUID" and off.depth_mm == pytest.approx(38.0)  # near surface + radius
+    assert off.depth_diff_mm == pytest.approx(0.0) and off.offset_mm == pytest.approx(45.0)
+    np.testing.assert_allclose(off.position_mm, [200.0, 0.0])
+    assert miss.element_guid == "1defGUID" and miss.depth_mm == pytest.approx(50.0)
+    np.testing.assert_allclose(miss.position_mm, [200.0, 200.0])
+    assert new.element_guid is None and new.depth_mm == pytest.approx(40.0)
+    d = miss.to_dict()
+    assert d["position_mm"] == [200.0, 200.0] and d["depth_mm"] == 50.0 and d["element_guid"] == "1defGUID"
