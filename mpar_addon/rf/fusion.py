@@ -323,8 +323,11 @@ class WallMap(_Fused):
 
     # -- persistence ----------------------------------------------------------------------
 
-    def save(self, path: str | Path, extra: dict | None = None) -> Path:
-        """Write the map (and ``extra`` JSON-able metadata) atomically into one ``.npz``."""
+    def save(
+        self, path: str | Path, extra: dict | None = None, maps: dict[str, WallMap] | None = None
+    ) -> Path:
+        """Write the map (and ``extra`` JSON-able metadata, and further ``maps`` by name, e.g. the
+        depth bands) atomically into one ``.npz``."""
         meta = {
             "format": MAP_FORMAT,
             "version": MAP_VERSION,
@@ -334,18 +337,29 @@ class WallMap(_Fused):
             "first_timestamp_s": self.first_timestamp_s,
             "last_timestamp_s": self.last_timestamp_s,
             "extra": extra or {},
+            "maps": {
+                k: {"geometry": m.geometry.to_dict(), "rule": m.rule, "n_frames": m.n_frames}
+                for k, m in (maps or {}).items()
+            },
         }
         text = json.dumps(meta)
+        more = {f"map_{k}": m._grid.acc for k, m in (maps or {}).items()}
 
         def _write(p: Path) -> None:
             with open(p, "wb") as f:
-                np.savez_compressed(f, acc=self._grid.acc, meta=np.array(text))
+                np.savez_compressed(f, acc=self._grid.acc, meta=np.array(text), **more)
 
         return atomic_write(path, _write)
 
     @classmethod
     def load(cls, path: str | Path) -> tuple[WallMap, dict]:
         """Read a saved map; returns ``(map, extra)``.  ``ScanError`` names what is wrong."""
+        m, extra, _ = cls.load_all(path)
+        return m, extra
+
+    @classmethod
+    def load_all(cls, path: str | Path) -> tuple[WallMap, dict, dict[str, WallMap]]:
+        """Read a saved map with the further maps saved beside it: ``(map, extra, maps)``."""
         path = Path(path)
         try:
             with np.load(path, allow_pickle=False) as z:
@@ -355,6 +369,7 @@ class WallMap(_Fused):
                     )
                 acc = z["acc"]
                 meta = json.loads(str(z["meta"]))
+                more = {k[4:]: z[k] for k in z.files if k.startswith("map_")}
         except FileNotFoundError:
             raise ScanError(f"saved map {path} not found") from None
         except ScanError:
@@ -365,28 +380,37 @@ class WallMap(_Fused):
             raise ScanError(f"saved map {path} is not an {MAP_FORMAT} file")
         if meta.get("version") != MAP_VERSION:
             raise ScanError(f"saved map {path}: version {meta.get('version')!r} is not {MAP_VERSION}")
+        m = cls._from_saved(path, meta, acc, "")
+        maps_meta = meta.get("maps") or {}
+        if not isinstance(maps_meta, dict) or set(maps_meta) != set(more):
+            raise ScanError(f"saved map {path} is corrupt: its further maps do not match their index")
+        maps = {k: cls._from_saved(path, maps_meta[k], more[k], f" (map {k!r})") for k in sorted(more)}
+        return m, meta.get("extra") or {}, maps
+
+    @classmethod
+    def _from_saved(cls, path, meta: dict, acc: np.ndarray, what: str) -> WallMap:
         try:
             g = meta["geometry"]
             geometry = MapGeometry(tuple(g["rect_mm"]), float(g["mm_per_px"]))
             rule = _check_rule(meta["rule"])
-        except (KeyError, TypeError, ValueError) as e:
-            raise ScanError(f"saved map {path} is corrupt: bad geometry or rule ({e})") from None
+        except (KeyError, TypeError, ValueError, ConfigError) as e:
+            raise ScanError(f"saved map {path}{what} is corrupt: bad geometry or rule ({e})") from None
         expected = (*geometry.shape, 4)
         if acc.dtype != np.float32 or acc.shape != expected:
             raise ScanError(
-                f"saved map {path} is corrupt: accumulators {acc.shape} {acc.dtype}, expected {expected} float32"
+                f"saved map {path}{what} is corrupt: accumulators {acc.shape} {acc.dtype}, expected {expected} float32"
             )
         if not np.all(np.isfinite(acc)):
-            raise ScanError(f"saved map {path} is corrupt: NaN or infinite values")
+            raise ScanError(f"saved map {path}{what} is corrupt: NaN or infinite values")
         if np.any(acc[..., 1] < 0) or np.any(acc[..., 3] < -_EPS):
-            raise ScanError(f"saved map {path} is corrupt: negative weights")
+            raise ScanError(f"saved map {path}{what} is corrupt: negative weights")
         m = cls(geometry, rule)
         m._grid.acc = np.ascontiguousarray(acc)
         m._grid.n_frames = int(meta.get("n_frames", 0))
         m._grid.recompute_bbox()
         m.first_timestamp_s = meta.get("first_timestamp_s")
         m.last_timestamp_s = meta.get("last_timestamp_s")
-        return m, meta.get("extra") or {}
+        return m
 
 
 class TwoFrameFusion(_Fused):

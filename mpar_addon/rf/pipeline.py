@@ -715,8 +715,12 @@ class ScanPipeline:
         }
 
     def save(self, path: str | Path) -> Path:
-        """Save the fused map and the scan state atomically into one ``.npz`` (reload: :meth:`load`)."""
-        return self.fused_map().save(path, self._extra())
+        """Save the fused map, its depth bands and the scan state atomically into one ``.npz``
+        (reload: :meth:`load`)."""
+        bands = {} if self.channels is None else {f"band{b}": m for b, m in enumerate(self.channels.bands)}
+        extra = self._extra()
+        extra["depth_bands"] = self.depth_bands
+        return self.fused_map().save(path, extra, bands)
 
     @classmethod
     def load(
@@ -724,7 +728,7 @@ class ScanPipeline:
     ) -> ScanPipeline:
         """Continue a saved scan.  The map's extent, resolution, rule and the scanner come from the
         file (pass ``spec=`` to override the scanner); other arguments as for the constructor."""
-        wall_map, extra = WallMap.load(path)
+        wall_map, extra, bands = WallMap.load_all(path)
         try:
             spec = kw.pop("spec", None) or ScannerSpec.from_dict(extra.get("scanner") or {})
         except ConfigError as e:
@@ -744,6 +748,18 @@ class ScanPipeline:
             **kw,
         )
         p.map = wall_map
+        k = extra.get("depth_bands")
+        if k is not None and p.two_frame is None:
+            if not isinstance(k, int) or k < 0 or sorted(bands) != sorted(f"band{b}" for b in range(k)):
+                raise ScanError(
+                    f"saved map {path} is corrupt: {len(bands)} depth band maps for depth_bands={k!r}"
+                )
+            p.depth_bands = k
+            p.channels = DetectionChannels(p.spec, wall_map.geometry, p.rule, p.detect_params, k)
+            for b, m in enumerate(p.channels.bands):
+                if bands[f"band{b}"].geometry != m.geometry:
+                    raise ScanError(f"saved map {path} is corrupt: depth band {b} has another grid")
+                p.channels.bands[b] = bands[f"band{b}"]
         if p.two_frame is not None:
             p._pending_seed = wall_map
         p.n_fused = int(extra.get("n_fused", wall_map.n_frames))

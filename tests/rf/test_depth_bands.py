@@ -221,3 +221,28 @@ def test_cli_refuses_a_recording_with_a_non_physical_beam(tmp_path, monkeypatch,
     assert "beam model is not physical" in err and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1
     assert not (tmp_path / "out" / "scan").exists()
+
+
+def test_depth_bands_are_saved_and_reloaded(tmp_path):
+    pipes = [HiddenPipe(np.array([[-600.0, 40.0, -60.0], [600.0, 30.0, -60.0]]), 10.0, "conduit")]
+    p = _sweep(UNSEEN_MODEL, pipes, n=80)
+    path = p.save(tmp_path / "scan.rfmap.npz")
+    q = ScanPipeline.load(path, CAM)
+    assert q.depth_bands == 5 and q.n_fused == p.n_fused
+    for a, b in zip(p.channels.bands, q.channels.bands, strict=True):
+        np.testing.assert_array_equal(a.accumulators, b.accumulators)
+        assert a.geometry == b.geometry
+    assert [d.to_dict() for d in q.detections()] == [d.to_dict() for d in p.detections()]
+    # a further frame continues every band
+    f = reduce_raw_cube(np.full((21, 21, 21), 30.0), SPEC, 5, 100.0)
+    assert q.process_pose(f, wall_from_sensor=_pose(), sigma_mm=0.5, sigma_deg=0.3).fused
+    assert all(b.n_frames == 81 for b in q.channels.bands)
+    # a band missing from the file: refused with the reason
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files if k != "map_band4"}
+    meta = json.loads(str(arrays["meta"]))
+    del meta["maps"]["band4"]
+    arrays["meta"] = np.array(json.dumps(meta))
+    np.savez(tmp_path / "cut.npz", **arrays)
+    with pytest.raises(ScanError, match=r"4 depth band maps for depth_bands=5"):
+        ScanPipeline.load(tmp_path / "cut.npz", CAM)
