@@ -194,8 +194,9 @@ def picture(path: Path, p: ScanPipeline, pipes, title: str) -> None:
     g = p.map.geometry
     tiles = []
     dets = p.detections()
+    h0, w0 = g.shape
     for name, m in maps:
-        img = cv2.resize(m.to_bgr(), None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)
+        img = cv2.resize(m.to_bgr(), (2 * w0, 2 * h0), interpolation=cv2.INTER_NEAREST)
         px = np.diag([2.0, 2.0, 1.0]) @ g.map_from_wall
 
         def P(pts, px=px):

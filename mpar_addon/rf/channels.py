@@ -169,7 +169,9 @@ def estimate_beam_scale(dets: list[Detection], spec: ScannerSpec, min_radius_mm:
     """How much wider (> 1) or narrower the beam is than the spec's, from the data: ridge widths
     across depth.  Each line with a depth gives an upper bound of the beam at its depth (its
     width less that of a pipe of ``min_radius_mm``, the thinnest pipe expected); the thinnest
-    relative to the spec's beam is taken, clipped to 0.5..2.  Needs two lines or more, else 1."""
+    relative to the spec's beam is taken, clipped to 0.5..2.  Needs two lines or more, and is 1
+    (the spec trusted) unless the data disagree with it by more than a third (the prior of a
+    thinnest pipe is coarse)."""
     ratios = []
     for d in dets:
         if d.kind != "line" or not math.isfinite(d.depth_mm) or d.depth_source != "sensor":
@@ -179,7 +181,8 @@ def estimate_beam_scale(dets: list[Detection], spec: ScannerSpec, min_radius_mm:
         ratios.append(beam / float(spec.beam_sigma_mm(max(d.depth_mm, 0.0))))
     if len(ratios) < 2:
         return 1.0
-    return float(np.clip(min(ratios), 0.5, 2.0))
+    scale = float(np.clip(min(ratios), 0.5, 2.0))
+    return 1.0 if 0.75 <= scale <= 1.33 else scale
 
 
 def _crossing_stub(d: Detection, lines: list[Detection], params: DetectParams) -> bool:
