@@ -444,7 +444,8 @@ class ScanGeometry:
     """Where one sensed image lies, and its chain to the projector (equation 5).
 
     All 3x3 homographies are normalised; ``projector_from_image`` is ``None`` when the caller gave
-    no ``projector_from_camera``.  ``tilt_deg``, ``gap_mm``, ``tag_rms_px`` and
+    no ``projector_from_camera``, and ``camera_from_sensor`` too when a tracker's pose was given
+    without the camera's registration (``method == "given"``, :func:`given_pose_geometry`).  ``tilt_deg``, ``gap_mm``, ``tag_rms_px`` and
     ``camera3d_from_tag3d`` come from the free 6-DoF tag pose and are NaN / ``None`` when it was not
     computed (``"on_wall"`` with a tag under ``gate_min_tag_px``).  ``scale_ratio``: the tag's
     apparent size over its true size at the tag plane (``"on_wall"``).
