@@ -234,11 +234,14 @@ def main(argv=None) -> int:
     ap.add_argument("--no-three", action="store_true", help="skip the three-pipe sweep per model")
     ap.add_argument("--out", default="out/bench_rf_family")
     ap.add_argument("--long", type=int, default=0, help="only the cost over one sweep of this many frames")
+    ap.add_argument("--stress", action="store_true", help="only the unseen scanner with more and more noise")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.long:
         return long_sweep(args.long, args.step_mm)
+    if args.stress:
+        return stress(args.step_mm)
     spec = ScannerSpec(name="walabot (spec)")
     t_start = time.perf_counter()
     runs = []
@@ -342,6 +345,33 @@ def long_sweep(n: int, step_mm: float) -> int:
         f"{np.mean([q['dist'] for q in ev['pipes'] if q['found']]):.2f} mm, false {ev['false']}"
     )
     print(f"reproduce: .venv/bin/python bench/bench_rf_family.py --long {n}")
+    return 0
+
+
+def stress(step_mm: float) -> int:
+    """Detection against noise: the unseen scanner on a wall of five pipes at 20..100 mm, its
+    per-voxel noise raised step by step; which depths are still found, and what is false."""
+    from dataclasses import replace
+
+    spec = ScannerSpec(name="walabot (spec)")
+    depths = (25.0, 45.0, 65.0, 85.0, 100.0)
+    pipes = [
+        HiddenPipe(np.array([[-900.0, y - 0.1 * 900, -d], [900.0, y + 0.1 * 900, -d]]), 10.0, f"d{d:.0f}")
+        for y, d in zip((-160.0, -80.0, 0.0, 80.0, 160.0), depths, strict=True)
+    ]
+    print(
+        "unseen scanner, five pipes (20 mm diameter) at centre depths "
+        + ", ".join(f"{d:.0f}" for d in depths)
+        + " mm:"
+    )
+    for k in (1, 2, 4, 8, 16):
+        model = replace(UNSEEN_MODEL, noise=UNSEEN_MODEL.noise * k, name=f"noise x{k}")
+        _, ev, _ = run_sweep(model, pipes, 91, spec, step_mm)
+        cells = " ".join(f"{q['name']}:{'Y' if q['found'] else '-'}" for q in ev["pipes"])
+        print(
+            f"  noise x{k:2d} ({model.noise:.2f} per voxel, {model.noise * model.counts_per_unit:.0f} counts): {cells}   false {ev['false']} over {ev['area_m2']:.2f} m^2"
+        )
+    print("reproduce: .venv/bin/python bench/bench_rf_family.py --stress")
     return 0
 
 

@@ -53,6 +53,7 @@ from .map_fields import (
     _fields,
     _noise,
     _ridge_pixels,
+    _rim_px,
     _tile_noise,
 )
 from .points import _points
@@ -353,7 +354,7 @@ class MapDetector:
         g = wall_map.geometry
         h, w = g.shape
         if self._F is None or key != self._key:
-            self._F = {k: np.zeros((h, w), bool if k == "inner" else np.float32) for k in _FIELDS}
+            self._F = {k: np.zeros((h, w), bool if k in ("inner", "core") else np.float32) for k in _FIELDS}
             self._R = {
                 k: np.zeros((h, w), bool if k in ("ridge", "ridge_cc", "peak") else np.float32)
                 for k in _RIDGE_FIELDS
@@ -383,7 +384,8 @@ class MapDetector:
     def _partial(self, wall_map: WallMap, bbox, changed) -> list[Detection]:
         g = wall_map.geometry
         p = self.params
-        fine = int(math.ceil(3 * p.smooth_sigma_mm / g.mm_per_px)) + 3  # smoothing, erosion, Hessian
+        # smoothing, erosions (rim and point core), Hessian
+        fine = int(math.ceil(3 * p.smooth_sigma_mm / g.mm_per_px)) + 3 + _rim_px(p, g.mm_per_px)
         reach = int(math.ceil(p.background_sigma_mm / g.mm_per_px)) + fine  # where the fields change
         self._pool(wall_map, self._crop(changed, g.shape, 0))
         qx0, qy0, qx1, qy1 = self._crop(changed, g.shape, reach)

@@ -40,6 +40,8 @@ class DetectParams:
     point_snr: float = 6.0
     point_isotropy: float = 0.35
     point_clearance_mm: float = 30.0
+    point_rim_mm: float = 24.0
+    point_beam_ratio: float = 0.45
     min_sigma_ratio: float = 0.6
     depth_min_mm: float = 0.0
     depth_max_mm: float = 300.0

@@ -68,7 +68,7 @@ def _hessian(r: np.ndarray):
     return gx, gy, hxx, hxy, hyy, 0.5 * (tr - disc), 0.5 * (tr + disc)
 
 
-_FIELDS = ("r", "inner", "gx", "gy", "hxx", "hxy", "hyy", "lam_lo", "lam_hi", "depth", "depth_w")
+_FIELDS = ("r", "inner", "core", "gx", "gy", "hxx", "hxy", "hyy", "lam_lo", "lam_hi", "depth", "depth_w")
 
 
 def _fields(v, w, depth, depth_w, background, params: DetectParams, s_mm: float) -> dict[str, np.ndarray]:
@@ -86,10 +86,13 @@ def _fields(v, w, depth, depth_w, background, params: DetectParams, s_mm: float)
     inner = (
         cv2.erode(seen.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=max(1, int(round(sm_px)))) > 0
     )
+    # point targets further in: at the rim of the sweep a pixel has had the fewest looks, and the
+    # arena's edge sees it (its noise is the highest there; a spike stays a blob)
+    core = cv2.erode(inner.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=_rim_px(params, s_mm)) > 0
     gx, gy, hxx, hxy, hyy, lam_lo, lam_hi = _hessian(r)
     shape = v.shape
     return {
-        "r": r, "inner": inner, "gx": gx, "gy": gy, "hxx": hxx, "hxy": hxy, "hyy": hyy,
+        "r": r, "inner": inner, "core": core, "gx": gx, "gy": gy, "hxx": hxx, "hxy": hxy, "hyy": hyy,
         "lam_lo": lam_lo, "lam_hi": lam_hi,
         "depth": depth if depth is not None else np.full(shape, np.nan, np.float32),
         "depth_w": depth_w if depth_w is not None else np.zeros(shape, np.float32),
@@ -97,6 +100,11 @@ def _fields(v, w, depth, depth_w, background, params: DetectParams, s_mm: float)
 
 
 NOISE_TILE_PX = 32
+
+
+def _rim_px(params: DetectParams, s_mm: float) -> int:
+    """Pixels between the sweep's rim and the point targets (``params.point_rim_mm``)."""
+    return max(1, int(round(params.point_rim_mm / s_mm)))
 
 
 def _noise(F: dict, origin: tuple[int, int] = (0, 0)) -> tuple[float, float]:
@@ -162,7 +170,7 @@ def _ridge_pixels(F: dict, sigma_n: float, sigma_c: float, params: DetectParams)
         out["sigma"][ys, xs] = np.sqrt(np.maximum(-r[ys, xs] / lo, 1e-6))
     out["ridge"] = cand
     dil = cv2.dilate(r, np.ones((3, 3), np.uint8))
-    peak = inner & (r >= dil) & (r > 0) & (-lam_hi / sigma_c > params.point_snr)
+    peak = F["core"] & (r >= dil) & (r > 0) & (-lam_hi / sigma_c > params.point_snr)
     out["peak"] = peak & (
         lam_hi <= params.point_isotropy * lam_lo
     )  # both curvatures alike (lam_lo <= lam_hi < 0)

@@ -61,6 +61,10 @@ def _points(
             continue  # narrower than the beam can make: an impulse, not a target
         if math.isfinite(float(depth[y, x])):
             d_est, src = float(depth[y, x]), "sensor"
+            # narrower than half the beam at its depth (a beam half the spec's is the narrowest
+            # expected): a spike's residue, not a target
+            if sig_px * s_mm < params.point_beam_ratio * (beam[0] + beam[1] * max(d_est, 0.0)):
+                continue
         else:
             d_est = (sig_px * s_mm - beam[0]) / max(beam[1], 1e-9)
             d_est, src = float(np.clip(d_est, params.depth_min_mm, params.depth_max_mm)), "width"
