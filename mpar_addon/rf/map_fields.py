@@ -68,7 +68,7 @@ def _hessian(r: np.ndarray):
     return gx, gy, hxx, hxy, hyy, 0.5 * (tr - disc), 0.5 * (tr + disc)
 
 
-_FIELDS = ("r", "inner", "gx", "gy", "hxx", "hxy", "hyy", "lam_lo", "lam_hi", "depth", "depth_w")
+_FIELDS = ("r", "inner", "core", "gx", "gy", "hxx", "hxy", "hyy", "lam_lo", "lam_hi", "depth", "depth_w")
 
 
 def _fields(v, w, depth, depth_w, background, params: DetectParams, s_mm: float) -> dict[str, np.ndarray]:
@@ -86,22 +86,58 @@ def _fields(v, w, depth, depth_w, background, params: DetectParams, s_mm: float)
     inner = (
         cv2.erode(seen.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=max(1, int(round(sm_px)))) > 0
     )
+    # point targets further in: at the rim of the sweep a pixel has had the fewest looks, and the
+    # arena's edge sees it (its noise is the highest there; a spike stays a blob)
+    core = cv2.erode(inner.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=_rim_px(params, s_mm)) > 0
     gx, gy, hxx, hxy, hyy, lam_lo, lam_hi = _hessian(r)
     shape = v.shape
     return {
-        "r": r, "inner": inner, "gx": gx, "gy": gy, "hxx": hxx, "hxy": hxy, "hyy": hyy,
+        "r": r, "inner": inner, "core": core, "gx": gx, "gy": gy, "hxx": hxx, "hxy": hxy, "hyy": hyy,
         "lam_lo": lam_lo, "lam_hi": lam_hi,
         "depth": depth if depth is not None else np.full(shape, np.nan, np.float32),
         "depth_w": depth_w if depth_w is not None else np.zeros(shape, np.float32),
     }  # fmt: skip
 
 
-def _noise(F: dict) -> tuple[float, float]:
-    """Robust noise of the response and of its across-ridge curvature over the inner pixels."""
+NOISE_TILE_PX = 32
+
+
+def _rim_px(params: DetectParams, s_mm: float) -> int:
+    """Pixels between the sweep's rim and the point targets (``params.point_rim_mm``)."""
+    return max(1, int(round(params.point_rim_mm / s_mm)))
+
+
+def _noise(F: dict, origin: tuple[int, int] = (0, 0)) -> tuple[float, float]:
+    """Robust noise of the response and of its across-ridge curvature: the median over tiles
+    (``NOISE_TILE_PX`` square, on the grid of absolute pixel ``origin + index``) of each tile's
+    MAD over its inner pixels (:func:`_tile_noise`), so that a tile full of pipes moves it little;
+    with under three such tiles, the MAD over all inner pixels."""
+    tiles = _tile_noise(F, origin)
+    if len(tiles) >= 3:
+        v = np.array(list(tiles.values()))
+        return float(np.median(v[:, 0])), float(np.median(v[:, 1]))
     inner = F["inner"]
     if inner.sum() < 16:
         return float("nan"), float("nan")
     return _mad_sigma(F["r"][inner]), _mad_sigma(F["lam_lo"][inner])
+
+
+def _tile_noise(F: dict, origin=(0, 0), box=None, min_px: int = NOISE_TILE_PX**2 // 4) -> dict:
+    """``{(tile row, tile column): (response MAD, curvature MAD)}`` of the tiles lying wholly in
+    the window (``box`` = ``(x0, y0, x1, y1)`` px of ``F``, default all) with at least ``min_px``
+    inner pixels; tiles are on the absolute grid (``origin`` = ``F``'s pixel (0, 0))."""
+    t = NOISE_TILE_PX
+    h, w = F["r"].shape
+    ox, oy = origin
+    x0, y0, x1, y1 = box if box is not None else (0, 0, w, h)
+    out = {}
+    for ty in range(-(-(oy + y0) // t), (oy + y1) // t):
+        for tx in range(-(-(ox + x0) // t), (ox + x1) // t):
+            sl = (slice(ty * t - oy, (ty + 1) * t - oy), slice(tx * t - ox, (tx + 1) * t - ox))
+            m = F["inner"][sl]
+            if np.count_nonzero(m) >= min_px:
+                out[(ty, tx)] = (_mad_sigma(F["r"][sl][m], 256), _mad_sigma(F["lam_lo"][sl][m], 256))
+    return out
 
 
 _RIDGE_FIELDS = ("ridge", "ridge_cc", "ox", "oy", "angle", "snr", "sigma", "peak")
@@ -134,7 +170,7 @@ def _ridge_pixels(F: dict, sigma_n: float, sigma_c: float, params: DetectParams)
         out["sigma"][ys, xs] = np.sqrt(np.maximum(-r[ys, xs] / lo, 1e-6))
     out["ridge"] = cand
     dil = cv2.dilate(r, np.ones((3, 3), np.uint8))
-    peak = inner & (r >= dil) & (r > 0) & (-lam_hi / sigma_c > params.point_snr)
+    peak = F["core"] & (r >= dil) & (r > 0) & (-lam_hi / sigma_c > params.point_snr)
     out["peak"] = peak & (
         lam_hi <= params.point_isotropy * lam_lo
     )  # both curvatures alike (lam_lo <= lam_hi < 0)
