@@ -3,7 +3,7 @@
     python scripts/fetch_wheels.py                      # every platform x Python version
     python scripts/fetch_wheels.py --only linux-x64:cp311   # the CI build (~115 MB)
 
-Blender ships numpy, so it is not bundled.  opencv-contrib-python-headless and ifcopenshell are,
+Blender ships numpy, so it is not bundled.  opencv-contrib-python-headless, pupil-apriltags and ifcopenshell are,
 with the runtime dependencies ifcopenshell imports (shapely is platform specific; the rest are
 pure Python and downloaded once).  Every wheel comes from ``pip download --only-binary=:all:
 --platform ... --python-version ...`` with the pins below; nothing is rebuilt or modified.
@@ -11,7 +11,9 @@ pure Python and downloaded once).  Every wheel comes from ``pip download --only-
 Availability checked on PyPI with ``pip download`` (2026-12): opencv-contrib-python-headless
 4.11.0.86 is an abi3 wheel (cp37-abi3) for manylinux2014 x86_64, win_amd64 and macOS 13+ arm64,
 so the same file serves cp311 and cp313; ifcopenshell 0.9.0.post1 and shapely 2.2.0 have
-cp311 and cp313 wheels for all three platforms.  No pin had to be moved.
+cp311 and cp313 wheels for all three platforms.  No pin had to be moved.  pupil-apriltags
+1.0.4.post11 (AprilTag 3, the tag detector; MIT binding of the BSD-2 library) has cp311 and
+cp313 wheels for manylinux2014 x86_64, win_amd64 and macOS 11+ arm64 (2-8 MB each).
 """
 
 from __future__ import annotations
@@ -25,7 +27,12 @@ ROOT = Path(__file__).resolve().parent.parent
 WHEELS = ROOT / "wheels"
 
 #: Binary packages: one wheel per (platform, Python version).  Exact pins.
-BINARY = ["opencv-contrib-python-headless==4.11.0.86", "ifcopenshell==0.9.0.post1", "shapely==2.2.0"]
+BINARY = [
+    "opencv-contrib-python-headless==4.11.0.86",
+    "ifcopenshell==0.9.0.post1",
+    "shapely==2.2.0",
+    "pupil-apriltags==1.0.4.post11",
+]
 #: Pure-Python runtime dependencies of ifcopenshell (py3-none-any), same pins as requirements.
 PURE = [
     "lark==1.3.1",

@@ -152,7 +152,7 @@ def test_the_entry_point_is_small() -> None:
 #: The core's rooms from the bottom up (docs/CONTRACTS.md): a module imports only from its own
 #: room or the rooms below it.
 ROOMS = ("base", "motion", "sim", "loop", "io", "bim", "rf", "worker")
-LOOP = ("registration", "projector_markers", "overlay", "session", "session_config", "scene", "evaluate",
+LOOP = ("registration", "tag_detect", "projector_markers", "overlay", "session", "session_config", "scene", "evaluate",
         "calibrate", "schema", "tag_sheet")  # fmt: skip
 
 

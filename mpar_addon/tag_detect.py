@@ -1,0 +1,416 @@
+"""The full tag search: AprilTag 3's detector, a fast pass and a thorough one, MPAR's corners.
+
+:class:`CascadeDetector` is what the session runs when it does not track (the first frame, every
+``detect_every`` frames, whenever tracking loses its grip).  It has :class:`TagDetector`'s
+interface (``detect(gray) -> Detections``, ``linearize``) plus an optional hint: the tags the
+last pose predicts in this frame.
+
+* **Fast pass.**  AprilTag 3 (the ``pupil-apriltags`` binding of the reference C library) on the
+  whole frame with its quads found at half resolution (``quad_decimate`` 2).  It finds every tag
+  above ~25 px on a side at a quarter of the cost of a full-resolution search.
+* **Thorough pass, where tags are expected.**  Tags the hint puts in the frame but the fast pass
+  did not find (small, far, oblique, in shadow) are searched again at full resolution in small
+  crops around their predicted place; their total area is capped (``roi_budget``), so the pass
+  costs a few milliseconds at most.  Without a hint (nothing known yet, tracking lost) and with
+  fewer than ``lost_min_tags`` tags found, the whole frame is searched at full resolution once.
+* **MPAR's corners and code check.**  AprilTag's corners are converted to OpenCV's convention at
+  this boundary (its pixel centres are at +0.5 and its corners run the other way round the tag),
+  re-measured by :func:`~mpar_addon.registration.refine_corners` in linear light, and every quad
+  whose 8 x 8 cells do not show its id's pattern (:func:`verify_codes`) is dropped: a textured
+  wall that decodes by chance never becomes a tag.
+
+Where ``pupil-apriltags`` cannot be imported (it ships wheels for the extension's platforms;
+a source checkout on another one may lack it), OpenCV's aruco detector does both passes (the
+thorough one on crops enlarged 2x) and :attr:`CascadeDetector.backend` says ``"aruco"``; a
+warning says so once.
+
+The C detector's lifetime is owned here: the binding's own destructor frees the tag family
+before the detector that still refers to it (a known crash at interpreter exit or on a second
+detector's deletion), so :meth:`AprilTagBackend.close` frees them in the right order, once, at
+exit at the latest, and the binding's destructor then has nothing left to free.
+"""
+
+from __future__ import annotations
+
+import atexit
+import ctypes
+import threading
+import warnings
+import weakref
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .errors import GeometryError
+from .registration import Detections, check_gray, linear_lut, refine_corners, verify_codes
+from .tags import FAMILY, aruco_dictionary
+
+#: AprilTag's C code reads past a frame narrower than this (it crashes on 1..4-pixel sides);
+#: no tag fits in it anyway.
+MIN_SIDE_PX = 16
+#: A larger frame is no camera frame (a wrong file or a stitched panorama): refused.
+MAX_SIDE_PX = 8192
+
+# AprilTag's corner k is OpenCV's corner _FROM_APRILTAG[k]: it lists the tag's corners the other
+# way round, starting at the top-right one (measured on rendered tags, tests/test_tag_detect.py).
+_FROM_APRILTAG = np.array([1, 0, 3, 2])
+
+
+# ---------------------------------------------------------------------------------------------
+# The AprilTag 3 backend
+
+
+class _DetectorStruct(ctypes.Structure):
+    """The head of AprilTag 3.1's ``apriltag_detector`` with its ``qtp`` (quad threshold
+    parameters), which the binding does not expose.  The layout is checked against the
+    library's defaults when a backend is made (:meth:`AprilTagBackend.__init__`)."""
+
+    _fields_ = [
+        ("nthreads", ctypes.c_int),
+        ("quad_decimate", ctypes.c_float),
+        ("quad_sigma", ctypes.c_float),
+        ("refine_edges", ctypes.c_int),
+        ("decode_sharpening", ctypes.c_double),
+        ("debug", ctypes.c_int),
+        ("min_cluster_pixels", ctypes.c_int),
+        ("max_nmaxima", ctypes.c_int),
+        ("critical_rad", ctypes.c_float),
+        ("cos_critical_rad", ctypes.c_float),
+        ("max_line_fit_mse", ctypes.c_float),
+        ("min_white_black_diff", ctypes.c_int),
+        ("deglitch", ctypes.c_int),
+    ]
+
+
+_LIVE: weakref.WeakSet = weakref.WeakSet()
+
+
+def _close_all() -> None:
+    for backend in list(_LIVE):
+        backend.close()
+
+
+atexit.register(_close_all)
+
+
+def apriltag_available() -> bool:
+    """Whether ``pupil-apriltags`` (AprilTag 3) can be imported here."""
+    try:
+        import pupil_apriltags  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class AprilTagBackend:
+    """One AprilTag 3 detector for tag36h11 (C library through ``pupil-apriltags``).
+
+    ``detect(gray, decimate)`` returns tags in OpenCV's conventions.  :meth:`close` (or the
+    interpreter's exit) frees the C objects, detector first and family second.
+    """
+
+    def __init__(self, nthreads: int = 1, decode_sharpening: float = 0.25):
+        from pupil_apriltags import Detector
+
+        self._lock = threading.Lock()
+        self._det = Detector(families=FAMILY, nthreads=int(nthreads), quad_decimate=2.0, refine_edges=1)
+        _LIVE.add(self)
+        self._params = ctypes.cast(self._det.tag_detector_ptr, ctypes.POINTER(_DetectorStruct)).contents
+        p = self._params
+        if not (p.min_cluster_pixels == 5 and p.max_nmaxima == 10 and p.min_white_black_diff == 5):
+            self.close()
+            raise GeometryError("the AprilTag library's detector layout is not AprilTag 3.1's")
+        # The binding stores decode_sharpening through int(), which makes 0.25 zero.
+        p.decode_sharpening = float(decode_sharpening)
+
+    def set_min_contrast(self, grey_levels: int) -> None:
+        """AprilTag's ``min_white_black_diff``: a 3 x 3 block of its 4 x 4-pixel tiles whose
+        grey range is below this is not thresholded (flat wall).  Its default, 5, thresholds
+        every flat patch of a noisy frame into thousands of specks, which makes the search 5 to
+        10 times slower; a few times the noise keeps only real edges."""
+        with self._lock:
+            if self._det is not None:
+                self._params.min_white_black_diff = int(grey_levels)
+
+    @property
+    def closed(self) -> bool:
+        return self._det is None
+
+    def detect(
+        self, gray: np.ndarray, decimate: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Tags in ``gray`` ``(H, W)`` uint8 (both sides >= :data:`MIN_SIDE_PX`).
+
+        Returns ``ids`` ``(N,)`` int, ``corners`` ``(N, 4, 2)`` float64 OpenCV pixels in OpenCV's
+        corner order, ``hamming`` ``(N,)`` int (bits corrected) and ``margin`` ``(N,)`` float
+        (AprilTag's decision margin: how clearly the bits decoded).
+        """
+        with self._lock:
+            if self._det is None:
+                raise GeometryError("the AprilTag detector was closed")
+            self._det.tag_detector_ptr.contents.quad_decimate = float(decimate)
+            found = self._det.detect(gray)
+        n = len(found)
+        ids = np.array([d.tag_id for d in found], int)
+        ham = np.array([d.hamming for d in found], int)
+        margin = np.array([d.decision_margin for d in found], float)
+        corners = np.zeros((n, 4, 2))
+        for k, d in enumerate(found):
+            # AprilTag's pixel (0, 0) covers [0, 1) x [0, 1), its centre at (0.5, 0.5); OpenCV's
+            # centre is at (0, 0).
+            corners[k] = np.asarray(d.corners, np.float64)[_FROM_APRILTAG] - 0.5
+        return ids, corners, ham, margin
+
+    def close(self) -> None:
+        """Free the C detector and its family (idempotent)."""
+        with self._lock:
+            det, self._det = self._det, None
+            self._params = None
+            if det is None or det.tag_detector_ptr is None:
+                return
+            lib = det.libc
+            lib.apriltag_detector_destroy.restype = None
+            lib.apriltag_detector_destroy(det.tag_detector_ptr)  # it still reads the family
+            for name, fam in det.tag_families.items():
+                destroy = getattr(lib, f"{name}_destroy")
+                destroy.restype = None
+                destroy(fam)
+            det.tag_families = {}
+            det.tag_detector_ptr = None  # the binding's __del__ now frees nothing
+        _LIVE.discard(self)
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - a destructor must not raise (e.g. at shutdown)
+            pass
+
+
+# ---------------------------------------------------------------------------------------------
+# The cascade
+
+
+@dataclass
+class SearchStats:
+    """What the last :meth:`CascadeDetector.detect` did (for diagnostics and benchmarks)."""
+
+    fast: int = 0  #: tags the fast pass found (before the code check)
+    expected_missing: int = 0  #: expected tags the fast pass did not find
+    rois: int = 0  #: crops searched by the thorough pass
+    roi_found: int = 0  #: tags the crops added
+    full_thorough: bool = False  #: whether the whole frame was searched at full resolution
+    rejected: int = 0  #: quads dropped by the code check
+    noise: float = 0.0  #: the frame's estimated sensor noise (grey levels)
+
+
+class CascadeDetector:
+    """The full tag search: fast pass, thorough pass where needed, MPAR's corner refinement.
+
+    Args:
+        gamma: the camera's encoding gamma (for the linear-light refinement).
+        backend: ``"auto"`` (AprilTag 3 when installed, else aruco), ``"apriltag"`` or ``"aruco"``.
+        fast_decimate / thorough_decimate: AprilTag's ``quad_decimate`` for the two passes.
+        lost_min_tags: without a hint, fewer tags than this from the fast pass trigger a
+            full-resolution search of the whole frame.
+        roi_budget: the thorough pass's crops may cover at most this fraction of the frame.
+        max_hamming: AprilTag detections that needed more bit corrections are dropped.
+        min_corr: :func:`verify_codes`'s threshold on the refined quad.
+        nthreads: AprilTag's worker threads.
+    """
+
+    def __init__(
+        self,
+        gamma: float = 2.2,
+        backend: str = "auto",
+        fast_decimate: float = 2.0,
+        thorough_decimate: float = 1.0,
+        lost_min_tags: int = 4,
+        roi_budget: float = 0.25,
+        max_hamming: int = 1,
+        min_corr: float = 0.6,
+        nthreads: int = 1,
+    ):
+        if backend not in ("auto", "apriltag", "aruco"):
+            raise ValueError(f"backend must be 'auto', 'apriltag' or 'aruco', got {backend!r}")
+        if backend == "auto":
+            backend = "apriltag" if apriltag_available() else "aruco"
+            if backend == "aruco":
+                warnings.warn(
+                    "pupil-apriltags is not installed: tags are found by OpenCV's aruco detector, "
+                    "which misses small and oblique tags that AprilTag 3 finds",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+        self.backend = backend
+        self.fast_decimate = float(fast_decimate)
+        self.thorough_decimate = float(thorough_decimate)
+        self.lost_min_tags = int(lost_min_tags)
+        self.roi_budget = float(roi_budget)
+        self.max_hamming = int(max_hamming)
+        self.min_corr = float(min_corr)
+        self.lut = linear_lut(gamma)
+        self._april = AprilTagBackend(nthreads) if backend == "apriltag" else None
+        self._aruco = None
+        if backend == "aruco":
+            params = cv2.aruco.DetectorParameters()
+            params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
+            self._aruco = cv2.aruco.ArucoDetector(aruco_dictionary(), params)
+        #: why the last frame gave no tag, when it is something about the frame ("" otherwise)
+        self.note = ""
+        self.stats = SearchStats()
+
+    def close(self) -> None:
+        if self._april is not None:
+            self._april.close()
+
+    def linearize(self, gray: np.ndarray) -> np.ndarray:
+        return cv2.LUT(gray, self.lut)
+
+    # -- one pass ---------------------------------------------------------------------------------
+
+    def _search(self, img: np.ndarray, thorough: bool) -> tuple[np.ndarray, np.ndarray]:
+        """``ids`` and OpenCV-convention ``corners`` found in ``img`` by one pass."""
+        if self._april is not None:
+            ids, corners, ham, _ = self._april.detect(
+                img, self.thorough_decimate if thorough else self.fast_decimate
+            )
+            keep = ham <= self.max_hamming
+            return ids[keep], corners[keep]
+        scale = 2 if thorough else 1
+        if scale > 1:
+            img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_LINEAR)
+        corners, ids, _ = self._aruco.detectMarkers(img)
+        if ids is None or len(ids) == 0:
+            return np.zeros(0, int), np.zeros((0, 4, 2))
+        c = np.stack([q.reshape(4, 2) for q in corners]).astype(np.float64)
+        # pixel centres: enlarged pixel x' covers original (x' + 0.5) / s - 0.5
+        return ids.reshape(-1).astype(int), (c + 0.5) / scale - 0.5
+
+    # -- the cascade --------------------------------------------------------------------------
+
+    def detect(self, gray: np.ndarray, expected: Detections | None = None) -> Detections:
+        """Every tag36h11 tag in ``gray`` ``(H, W)`` uint8, corners refined; see the module doc.
+
+        ``expected``: the tags predicted in this frame (ids and ``(M, 4, 2)`` corners, OpenCV
+        pixels), e.g. from the last pose; those not found by the fast pass are searched for at
+        full resolution around their predicted place.
+        """
+        check_gray(gray)
+        h, w = gray.shape
+        self.stats = SearchStats()
+        self.note = ""
+        if max(h, w) > MAX_SIDE_PX:
+            raise GeometryError(
+                f"frame of {w}x{h} pixels is larger than {MAX_SIDE_PX} on a side: not a camera frame"
+            )
+        if min(h, w) < MIN_SIDE_PX:
+            self.note = f"frame of {w}x{h} pixels is too small to hold a tag"
+            return Detections.empty()
+        lo, hi = int(gray.min()), int(gray.max())
+        if hi - lo < 16:
+            level = "black" if hi < 64 else "white" if lo > 191 else "flat"
+            self.note = f"frame is uniformly {level} (grey {lo}..{hi}): nothing to detect"
+            return Detections.empty()
+
+        if self._april is not None:
+            self.stats.noise = noise_sigma(gray)
+            self._april.set_min_contrast(int(np.clip(round(NOISE_TO_CONTRAST * self.stats.noise), 12, 60)))
+        ids, corners = self._search(gray, thorough=False)
+        self.stats.fast = len(ids)
+        found = {int(i): c for i, c in zip(ids, corners, strict=True)}
+        extra: dict[int, np.ndarray] = {}
+        if expected is not None and len(expected):
+            extra = self._search_expected(gray, expected, found)
+        elif len(found) < self.lost_min_tags:
+            self.stats.full_thorough = True
+            ids2, corners2 = self._search(gray, thorough=True)
+            extra = {int(i): c for i, c in zip(ids2, corners2, strict=True) if int(i) not in found}
+        found.update(extra)
+        if not found:
+            self.note = "no tag36h11 tag in the frame"
+            return Detections.empty()
+        dets = Detections(np.array(list(found), int), np.stack(list(found.values())))
+        linear = self.linearize(gray)
+        refined = refine_corners(linear, dets.corners)
+        ok = verify_codes(linear, dets.ids, refined, self.min_corr)
+        self.stats.rejected = int((~ok).sum())
+        if not ok.any():
+            self.note = f"{len(ok)} quad(s) decoded but none shows its tag's pattern"
+        return Detections(dets.ids[ok], refined[ok])
+
+    def _search_expected(
+        self, gray: np.ndarray, expected: Detections, found: dict[int, np.ndarray]
+    ) -> dict[int, np.ndarray]:
+        h, w = gray.shape
+        quads = np.asarray(expected.corners, np.float64)
+        if quads.ndim != 3 or quads.shape[1:] != (4, 2) or len(expected.ids) != len(quads):
+            raise ValueError(f"expected corners must have shape (N, 4, 2) with N ids, got {quads.shape}")
+        missing = [
+            k for k, i in enumerate(expected.ids) if int(i) not in found and np.all(np.isfinite(quads[k]))
+        ]
+        self.stats.expected_missing = len(missing)
+        if not missing:
+            return {}
+        boxes = []
+        for k in missing:
+            q = quads[k]
+            side = float(np.max(np.linalg.norm(q - q[[1, 2, 3, 0]], axis=1)))
+            grow = 0.6 * side + 8.0  # the quiet zone, the prediction's error, the detector's border
+            x0, y0 = np.floor(q.min(axis=0) - grow).astype(int)
+            x1, y1 = np.ceil(q.max(axis=0) + grow).astype(int)
+            x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+            if x1 - x0 >= MIN_SIDE_PX and y1 - y0 >= MIN_SIDE_PX:
+                boxes.append((side, (x0, y0, x1, y1)))
+        # Smallest first: the fast pass misses those most; what the budget leaves out is
+        # searched at the next full detection.  Crops are not merged (neighbouring tags' crops
+        # overlap, and their union can be most of the frame); a tag found twice is kept once.
+        boxes.sort(key=lambda b: b[0])
+        budget = self.roi_budget * h * w
+        extra: dict[int, np.ndarray] = {}
+        for _, (x0, y0, x1, y1) in boxes:
+            area = (x1 - x0) * (y1 - y0)
+            if area > budget:
+                continue
+            if all(int(expected.ids[k]) in extra for k in missing if _inside(quads[k], (x0, y0, x1, y1))):
+                continue  # every expected tag in this crop was found in an earlier one
+            budget -= area
+            self.stats.rois += 1
+            ids, corners = self._search(np.ascontiguousarray(gray[y0:y1, x0:x1]), thorough=True)
+            for i, c in zip(ids, corners, strict=True):
+                if int(i) not in found and int(i) not in extra:
+                    extra[int(i)] = c + np.array([x0, y0], np.float64)
+        self.stats.roi_found = len(extra)
+        return extra
+
+
+#: AprilTag's ``min_white_black_diff`` per grey level of noise (:meth:`AprilTagBackend.set_min_contrast`)
+NOISE_TO_CONTRAST = 6.0
+
+
+def noise_sigma(gray: np.ndarray) -> float:
+    """The frame's sensor noise, grey levels: from the differences of horizontal neighbours on
+    every 8th row, edges trimmed (a neighbour difference of pure noise has sigma * sqrt(2))."""
+    rows = gray[::8].astype(np.int16)
+    d = np.abs(np.diff(rows, axis=1)).astype(np.float32).reshape(-1)
+    if d.size == 0:
+        return 0.0
+    m = float(np.median(d))
+    d = d[d <= 3.0 * m + 2.0]
+    return float(np.sqrt(np.mean(d * d) / 2.0)) if d.size else 0.0
+
+
+def _inside(quad: np.ndarray, box: tuple[int, int, int, int]) -> bool:
+    x0, y0, x1, y1 = box
+    return bool(np.all((quad[:, 0] >= x0) & (quad[:, 0] < x1) & (quad[:, 1] >= y0) & (quad[:, 1] < y1)))
+
+
+__all__ = [
+    "AprilTagBackend",
+    "CascadeDetector",
+    "SearchStats",
+    "noise_sigma",
+    "apriltag_available",
+    "MIN_SIDE_PX",
+    "MAX_SIDE_PX",
+]
