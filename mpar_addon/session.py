@@ -46,7 +46,6 @@ from .registration import (
     Detections,
     PlaneFit,
     PoseConstrainedModel,
-    TagDetector,
     check_gray,
     estimate_camera_from_wall,
     refine_corners,
@@ -54,6 +53,7 @@ from .registration import (
 )
 from .rig import Intrinsics, distort_px, lens_distortion, undistort_px
 from .session_config import SESSION_RANGES, SessionConfig  # noqa: F401 - part of the session's API
+from .tag_detect import CascadeDetector
 from .tags import CELLS_BLACK, TagLayout
 
 
@@ -200,7 +200,7 @@ class ProjectionSession:
             adaptive=self.config.adaptive_markers,
             mode="tiles" if self.config.marker_mode == "tiles" else "single",
         )
-        self.detector = TagDetector(gamma=self.config.camera_gamma, refine="edges")
+        self.detector = CascadeDetector(gamma=self.config.camera_gamma)  # AprilTag 3, fast + thorough
         self._wall_model = (
             PoseConstrainedModel(self.intrinsics, warm_start=True) if self.intrinsics is not None else None
         )
@@ -365,13 +365,15 @@ class ProjectionSession:
             stage["estimate"] = _ms(t0)
         if fit is None:  # detect (scheduled, or tracking failed)
             t0 = time.perf_counter()
-            dets = self.detector.detect(gray)
+            dets = self.detector.detect(gray, expected=self._expected_tags(gray.shape))
             tracked = False
             self._frames_since_detect = 0
             stage["detect"] = stage.get("detect", 0.0) + _ms(t0)
             t0 = time.perf_counter()
             fit, reason = self._estimate(dets)
             stage["estimate"] = stage.get("estimate", 0.0) + _ms(t0)
+            if fit is None and self.detector.note:  # e.g. a black frame: say so
+                reason = f"{reason} ({self.detector.note})"
         else:
             self._frames_since_detect += 1
         self.last_detections = dets
@@ -754,6 +756,21 @@ class ProjectionSession:
             return False
         hom = wall_pts @ projector_from_wall[2, :2] + projector_from_wall[2, 2]
         return bool(np.all(hom > 0))
+
+    def _expected_tags(self, shape: tuple[int, int]) -> Detections | None:
+        """The layout tags the last pose puts in this frame (the full search looks again, at full
+        resolution, where one of them was not found), or ``None`` without a pose."""
+        if not self._fit_hist:
+            return None
+        h, w = shape
+        quads = self.distort_px(
+            apply_homography(self._fit_hist[-1][0], self._layout_corners_mm).reshape(-1, 4, 2)
+        )
+        inside = np.all(np.isfinite(quads), axis=(1, 2)) & np.all(
+            (quads[..., 0] > 0) & (quads[..., 0] < w - 1) & (quads[..., 1] > 0) & (quads[..., 1] < h - 1),
+            axis=1,
+        )
+        return Detections(np.array(self._layout_ids)[inside], quads[inside])
 
     def _track_refine(self, linear: np.ndarray, shape: tuple[int, int]) -> Detections | None:
         """Re-measure every layout tag and shown marker where the motion model puts it, or ``None``.
