@@ -42,11 +42,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mpar_addon.registration import Detections  # noqa: E402
-from mpar_addon.sim.rig import SimRig, default_layout, random_pose  # noqa: E402
+from mpar_addon.geometry import apply_homography  # noqa: E402
+from mpar_addon.registration import Detections, TagDetector  # noqa: E402
+from mpar_addon.rig import RigModel  # noqa: E402
+from mpar_addon.sim.rig import SimRig, default_layout, pose_facing_wall, random_pose  # noqa: E402
 from mpar_addon.sim.tag_scenes import LOOKS, SITE_KINDS, site_frame, tag_frame  # noqa: E402
 from mpar_addon.tag_detect import CascadeDetector  # noqa: E402
-from mpar_addon.tags import aruco_dictionary  # noqa: E402
+from mpar_addon.tags import TagLayout, aruco_dictionary  # noqa: E402
 
 SIZES = (12, 16, 20, 25, 30, 40, 60, 90, 120)
 ANGLES = (0, 15, 30, 45, 60, 75)
@@ -168,15 +170,68 @@ def speed(n: int, seed: int) -> dict:
     return m
 
 
+RANGE_ANGLES = (0, 30, 45, 60)
+RANGE_DISTANCES_M = tuple(np.round(np.arange(1.0, 10.01, 0.25), 2))
+
+
+def range_sweep(seeds: int) -> dict:
+    """The farthest distance at which 150 mm tags still register the wall, per viewing angle.
+
+    The loop bench's rig (1280x720 camera, 75 deg across) faces a 5 x 5 grid of 150 mm tags
+    (600 mm apart) from ``d`` m away from its centre, ``angle`` off its normal (turned about the
+    vertical, looking at the centre); the wall registers when at
+    least 4 tags are found with every corner within 1.5 px of the truth.  Before: the aruco
+    detector + edge refinement MPAR used; after: the cascade without a hint (the first frame)
+    and with the last pose's prediction (every later full detection).
+    """
+    layout = TagLayout.grid(cols=5, rows=5, pitch_mm=600.0, size_mm=150.0, origin_mm=(-1200.0, -1200.0))
+    rig = RigModel.default()
+    dets = {
+        "before (aruco + edges)": TagDetector(refine="edges"),
+        "cascade, no hint": CascadeDetector(backend="apriltag"),
+        "cascade": CascadeDetector(backend="apriltag"),
+    }
+    reach = {(n, a): [] for n in dets for a in RANGE_ANGLES}
+    for seed in range(seeds):
+        sim = SimRig(layout, rig, seed=seed)
+        rng = np.random.default_rng(seed)
+        for angle in RANGE_ANGLES:
+            best = dict.fromkeys(dets, 0.0)
+            for d_m in RANGE_DISTANCES_M:
+                # d_m from the grid's centre, angle off the wall's normal, looking at the centre
+                a = np.radians(angle)
+                pos = [1000.0 * d_m * np.sin(a), 0.0, 1000.0 * d_m * np.cos(a)]
+                pose = pose_facing_wall(pos, -float(angle), 0.0, rng.uniform(-3, 3))
+                gray = cv2.cvtColor(sim.render(pose), cv2.COLOR_BGR2GRAY)
+                truth = sim.truth(pose).camera_from_wall
+                ids = np.array(layout.ids())
+                corners = apply_homography(truth, layout.all_corners_mm()).reshape(-1, 4, 2)
+                h, w = gray.shape
+                vis = np.all((corners[..., 0] > 1) & (corners[..., 0] < w - 2) & (corners[..., 1] > 1) & (corners[..., 1] < h - 2), axis=1)  # fmt: skip
+                hint = Detections(ids[vis], corners[vis] + rng.uniform(-1, 1, corners[vis].shape))
+                for name, det in dets.items():
+                    d = det.detect(gray, expected=hint) if name == "cascade" else det.detect(gray)
+                    found, _ = score(d, ids[vis], corners[vis])
+                    if found.sum() >= 4:
+                        best[name] = float(d_m)
+            for name in dets:
+                reach[(name, angle)].append(best[name])
+    return reach
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=4, help="frames per (look, size, angle) cell (9 tags each)")
     ap.add_argument("--false-frames", type=int, default=10_000)
     ap.add_argument("--speed-frames", type=int, default=200)
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--range-seeds", type=int, default=3)
     ap.add_argument("--looks", default=",".join(LOOKS), help="comma-separated looks of the recall sweep")
     args = ap.parse_args()
-    cmd = f"python bench/bench_tags.py --frames {args.frames} --false-frames {args.false_frames} --seed {args.seed}"
+    cmd = (
+        f"python bench/bench_tags.py --frames {args.frames} --false-frames {args.false_frames} "
+        f"--range-seeds {args.range_seeds} --seed {args.seed}"
+    )
     print(f"command: {cmd}")
     looks = [s.strip() for s in args.looks.split(",") if s.strip()]
 
@@ -193,6 +248,20 @@ def main() -> None:
         print(
             f"  detection / warp = {s['detect'] / s['warp']:.2f}; aruco / warp = {s['aruco'] / s['warp']:.2f}"
         )
+
+    if args.range_seeds:
+        reach = range_sweep(args.range_seeds)
+        print(
+            f"\nrange: farthest distance (m, of 1-10 in 0.25 steps) at which >= 4 of the 150 mm tags are found "
+            f"(1280x720, 75 deg camera), min / median / max over {args.range_seeds} seeds:"
+        )
+        print("  " + " " * 24 + "".join(f"{a:>14d}°" for a in RANGE_ANGLES))
+        for name in ("before (aruco + edges)", "cascade, no hint", "cascade"):
+            cells = []
+            for a in RANGE_ANGLES:
+                v = reach[(name, a)]
+                cells.append(f"{min(v):.2f}/{np.median(v):.2f}/{max(v):.2f}".rjust(15))
+            print(f"  {name:24s}" + "".join(cells))
 
     if args.frames:
         r = recall_sweep(args.frames, args.seed, looks, SIZES, ANGLES)

@@ -239,3 +239,21 @@ def test_site_frames_are_valid_frames():
     truth = dict(zip(f.ids.tolist(), f.corners, strict=True))
     for c, i in zip(corners, ids.reshape(-1), strict=True):
         assert np.abs(c.reshape(4, 2) - truth[int(i)]).max() < 1.5
+
+
+def test_session_says_why_a_bad_frame_gave_nothing():
+    from mpar_addon.session import ProjectionSession
+    from mpar_addon.sim.rig import default_layout
+
+    session = ProjectionSession(default_layout())
+    for frame, why in (
+        (np.zeros((720, 1280, 3), np.uint8), "uniformly black"),
+        (np.full((720, 1280), 255, np.uint8), "uniformly white"),
+        (np.zeros((8, 8), np.uint8), "too small to hold a tag"),
+    ):
+        r = session.step(frame, 0.0)
+        assert r.diag.state == "blank" and why in r.diag.reason, r.diag.reason
+    other = site_frame(np.random.default_rng(3), "markers", shape=(720, 1280))
+    r = session.step(other, 0.1)
+    assert r.diag.state == "blank" and r.diag.tags_used == 0
+    assert "no tag36h11 tag" in r.diag.reason, r.diag.reason
