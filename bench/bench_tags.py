@@ -6,7 +6,8 @@ seven looks (nominal: blur 0.7 px, noise 2; blur 1.5 px; noise 8; over- and unde
 projector hot spot; a sunlight gradient).  A tag counts as found when its id is reported with
 every corner within 1.5 px of the truth.  Detectors on the same frames:
 
-* aruco: OpenCV's aruco detector as MPAR used it (default parameters, no refinement).
+* aruco: the detector MPAR used before AprilTag 3 (OpenCV's aruco, default parameters, then
+  MPAR's edge refinement: :class:`mpar_addon.registration.TagDetector`).
 * fast: AprilTag 3, quads at half resolution (``quad_decimate`` 2), MPAR's refinement + code check.
 * cascade: :class:`mpar_addon.tag_detect.CascadeDetector` with the tags' predicted places as
   the hint (the truth moved by up to 2 px, as the last pose predicts them): fast pass, then the
@@ -48,28 +49,11 @@ from mpar_addon.rig import RigModel  # noqa: E402
 from mpar_addon.sim.rig import SimRig, default_layout, pose_facing_wall, random_pose  # noqa: E402
 from mpar_addon.sim.tag_scenes import LOOKS, SITE_KINDS, site_frame, tag_frame  # noqa: E402
 from mpar_addon.tag_detect import CascadeDetector  # noqa: E402
-from mpar_addon.tags import TagLayout, aruco_dictionary  # noqa: E402
+from mpar_addon.tags import TagLayout  # noqa: E402
 
 SIZES = (12, 16, 20, 25, 30, 40, 60, 90, 120)
 ANGLES = (0, 15, 30, 45, 60, 75)
 MATCH_PX = 1.5
-
-
-class ArucoPlain:
-    """OpenCV's aruco detector with default parameters (what MPAR ran before AprilTag 3)."""
-
-    def __init__(self):
-        params = cv2.aruco.DetectorParameters()
-        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
-        self._d = cv2.aruco.ArucoDetector(aruco_dictionary(), params)
-
-    def detect(self, gray, expected=None) -> Detections:
-        corners, ids, _ = self._d.detectMarkers(gray)
-        if ids is None:
-            return Detections.empty()
-        return Detections(
-            ids.reshape(-1).astype(int), np.stack([c.reshape(4, 2) for c in corners]).astype(float)
-        )
 
 
 def score(dets: Detections, ids: np.ndarray, corners: np.ndarray) -> tuple[np.ndarray, int]:
@@ -85,7 +69,7 @@ def score(dets: Detections, ids: np.ndarray, corners: np.ndarray) -> tuple[np.nd
 
 def recall_sweep(n_frames: int, seed: int, looks: list[str], sizes, angles) -> dict:
     detectors = {
-        "aruco": ArucoPlain(),
+        "aruco": TagDetector(refine="edges"),
         "fast": CascadeDetector(backend="apriltag", lost_min_tags=0),
         "cascade": CascadeDetector(backend="apriltag"),
         "cascade, no hint": CascadeDetector(backend="apriltag"),
@@ -103,7 +87,7 @@ def recall_sweep(n_frames: int, seed: int, looks: list[str], sizes, angles) -> d
                     hint = Detections(f.ids, f.corners + rng.uniform(-2, 2, f.corners.shape))
                     for name, det in detectors.items():
                         t0 = time.perf_counter()
-                        d = det.detect(f.gray, expected=hint if name == "cascade" else None)
+                        d = det.detect(f.gray, expected=hint) if name == "cascade" else det.detect(f.gray)
                         times[name].append(time.perf_counter() - t0)
                         found, false = score(d, f.ids, f.corners)
                         r = res.setdefault((look, size, angle, name), [0, 0, 0])
@@ -124,7 +108,7 @@ def recall_sweep(n_frames: int, seed: int, looks: list[str], sizes, angles) -> d
 
 def false_sweep(n_frames: int, seed: int) -> dict:
     det = CascadeDetector(backend="apriltag")
-    aruco = ArucoPlain()
+    aruco = TagDetector(refine="edges")
     rng = np.random.default_rng(seed + 1000)
     per_kind = {k: [0, 0, 0] for k in SITE_KINDS}  # frames, false (cascade), false (aruco)
     t_start = time.perf_counter()
@@ -148,7 +132,7 @@ def speed(n: int, seed: int) -> dict:
     rng = np.random.default_rng(seed)
     frames = [cv2.cvtColor(sim.render(random_pose(rng, layout)), cv2.COLOR_BGR2GRAY) for _ in range(8)]
     det = CascadeDetector(backend="apriltag")
-    aruco = ArucoPlain()
+    aruco = TagDetector(refine="edges")
     big = np.full((1080, 1920, 3), 128, np.uint8)
     h = np.array([[1.01, 0.02, 3.0], [0.01, 0.99, 2.0], [1e-6, 2e-6, 1.0]])
     t_det, t_aruco, t_warp, stats = [], [], [], []
@@ -242,7 +226,7 @@ def main() -> None:
         )
         print(
             f"  full detection (cascade, no hint) {s['detect']:.2f} ms ({s['tags']:.0f} tags, "
-            f"{s['thorough']} full-resolution passes); aruco {s['aruco']:.2f} ms; "
+            f"{s['thorough']} full-resolution passes); before (aruco + edges) {s['aruco']:.2f} ms; "
             f"1920x1080x3 warpPerspective {s['warp']:.2f} ms"
         )
         print(
