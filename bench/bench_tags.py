@@ -230,7 +230,7 @@ def main() -> None:
             f"1920x1080x3 warpPerspective {s['warp']:.2f} ms"
         )
         print(
-            f"  detection / warp = {s['detect'] / s['warp']:.2f}; aruco / warp = {s['aruco'] / s['warp']:.2f}"
+            f"  detection / warp = {s['detect'] / s['warp']:.2f}; before / warp = {s['aruco'] / s['warp']:.2f}"
         )
 
     if args.range_seeds:
