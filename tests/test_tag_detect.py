@@ -257,3 +257,16 @@ def test_session_says_why_a_bad_frame_gave_nothing():
     r = session.step(other, 0.1)
     assert r.diag.state == "blank" and r.diag.tags_used == 0
     assert "no tag36h11 tag" in r.diag.reason, r.diag.reason
+
+
+def test_without_apriltag_aruco_steps_in_and_says_so(monkeypatch):
+    from mpar_addon import tag_detect
+
+    monkeypatch.setattr(tag_detect, "apriltag_available", lambda: False)
+    with pytest.warns(
+        RuntimeWarning, match="pupil-apriltags is not installed: tags are found by OpenCV's aruco"
+    ):
+        det = tag_detect.CascadeDetector()
+    assert det.backend == "aruco"
+    f = _frame(seed=6, size=60, angle=15)
+    assert set(det.detect(f.gray).ids.tolist()) == set(f.ids.tolist())
