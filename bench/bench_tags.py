@@ -106,9 +106,9 @@ def recall_sweep(n_frames: int, seed: int, looks: list[str], sizes, angles) -> d
     }
 
 
-def false_sweep(n_frames: int, seed: int) -> dict:
+def false_sweep(n_frames: int, seed: int, compare: bool) -> dict:
     det = CascadeDetector(backend="apriltag")
-    aruco = TagDetector(refine="edges")
+    aruco = TagDetector(refine="edges") if compare else None
     rng = np.random.default_rng(seed + 1000)
     per_kind = {k: [0, 0, 0] for k in SITE_KINDS}  # frames, false (cascade), false (aruco)
     t_start = time.perf_counter()
@@ -210,11 +210,13 @@ def main() -> None:
     ap.add_argument("--speed-frames", type=int, default=200)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--range-seeds", type=int, default=3)
+    ap.add_argument("--false-compare", action="store_true", help="also count aruco's false tags")
     ap.add_argument("--looks", default=",".join(LOOKS), help="comma-separated looks of the recall sweep")
     args = ap.parse_args()
     cmd = (
         f"python bench/bench_tags.py --frames {args.frames} --false-frames {args.false_frames} "
         f"--range-seeds {args.range_seeds} --seed {args.seed}"
+        + (" --false-compare" if args.false_compare else "")
     )
     print(f"command: {cmd}")
     looks = [s.strip() for s in args.looks.split(",") if s.strip()]
@@ -290,7 +292,7 @@ def main() -> None:
 
     if args.false_frames:
         t0 = time.perf_counter()
-        per_kind = false_sweep(args.false_frames, args.seed)
+        per_kind = false_sweep(args.false_frames, args.seed, args.false_compare)
         total = sum(v[0] for v in per_kind.values())
         print(f"\nfalse tags on {total} tag-free 640x360 site frames ({time.perf_counter() - t0:.0f} s):")
         for k, (n, fc, fa) in per_kind.items():
