@@ -117,10 +117,12 @@ def false_sweep(n_frames: int, seed: int, compare: bool) -> dict:
         gray = site_frame(rng, kind)
         per_kind[kind][0] += 1
         per_kind[kind][1] += len(det.detect(gray))
-        per_kind[kind][2] += len(aruco.detect(gray))
-        if (k + 1) % 2000 == 0:
+        if aruco is not None:
+            per_kind[kind][2] += len(aruco.detect(gray))
+        if (k + 1) % 1000 == 0:
+            false = sum(v[1] for v in per_kind.values())
             print(
-                f"  false tags: {k + 1}/{n_frames} frames ({time.perf_counter() - t_start:.0f} s)",
+                f"  false tags: {k + 1}/{n_frames} frames, {false} false tags ({time.perf_counter() - t_start:.0f} s)",
                 file=sys.stderr,
             )
     return per_kind
