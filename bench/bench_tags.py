@@ -298,10 +298,10 @@ def main() -> None:
         total = sum(v[0] for v in per_kind.values())
         print(f"\nfalse tags on {total} tag-free 640x360 site frames ({time.perf_counter() - t0:.0f} s):")
         for k, (n, fc, fa) in per_kind.items():
-            print(f"  {k:10s} {n:6d} frames: cascade {fc} false tags, aruco {fa}")
-        print(
-            f"  total: cascade {sum(v[1] for v in per_kind.values())}, aruco {sum(v[2] for v in per_kind.values())}"
-        )
+            also = f", aruco {fa}" if args.false_compare else ""
+            print(f"  {k:10s} {n:6d} frames: cascade {fc} false tags{also}")
+        also = f", aruco {sum(v[2] for v in per_kind.values())}" if args.false_compare else ""
+        print(f"  total: cascade {sum(v[1] for v in per_kind.values())}{also}")
 
 
 if __name__ == "__main__":
