@@ -20,6 +20,9 @@ Variants, on the same camera frames:
 * sensitivity to the projector model (both walls' tags; random directions per seed): principal
   point off by 1 px, focal lengths by 0.1 %, the extrinsic turned by 0.05 degrees or shifted by
   1 mm, and all four at once at a self-calibration's tolerances (3 px, 0.3 %, 0.2 degrees, 1 mm);
+* ``--self-calibrate``: per seed, the corner rig self-calibrated as in ordinary use on a flat
+  tagged wall (``bench_selfcal.calibrate_from_views``: projected markers, random views, until the
+  calibration converges), then that model used in the corner;
 * ``--calibration FILE``: a projector model from a file (a scene with a ``rig`` block, or a rig
   block alone; what ``python -m mpar_addon.calibrate`` saves), e.g. a self-calibration's result
   for the simulated rig.
@@ -145,11 +148,32 @@ def lit_points(
     return grid[ok]
 
 
-def run(seeds: int, n_poses: int, png: Path | None, calibration: RigModel | None = None) -> dict:
+SELF = "self-calibrated"
+
+
+def self_calibrated(rig: RigModel, seed: int) -> RigModel | None:
+    """``rig``'s projector as a self-calibration on a flat tagged wall finds it, or None."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_selfcal import calibrate_from_views
+
+    res = calibrate_from_views(rig, seed)
+    c = res.get("calibration")
+    if c is None:
+        return None
+    return RigModel(
+        camera=rig.camera, projector=c.projector, projector_from_camera3d=c.projector_from_camera3d
+    )
+
+
+def run(
+    seeds: int, n_poses: int, png: Path | None, calibration: RigModel | None = None, self_cal: bool = False
+) -> dict:
     layout, surfaces = corner_scene()
     content = corner_content()
     grids = [grid_on_surface(s, 25.0) for s in surfaces]
     variants = list(TRUE) + list(SENSITIVITY) + (["--calibration file"] if calibration is not None else [])
+    variants += [SELF] if self_cal else []
+    self_cal_failed = 0
     per_seed = {v: {s.name: [] for s in surfaces} for v in variants}  # per-seed (rms, max)
     all_err = {v: {s.name: [] for s in surfaces} for v in variants}
     fails = {v: 0 for v in variants}
@@ -163,6 +187,13 @@ def run(seeds: int, n_poses: int, png: Path | None, calibration: RigModel | None
         cal.update({v: perturbed_rig(sim.rig, rng, *d) for v, d in SENSITIVITY.items()})
         if calibration is not None:
             cal["--calibration file"] = calibration
+        skip: set[str] = set()
+        if self_cal:
+            cal[SELF] = self_calibrated(sim.rig, seed)
+            if cal[SELF] is None:  # not converged: nothing to measure for this seed
+                self_cal_failed += 1
+                cal[SELF], skip = sim.rig, {SELF}
+                fails[SELF] += n_poses
         sessions = {
             v: SurfaceSession(
                 layout if v != "main wall tags only" else layout.on_surface(""),
@@ -181,6 +212,8 @@ def run(seeds: int, n_poses: int, png: Path | None, calibration: RigModel | None
             first = {v: sessions[v].step(dark, 10.0 * k) for v in variants}
             lit = sim.render(pose, first["both walls"].projector_frame)
             for v in variants:
+                if v in skip:
+                    continue
                 t0 = time.perf_counter()
                 r = sessions[v].step(lit, 10.0 * k + 1 / 60)
                 if v == "both walls":
@@ -230,6 +263,7 @@ def run(seeds: int, n_poses: int, png: Path | None, calibration: RigModel | None
             v: {n: np.concatenate(c) if c else np.zeros(0) for n, c in d.items()} for v, d in all_err.items()
         },
         "fails": fails,
+        "self_cal_failed": self_cal_failed,
         "step_ms": float(np.median(step_ms)) if step_ms else float("nan"),
         "warp_ms": float(np.median(warp_ms)),
         "both_seen": seen_both,
@@ -261,11 +295,15 @@ def main(argv=None) -> int:
     ap.add_argument("--poses", type=int, default=20, help="random poses per seed")
     ap.add_argument("--calibration", default="", help="a projector model (rig block) to measure too")
     ap.add_argument(
+        "--self-calibrate",
+        action="store_true",
+        help="also self-calibrate the rig on a flat wall, then use it here",
+    )
+    ap.add_argument(
         "--png", default=str(ROOT / "docs" / "img" / "corner.png"), help="picture to write ('' for none)"
     )
     args = ap.parse_args(argv)
     cmd = f"python bench/bench_corner.py --seeds {args.seeds} --poses {args.poses}"
-    print(cmd)
     try:
         calibration = load_projector_model(Path(args.calibration)) if args.calibration else None
     except (OSError, ValueError, MparError) as e:
@@ -273,7 +311,14 @@ def main(argv=None) -> int:
         return 2
     if calibration is not None:
         cmd += f" --calibration {args.calibration}"
-    res = run(args.seeds, args.poses, Path(args.png) if args.png else None, calibration)
+    if args.self_calibrate:
+        cmd += " --self-calibrate"
+    print(cmd)
+    res = run(args.seeds, args.poses, Path(args.png) if args.png else None, calibration, args.self_calibrate)
+    if args.self_calibrate:
+        print(
+            f"self-calibration on a flat wall: converged for {args.seeds - res['self_cal_failed']} of {args.seeds} seeds"
+        )
     print(
         f"{res['frames']} poses ({args.seeds} seeds x {args.poses}); tags of both walls used in {res['both_seen']}; "
         f"{res['elapsed_s']:.0f} s"
