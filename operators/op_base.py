@@ -12,6 +12,12 @@ from . import _core as core
 from . import blender_tools as tools
 from . import conventions as cv
 
+#: Options of a path property that takes ``//`` (relative to the .blend, resolved with
+#: ``bpy.path.abspath``).  Blender 4.5 and later flag such a path as unsupported (red in the UI, a
+#: warning when an operator is called with one) unless the property says it supports it; the
+#: option does not exist before 4.5.
+BLEND_RELATIVE = {"PATH_SUPPORTS_BLEND_RELATIVE"} if bpy.app.version >= (4, 5, 0) else set()
+
 
 class MparOperatorMixin:
     """``execute`` runs ``self.run(context)`` and turns every failure into one ERROR report and

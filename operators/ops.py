@@ -22,6 +22,7 @@ from . import conventions as cv
 from ._core import blender_optics as optics
 from ._core import tag_sheet
 from .op_base import (
+    BLEND_RELATIVE,
     ONE_WALL,
     MparOperatorMixin,
     Progress,
@@ -49,7 +50,7 @@ class MPAR_OT_import_ifc(MparOperatorMixin, bpy.types.Operator):
     bl_label = "Import IFC"
     bl_options = {"REGISTER", "UNDO"}
 
-    filepath: StringProperty(subtype="FILE_PATH", default="")
+    filepath: StringProperty(subtype="FILE_PATH", default="", options=BLEND_RELATIVE)
     filter_glob: StringProperty(default="*.ifc;*.ifczip", options={"HIDDEN"})
     classes: StringProperty(
         name="Classes",
@@ -117,7 +118,7 @@ class MPAR_OT_list_ifc(MparOperatorMixin, bpy.types.Operator):
     bl_label = "List Classes and Systems"
     bl_options = {"REGISTER"}
 
-    filepath: StringProperty(subtype="FILE_PATH", default="", options={"SKIP_SAVE"})
+    filepath: StringProperty(subtype="FILE_PATH", default="", options={"SKIP_SAVE", *BLEND_RELATIVE})
 
     @classmethod
     def poll(cls, context):
@@ -229,7 +230,7 @@ class MPAR_OT_load_layout(MparOperatorMixin, bpy.types.Operator):
     bl_label = "Load Layout"
     bl_options = {"REGISTER", "UNDO"}
 
-    filepath: StringProperty(subtype="FILE_PATH", default="")
+    filepath: StringProperty(subtype="FILE_PATH", default="", options=BLEND_RELATIVE)
     filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
 
     @classmethod
@@ -630,7 +631,7 @@ class MPAR_OT_print_tag_sheet(MparOperatorMixin, bpy.types.Operator):
     bl_label = "Print Tag Sheet"
     bl_options = {"REGISTER"}
 
-    directory: StringProperty(subtype="DIR_PATH", default="", options={"SKIP_SAVE"})
+    directory: StringProperty(subtype="DIR_PATH", default="", options={"SKIP_SAVE", *BLEND_RELATIVE})
 
     @classmethod
     def poll(cls, context):
@@ -653,7 +654,7 @@ class MPAR_OT_export_scene(MparOperatorMixin, bpy.types.Operator):
     bl_label = "Export Scene"
     bl_options = {"REGISTER"}
 
-    filepath: StringProperty(subtype="FILE_PATH", default="", options={"SKIP_SAVE"})
+    filepath: StringProperty(subtype="FILE_PATH", default="", options={"SKIP_SAVE", *BLEND_RELATIVE})
 
     @classmethod
     def poll(cls, context):
@@ -699,7 +700,7 @@ class MPAR_OT_preview_observer(MparOperatorMixin, bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     xray: BoolProperty(name="See-through Wall", default=True)
-    filepath: StringProperty(subtype="FILE_PATH", default="", options={"SKIP_SAVE"})
+    filepath: StringProperty(subtype="FILE_PATH", default="", options={"SKIP_SAVE", *BLEND_RELATIVE})
 
     @classmethod
     def poll(cls, context):
@@ -763,7 +764,7 @@ class MPAR_OT_simulate_rig(MparOperatorMixin, bpy.types.Operator):
     bl_label = "Simulate Rig"
     bl_options = {"REGISTER", "UNDO"}
 
-    directory: StringProperty(subtype="DIR_PATH", default="", options={"SKIP_SAVE"})
+    directory: StringProperty(subtype="DIR_PATH", default="", options={"SKIP_SAVE", *BLEND_RELATIVE})
 
     @classmethod
     def poll(cls, context):

@@ -17,6 +17,7 @@ from bpy.props import (
 )
 
 from . import conventions as cv
+from .op_base import BLEND_RELATIVE
 
 
 def _is_observer(_self, obj):
@@ -47,7 +48,7 @@ class MparSceneProps(bpy.types.PropertyGroup):
     grid_origin_x_mm: FloatProperty(name="First X (mm)", default=300.0)
     grid_origin_y_mm: FloatProperty(name="First Y (mm)", default=300.0)
     # IFC and silhouettes
-    ifc_path: StringProperty(name="IFC File", subtype="FILE_PATH", default="")
+    ifc_path: StringProperty(name="IFC File", subtype="FILE_PATH", default="", options=BLEND_RELATIVE)
     ifc_classes: CollectionProperty(type=MparIfcChoice, name="IFC Classes")
     ifc_systems: CollectionProperty(type=MparIfcChoice, name="IFC Systems")
     ifc_contents_path: StringProperty(
@@ -78,8 +79,12 @@ class MparSceneProps(bpy.types.PropertyGroup):
         description="Draw the rig's frustum, its picture on the wall and the overlay it projects, in the 3D view",
     )
     # output
-    output_dir: StringProperty(name="Output", subtype="DIR_PATH", default="//mpar_out/")
-    scene_path: StringProperty(name="Scene File", subtype="FILE_PATH", default="//mpar_scene.json")
+    output_dir: StringProperty(
+        name="Output", subtype="DIR_PATH", default="//mpar_out/", options=BLEND_RELATIVE
+    )
+    scene_path: StringProperty(
+        name="Scene File", subtype="FILE_PATH", default="//mpar_scene.json", options=BLEND_RELATIVE
+    )
     sheet_page: EnumProperty(
         name="Page", items=[("A4", "A4", ""), ("A3", "A3", ""), ("LETTER", "Letter", "")], default="A4"
     )
@@ -93,6 +98,7 @@ class MparSceneProps(bpy.types.PropertyGroup):
         name="Projector Frame",
         subtype="FILE_PATH",
         default="",
+        options=BLEND_RELATIVE,
         description="Image the simulated projector shows; empty: the overlay drawn at the rig's true pose",
     )
 

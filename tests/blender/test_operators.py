@@ -416,7 +416,7 @@ BAD_INPUT = {
 
 
 @pytest.mark.parametrize("case", list(BAD_INPUT))
-def test_bad_input_is_one_report_line(scene, tmp_path, request, case):
+def test_bad_input_is_one_report_line(scene, tmp_path, request, case, recwarn):
     setup, op, kw, match = BAD_INPUT[case]
     shared = None
     if "{ifc}" in str(kw) or setup is _duplex:
@@ -432,6 +432,9 @@ def test_bad_input_is_one_report_line(scene, tmp_path, request, case):
     before = snapshot(scene)
     expect_error(getattr(bpy.ops.mpar, op), match, **kw)
     assert snapshot(scene) == before
+    # Blender (4.5+) warns of a "//" path given to a path property that does not declare it
+    # supports one: every path property of the extension declares it
+    assert not [w for w in recwarn if "blend relative" in str(w.message)], [str(w.message) for w in recwarn]
 
 
 class _RaisesBug(bpy.types.Operator):
