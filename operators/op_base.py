@@ -11,6 +11,7 @@ import bpy
 from . import _core as core
 from . import blender_tools as tools
 from . import conventions as cv
+from . import ifc_bridge
 
 #: Options of a path property that takes ``//`` (relative to the .blend, resolved with
 #: ``bpy.path.abspath``).  Blender 4.5 and later flag such a path as unsupported (red in the UI, a
@@ -140,6 +141,14 @@ def poll_needs(cls, context, *roles: str) -> bool:
         if not has_role(context, role):
             cls.poll_message_set(why[role])
             return False
+    return True
+
+
+def poll_ifc_model(cls, context) -> bool:
+    """False (saying so) when there is no IFC model to work on: none imported, no Bonsai project."""
+    if not context.scene.mpar.ifc_path and ifc_bridge.bonsai_ifc_path() is None:
+        cls.poll_message_set("Import an IFC model first")
+        return False
     return True
 
 

@@ -33,6 +33,7 @@ from .op_base import (
     output_dir,
     output_file,
     poll_absent,
+    poll_ifc_model,
     poll_needs,
 )
 
@@ -154,12 +155,7 @@ class MPAR_OT_record_pipe(MparOperatorMixin, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if not poll_needs(cls, context):
-            return False
-        if not context.scene.mpar.ifc_path and ifc_bridge.bonsai_ifc_path() is None:
-            cls.poll_message_set("Import an IFC model first")
-            return False
-        return True
+        return poll_needs(cls, context) and poll_ifc_model(cls, context)
 
     def run(self, context):
         props = context.scene.mpar
@@ -298,12 +294,11 @@ class MPAR_OT_add_wall_from_ifc(MparOperatorMixin, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if not (poll_needs(cls, context) and poll_absent(cls, context, cv.ROLE_WALL, ONE_WALL)):
-            return False
-        if not context.scene.mpar.ifc_path and ifc_bridge.bonsai_ifc_path() is None:
-            cls.poll_message_set("Import an IFC model first")
-            return False
-        return True
+        return (
+            poll_needs(cls, context)
+            and poll_absent(cls, context, cv.ROLE_WALL, ONE_WALL)
+            and poll_ifc_model(cls, context)
+        )
 
     def invoke(self, context, event):
         # The wall is known (given, selected, the only one): go; else offer the walls by name.

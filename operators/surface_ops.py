@@ -16,7 +16,7 @@ from bpy.props import StringProperty
 from . import _core as core
 from . import adapters, ifc_bridge
 from . import conventions as cv
-from .op_base import MparOperatorMixin, input_file, poll_needs
+from .op_base import MparOperatorMixin, input_file, poll_ifc_model, poll_needs
 
 
 def surface_entries(scene) -> list[dict]:
@@ -61,12 +61,7 @@ class MPAR_OT_add_surface(MparOperatorMixin, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if not poll_needs(cls, context, cv.ROLE_WALL):
-            return False
-        if not context.scene.mpar.ifc_path and ifc_bridge.bonsai_ifc_path() is None:
-            cls.poll_message_set("Import an IFC model first")
-            return False
-        return True
+        return poll_needs(cls, context, cv.ROLE_WALL) and poll_ifc_model(cls, context)
 
     def run(self, context):
         scene = context.scene
