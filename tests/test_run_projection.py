@@ -320,3 +320,53 @@ def test_what_only_the_single_wall_session_does_is_refused_with_surfaces(root, e
     assert r.returncode == 2
     lines = [line for line in r.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and words in lines[0] and "Traceback" not in r.stderr, r.stderr
+
+
+def _corner_variant(root, tmp_path, change) -> str:
+    scene = json.loads((root / "samples" / "corner_scene.json").read_text())
+    change(scene)
+    path = tmp_path / "scene.json"
+    path.write_text(json.dumps(scene))
+    return str(path)
+
+
+def test_a_surface_without_usable_geometry_is_one_warning_and_the_run_goes_on(root, tmp_path):
+    """An IFC-named surface the scene cannot place (no wall frame in it): one warning line,
+    nothing drawn there, and the simulated rig does not show it either."""
+    scene = _corner_variant(
+        root,
+        tmp_path,
+        lambda s: s["surfaces"].append({"name": "ceiling", "ifc_global_id": "1xS3BCk291UvhgP2dvNMKI"}),
+    )
+    r = run(root, scene, "--frames", "3", "--sink", "null", "--no-progress")
+    assert r.returncode == 0, r.stderr
+    lines = [line for line in r.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "surface 'ceiling'" in lines[0] and "nothing drawn there" in lines[0], r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_a_corner_scene_refuses_a_calibration_for_another_projector_resolution(root, tmp_path):
+    """The scene's projector is 1280x720, its projector calibration was made at 1920x1080: one
+    line naming both, exit 2 (never frames of the wrong size)."""
+    src = json.loads((root / "samples" / "corner_scene.json").read_text())
+    cal = {"projector": dict(src["rig"]["projector"]), "projector_from_camera3d": src["rig"]["projector_from_camera3d"],
+           "camera": dict(src["rig"]["camera"])}  # fmt: skip
+
+    def small_projector(s):
+        s["projector"] = {"width": 1280, "height": 720}
+        s["rig"]["projector"] = {
+            "fx": 1536,
+            "fy": 1536,
+            "cx": 639.5,
+            "cy": 611.5,
+            "width": 1280,
+            "height": 720,
+        }
+        s["rig"]["projector_calibration"] = cal
+
+    scene = _corner_variant(root, tmp_path, small_projector)
+    r = run(root, scene, "--frames", "2", "--sink", "null", "--no-progress")
+    assert r.returncode == 2
+    lines = [line for line in r.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert "the projector calibration is for a 1920x1080 projector, this one is 1280x720" in lines[0]

@@ -29,6 +29,7 @@ from ..errors import ConfigError, MparError, SourceError
 from ..io.sink_base import Sink
 from ..io.sinks import open_sink
 from ..io.sources import SimulatedSource, open_source
+from ..projector_calibration import ProjectorCalibration
 from ..rig import RigModel
 from ..scene import load_scene, scene_from_dict
 from ..session import ProjectionSession
@@ -115,6 +116,8 @@ def build_session(scene, st: Settings) -> tuple[ProjectionSession, dict[str, Any
         raise ConfigError("the simulated rig needs a frame count (frames > 0)")
     if is_sim and frames > MAX_SIM_FRAMES:  # its trajectory is made up front
         raise ConfigError(f"the simulated rig runs at most {MAX_SIM_FRAMES} frames, got {frames}")
+    if scene.surfaces:  # before the simulator is given them
+        resolve_surfaces(scene)
     src_opts = dict(st.source_options)
     intrinsics = scene.camera_intrinsics
     if is_sim:
@@ -160,9 +163,7 @@ def _surface_session(scene, st: Settings, cfg, intrinsics, is_sim: bool):
     projector calibration (``rig.projector_calibration``), else its ``rig`` block; a surface
     named by an IFC element without usable geometry is one warning line and nothing drawn there.
     What only the single-wall session does is refused in one line."""
-    from ..bim.surfaces import resolve_scene_surfaces
     from ..surface_session import SurfaceSession
-    from .loop import WARNING_PREFIX
 
     refused = [
         (bool(st.observer) or st.eye is not None, "--observer/--eye (observer-dependent content)"),
@@ -176,12 +177,31 @@ def _surface_session(scene, st: Settings, cfg, intrinsics, is_sim: bool):
     for bad, what in refused:
         if bad:
             raise ConfigError(f"{what} is not available with a scene of several surfaces")
+    calibration = scene.projector_calibration or scene.rig or (RigModel.default() if is_sim else None)
+    if calibration is not None:  # the picture is drawn at the calibrated projector's size
+        if isinstance(calibration, ProjectorCalibration):
+            calibration.check_applies(
+                intrinsics or scene.camera_intrinsics or calibration.camera, scene.projector_size
+            )
+        elif calibration.projector.size != tuple(scene.projector_size):
+            w, h = calibration.projector.size
+            raise ConfigError(
+                f"the rig's projector is {w}x{h}, the scene's projector_size {scene.projector_size[0]}x{scene.projector_size[1]}"
+            )
+    return SurfaceSession.from_scene(scene, calibration, intrinsics, cfg)
+
+
+def resolve_surfaces(scene) -> None:
+    """Give the scene's IFC-named surfaces their faces (in place); one warning line for each
+    that has no usable geometry (nothing is drawn there, and the simulator does not show it),
+    and refuse a scene left without any surface."""
+    from ..bim.surfaces import resolve_scene_surfaces
+    from .loop import WARNING_PREFIX
+
     for note in resolve_scene_surfaces(scene):
         print(WARNING_PREFIX + note, file=sys.stderr)
     if not scene.surfaces:
         raise ConfigError("none of the scene's surfaces has usable geometry: nothing to project on")
-    calibration = scene.projector_calibration or scene.rig or (RigModel.default() if is_sim else None)
-    return SurfaceSession.from_scene(scene, calibration, intrinsics, cfg)
 
 
 def timed_sim_spec(spec: str) -> bool:

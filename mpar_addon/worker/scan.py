@@ -10,12 +10,26 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from ..errors import ScanError
 from ..io.sinks import open_sink
 from .loop import print_page_url, run_loop
 from .site_config import DEFAULT_SINK, Settings
 from .status import lost_frames_message, outputs_of
 
 __all__ = ["run_scan"]
+
+
+def _check_output_folder(out: Path) -> None:
+    """Make ``out`` (the scan's map, logs, picture and BCF file go there) or refuse it in one line:
+    :class:`~mpar_addon.errors.ScanError` naming the folder and the reason."""
+    import os
+
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ScanError(f"scan output folder {out} cannot be made: {e.strerror or e}") from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise ScanError(f"scan output folder {out} is not writable")
 
 
 def run_scan(spec: str, settings: Settings | None = None, out_dir: str = "out/scan") -> int:
@@ -36,6 +50,7 @@ def run_scan(spec: str, settings: Settings | None = None, out_dir: str = "out/sc
 
     st = settings or Settings()
     out = Path(out_dir)
+    _check_output_folder(out)  # before the sweep: a scan is not run only to be lost
     lost = None
     if spec == "sim":
         sink_spec = st.sink if st.sink != DEFAULT_SINK else str(out / "projector_frames")

@@ -271,3 +271,35 @@ def test_run_projection_scan_recording(tmp_path, monkeypatch, capsys):
     assert "frames fused" in capsys.readouterr().out
     assert (tmp_path / "out" / "scan" / "detections.json").is_file()
     assert run_projection.main(["run_projection.py", "--scan", str(tmp_path / "nothing")]) == 2
+
+
+def test_run_projection_scan_refuses_an_output_folder_it_cannot_make_before_scanning(tmp_path):
+    """``out`` is a file: the scan's output folder ``out/scan`` cannot be made.  One line, exit 2,
+    and the sweep is not run only for its results to be lost (nothing is printed of it)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    (tmp_path / "out").write_text("a file, not a folder\n")
+    r = subprocess.run(
+        [
+            sys.executable,
+            str(root / "run_projection.py"),
+            "--scan",
+            "sim",
+            "--frames",
+            "10",
+            "--sink",
+            "null",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
+    assert r.returncode == 2, r.stderr
+    lines = [line for line in r.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "scan output folder out/scan cannot be made" in lines[0], r.stderr
+    assert "Traceback" not in r.stderr and "frames:" not in r.stdout
+    assert (tmp_path / "out").read_text() == "a file, not a folder\n"
