@@ -141,6 +141,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="motion sensor on the rig: udp://HOST:PORT | serial:DEVICE[:BAUD] | FILE.csv | sim (with a timed sim source)",
     )
     p.add_argument("--summary-json", default=None, help="also write the run summary to this JSON file")
+    p.add_argument(
+        "--calibration-views",
+        default=None,
+        help="write the views the projector self-calibration collected to this file, for "
+        "`python -m mpar_addon.calibrate projector --views FILE --scene SCENE --save`",
+    )
     p.add_argument("--no-progress", action="store_true", help="no status line (same as --status-interval 0)")
     p.add_argument("--log-level", default=None, choices=LOG_LEVELS)
     return p

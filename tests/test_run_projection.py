@@ -370,3 +370,44 @@ def test_a_corner_scene_refuses_a_calibration_for_another_projector_resolution(r
     lines = [line for line in r.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
     assert "the projector calibration is for a 1920x1080 projector, this one is 1280x720" in lines[0]
+
+
+def test_the_views_a_run_collected_for_the_projector_calibration_are_written_for_the_calibrate_cli(
+    root, tmp_path
+):
+    """``--calibration-views FILE`` with ``session.self_calibrate``: the views are written (the
+    file ``python -m mpar_addon.calibrate projector --views`` reads); a scene that does not
+    self-calibrate is refused before the run, in one line."""
+    from mpar_addon.selfcal import load_views
+
+    scene = json.loads((root / "samples" / "demo_scene.json").read_text())
+    scene.setdefault("session", {})["self_calibrate"] = True
+    (tmp_path / "scene.json").write_text(json.dumps(scene))
+    for name in ("demo_wall.ifc", "demo_layout.json", "pipes_overlay.json"):
+        if (root / "samples" / name).exists():
+            (tmp_path / name).write_bytes((root / "samples" / name).read_bytes())
+    views = tmp_path / "views.json"
+    r = run(root, str(tmp_path / "scene.json"), "--frames", "20", "--sink", "null", "--no-progress",
+            "--calibration-views", str(views))  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    got, camera, size = load_views(views)
+    assert len(got) >= 1 and size == tuple(scene["projector"].values()) and camera.size == (1280, 720)
+    assert f"written to {views}" in r.stdout
+
+    r = run(
+        root,
+        "--frames",
+        "2",
+        "--sink",
+        "null",
+        "--no-progress",
+        "--calibration-views",
+        str(tmp_path / "no.json"),
+    )
+    assert r.returncode == 2 and not (tmp_path / "no.json").exists()
+    lines = [line for line in r.stderr.splitlines() if line.strip()]
+    assert (
+        len(lines) == 1
+        and "--calibration-views needs a single-wall scene" in lines[0]
+        and "Traceback" not in r.stderr
+    )

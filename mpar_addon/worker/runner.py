@@ -116,6 +116,11 @@ def build_session(scene, st: Settings) -> tuple[ProjectionSession, dict[str, Any
         raise ConfigError("the simulated rig needs a frame count (frames > 0)")
     if is_sim and frames > MAX_SIM_FRAMES:  # its trajectory is made up front
         raise ConfigError(f"the simulated rig runs at most {MAX_SIM_FRAMES} frames, got {frames}")
+    if st.calibration_views and (scene.surfaces or not cfg.self_calibrate):
+        raise ConfigError(
+            "--calibration-views needs a single-wall scene whose session.self_calibrate is true "
+            "(the session then collects the views)"
+        )
     if scene.surfaces:  # before the simulator is given them
         resolve_surfaces(scene)
     src_opts = dict(st.source_options)
@@ -394,7 +399,28 @@ def run(st: Settings) -> dict[str, Any]:
             summary["projector_calibration"]["calibration"] = cal.calibration.to_dict()
     if "motion" in closed:
         summary["motion_sensor"] = closed["motion"]
+    if st.calibration_views:
+        summary["calibration_views"] = _write_calibration_views(session, st.calibration_views)
     return summary
+
+
+def _write_calibration_views(session, path: str) -> dict[str, Any]:
+    """Write the views the session's self-calibration collected (``mpar_addon.selfcal.save_views``,
+    atomically) for ``python -m mpar_addon.calibrate projector --views``; ``{"file", "views"}``."""
+    from ..selfcal import save_views
+
+    cal = getattr(session, "calibrated", None)
+    selfcal = getattr(cal, "selfcal", None)
+    if selfcal is None:
+        raise ConfigError(
+            "--calibration-views: the session collected no calibration views "
+            "(set the scene's session.self_calibrate to true)"
+        )
+    try:
+        save_views(selfcal.views, path, selfcal.camera, selfcal.projector_size)
+    except OSError as e:
+        raise ConfigError(f"--calibration-views: cannot write {path}: {e.strerror or e}") from None
+    return {"file": str(path), "views": len(selfcal.views)}
 
 
 def _truth_scene(scene):
@@ -481,6 +507,12 @@ def print_summary(s: dict) -> None:
     lat = s.get("display_latency") or {}
     if lat.get("ms") is not None:
         print(f"display latency (camera timestamp -> light): {lat['ms']:.1f} ms ({lat['source']})")
+    cv = s.get("calibration_views")
+    if cv is not None:
+        print(
+            f"projector calibration views: {cv['views']} written to {cv['file']} "
+            f"(python -m mpar_addon.calibrate projector --views {cv['file']} --scene SCENE --save)"
+        )
     m = s.get("motion_sensor")
     if m is not None:
         counts = m.get("counts", {})

@@ -245,6 +245,7 @@ class Settings:
     status_interval_s: float = DEFAULT_STATUS_INTERVAL_S
     log_level: str = "WARNING"
     summary_json: str | None = None
+    calibration_views: str | None = None
     latency_ms: float | None = None
     motion: str | None = None
     measure_latency: bool = False
@@ -308,6 +309,7 @@ def resolve_settings(cli: Mapping[str, Any] | Any) -> Settings:
         status_interval_s=0.0 if arg("no_progress") else float(interval),
         log_level=pick("log_level", cfg.log_level, "WARNING"),
         summary_json=arg("summary_json"),
+        calibration_views=arg("calibration_views"),
         latency_ms=pick("latency_ms", cfg.latency_ms, None),
         motion=pick("motion", cfg.motion, None),
         measure_latency=bool(arg("measure_latency")),
