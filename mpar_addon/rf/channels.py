@@ -113,6 +113,7 @@ class DetectionChannels:
                 det = MapDetector(params_for_beam(params, float(spec.beam_sigma_mm(z))), beam, full_every)
                 self.channels.append(_Channel(f"scale of {z:.0f} mm", z, None, det))
         self._next = 0
+        self._merged: tuple | None = None  # (the channels' detection keys, merged detections)
         #: the beam's width over the spec's, measured in the data by the last pass
         self.beam_scale = 1.0
 
@@ -143,10 +144,19 @@ class DetectionChannels:
         if c.changed is not None or c.detector.last_pass == "":
             c.dets = c.detector.detect(self._map(c, main), c.changed)
             c.changed = None
-        return self._finish(merge_detections([ch.dets for ch in self.channels], self.params))
+        # an update mostly gives back the channel's detections unchanged (the scan away from any
+        # utility): the merge (a pass over every channel's detections) is then what it was
+        keys = tuple(_dets_key(ch.dets) for ch in self.channels)
+        if self._merged is None or self._merged[0] != keys:
+            self._merged = (
+                keys,
+                self._finish(merge_detections([ch.dets for ch in self.channels], self.params)),
+            )
+        return list(self._merged[1])
 
     def detect_full(self, main: WallMap) -> list[Detection]:
         """A full pass on every channel; merged detections (what logs, saves and the model get)."""
+        self._merged = None
         for c in self.channels:
             c.dets = c.detector.detect(self._map(c, main), None)
             c.changed = None
@@ -163,6 +173,17 @@ class DetectionChannels:
             r, sr = _radius_with_sigma(d.width_mm, d.depth_mm, beam)
             out.append(replace(d, radius_mm=r, radius_sigma_mm=sr))
         return out
+
+
+def _dets_key(dets: list[Detection]) -> bytes:
+    """The exact content of a list of detections, as bytes (NaN compares equal to itself)."""
+    out = []
+    for d in dets:
+        out.append(f"{d.kind}|{d.depth_source}|{d.id}|".encode())
+        out.append(np.asarray(d.points_mm, np.float64).tobytes())
+        nums = (d.depth_mm, d.confidence, d.snr, d.width_mm, d.radius_mm, d.depth_sigma_mm, d.radius_sigma_mm)
+        out.append(np.array(nums, np.float64).tobytes())
+    return b"".join(out)
 
 
 def estimate_beam_scale(dets: list[Detection], spec: ScannerSpec, min_radius_mm: float = 6.0) -> float:
