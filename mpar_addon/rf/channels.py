@@ -30,7 +30,7 @@ import numpy as np
 
 from .detect import MapDetector
 from .detections import Detection, DetectParams, _radius_with_sigma, merge_runs, polyline_distance
-from .fusion import MapGeometry, WallMap
+from .fusion import MapGeometry, WallMap, add_to_maps
 from .sensor import ScannerSpec, depth_band_edges
 
 __all__ = ["DetectionChannels", "params_for_beam", "merge_detections", "estimate_beam_scale"]
@@ -119,10 +119,7 @@ class DetectionChannels:
 
     def add_bands(self, bands, band_depth, wall_from_image, weight, timestamp_s) -> bool:
         """Fuse one frame's ``(K, H, W)`` bands (and their depths) into the band maps."""
-        ok = True
-        for b, m in enumerate(self.bands):
-            d = None if band_depth is None else band_depth[b]
-            ok &= m.add(bands[b], wall_from_image, weight, d, timestamp_s)
+        ok = add_to_maps(self.bands, bands, wall_from_image, weight, band_depth, timestamp_s)
         if ok:
             for c in self.channels:
                 c.changed = _union(c.changed, self.bands[c.band].last_roi)

@@ -105,57 +105,35 @@ class _Grid:
         depth_mm: np.ndarray | None = None,
     ) -> bool:
         """Warp one sensed image into the grid and fuse it; ``False`` if it falls outside."""
-        ih, iw = image.shape
-        corners = np.array([[-0.5, -0.5], [iw - 0.5, -0.5], [iw - 0.5, ih - 0.5], [-0.5, ih - 0.5]])
-        w_row = grid_from_image[2]
-        if np.any(corners @ w_row[:2] + w_row[2] <= _EPS):
-            return False
-        px = apply_homography(grid_from_image, corners)
-        gh, gw = self.shape
-        x0, y0 = (max(0, int(v)) for v in np.floor(px.min(axis=0)))
-        x1 = min(gw, int(math.ceil(px[:, 0].max())) + 1)
-        y1 = min(gh, int(math.ceil(px[:, 1].max())) + 1)
-        if x1 <= x0 or y1 <= y0:
-            return False
-        wv = weight * image
-        src = np.empty((ih, iw, 4), np.float32)
-        src[..., 0] = wv
-        src[..., 1] = weight
-        src[..., 2] = wv * (depth_mm if depth_mm is not None else 0.0)
-        src[..., 3] = 1.0
-        shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
-        patch = cv2.warpPerspective(
-            src,
-            shift @ grid_from_image,
-            (x1 - x0, y1 - y0),
-            flags=cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_CONSTANT,
-            borderValue=(0, 0, 0, 0),
+        return _add_grids(
+            [self], image[None], grid_from_image, weight, None if depth_mm is None else depth_mm[None]
         )
+
+    def _accumulate(self, patch: np.ndarray, roi: tuple[int, int, int, int], with_depth: bool) -> None:
+        """Fuse one warped ``(h, w, 4)`` patch (value x weight, weight, value x weight x depth,
+        coverage) into ``roi`` = ``(x0, y0, x1, y1)``."""
+        x0, y0, x1, y1 = roi
         a, b, c, cov = patch[..., 0], patch[..., 1], patch[..., 2], patch[..., 3]
-        roi = self.acc[y0:y1, x0:x1]
+        acc = self.acc[y0:y1, x0:x1]
         if self.rule == "mean":
-            roi[..., 0] += a
+            acc[..., 0] += a
         else:
             inside = cov >= 0.5
             v_new = np.where(b > _EPS, a / np.maximum(b, _EPS), 0.0)
             if self.rule == "max":
-                first = roi[..., 1] <= _EPS
-                take = inside & (first | (v_new > roi[..., 0]))
+                first = acc[..., 1] <= _EPS
+                take = inside & (first | (v_new > acc[..., 0]))
             else:
                 take = inside
-            roi[..., 0] = np.where(take, v_new, roi[..., 0])
-        roi[..., 1] += b
-        if depth_mm is not None:
-            roi[..., 2] += c
-            roi[..., 3] += a
+            acc[..., 0] = np.where(take, v_new, acc[..., 0])
+        acc[..., 1] += b
+        if with_depth:
+            acc[..., 2] += c
+            acc[..., 3] += a
         self.n_frames += 1
-        self.last_roi = (x0, y0, x1, y1)
-        b = self.bbox
-        self.bbox = (
-            (x0, y0, x1, y1) if b is None else (min(b[0], x0), min(b[1], y0), max(b[2], x1), max(b[3], y1))
-        )
-        return True
+        self.last_roi = roi
+        bb = self.bbox
+        self.bbox = roi if bb is None else (min(bb[0], x0), min(bb[1], y0), max(bb[2], x1), max(bb[3], y1))
 
     def value(self, bbox: tuple[int, int, int, int] | None = None) -> np.ndarray:
         """``(H, W)`` float32 fused response, 0 where never observed (of the window ``bbox`` =
@@ -178,6 +156,48 @@ class _Grid:
 
     def has_depth(self) -> bool:
         return bool(np.any(self.acc[..., 3] > _EPS))
+
+
+def _add_grids(
+    grids: list[_Grid],
+    images: np.ndarray,
+    grid_from_image: np.ndarray,
+    weight: np.ndarray,
+    depths_mm: np.ndarray | None,
+) -> bool:
+    """Fuse ``images[k]`` ``(K, H, W)`` (and ``depths_mm[k]``) into ``grids[k]``, all of one
+    shape, in one warp (OpenCV warps every channel alike: the same result as K warps, at a
+    fraction of their cost); ``False`` (nothing written) if the images fall outside."""
+    k, ih, iw = images.shape
+    corners = np.array([[-0.5, -0.5], [iw - 0.5, -0.5], [iw - 0.5, ih - 0.5], [-0.5, ih - 0.5]])
+    w_row = grid_from_image[2]
+    if np.any(corners @ w_row[:2] + w_row[2] <= _EPS):
+        return False
+    px = apply_homography(grid_from_image, corners)
+    gh, gw = grids[0].shape
+    x0, y0 = (max(0, int(v)) for v in np.floor(px.min(axis=0)))
+    x1 = min(gw, int(math.ceil(px[:, 0].max())) + 1)
+    y1 = min(gh, int(math.ceil(px[:, 1].max())) + 1)
+    if x1 <= x0 or y1 <= y0:
+        return False
+    src = np.empty((ih, iw, k, 4), np.float32)
+    wv = weight * images  # (K, H, W)
+    src[..., 0] = np.moveaxis(wv, 0, -1)
+    src[..., 1] = weight[..., None]
+    src[..., 2] = 0.0 if depths_mm is None else np.moveaxis(wv * depths_mm, 0, -1)
+    src[..., 3] = 1.0
+    shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+    patch = cv2.warpPerspective(
+        src.reshape(ih, iw, 4 * k),
+        shift @ grid_from_image,
+        (x1 - x0, y1 - y0),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=(0, 0, 0, 0),
+    ).reshape(y1 - y0, x1 - x0, k, 4)
+    for j, g in enumerate(grids):
+        g._accumulate(patch[:, :, j], (x0, y0, x1, y1), depths_mm is not None)
+    return True
 
 
 class _Fused:
@@ -411,6 +431,52 @@ class WallMap(_Fused):
         m.first_timestamp_s = meta.get("first_timestamp_s")
         m.last_timestamp_s = meta.get("last_timestamp_s")
         return m
+
+
+def add_to_maps(
+    maps: list[WallMap],
+    images: np.ndarray,
+    wall_from_image: np.ndarray,
+    weight: np.ndarray,
+    depths_mm: np.ndarray | None = None,
+    timestamp_s: float | None = None,
+) -> bool:
+    """:meth:`WallMap.add` of ``images[k]`` ``(K, H, W)`` float32 (and ``depths_mm[k]``) into
+    ``maps[k]``, one warp per group of maps on one grid (the same result as K adds, cheaper).
+    Returns ``False`` if the images lie outside any of the maps."""
+    images = np.asarray(images, np.float32)
+    if images.ndim != 3 or images.shape[0] != len(maps):
+        raise GeometryError(f"images {images.shape} must be ({len(maps)}, H, W), one per map")
+    if depths_mm is not None:
+        depths_mm = np.asarray(depths_mm, np.float32)
+        if depths_mm.shape != images.shape:
+            raise GeometryError(f"depths {depths_mm.shape} must be {images.shape}")
+    wall_from_image = np.asarray(wall_from_image, np.float64)
+    groups: list[list[int]] = []
+    for k, m in enumerate(maps):
+        for grp in groups:
+            if maps[grp[0]].geometry == m.geometry and maps[grp[0]].rule == m.rule:
+                grp.append(k)
+                break
+        else:
+            groups.append([k])
+    ok = True
+    for grp in groups:
+        g = maps[grp[0]].geometry
+        done = _add_grids(
+            [maps[k]._grid for k in grp],
+            images[grp],
+            g.map_from_wall @ wall_from_image,
+            weight,
+            None if depths_mm is None else depths_mm[grp],
+        )
+        ok &= done
+        if done and timestamp_s is not None:
+            for k in grp:
+                maps[k].last_timestamp_s = float(timestamp_s)
+                if maps[k].first_timestamp_s is None:
+                    maps[k].first_timestamp_s = float(timestamp_s)
+    return ok
 
 
 class TwoFrameFusion(_Fused):

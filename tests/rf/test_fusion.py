@@ -235,3 +235,43 @@ def test_colorize():
     assert img[0, 0].sum() == 0 and img[5, 5].sum() > 0
     with pytest.raises(GeometryError):
         colorize(v, w[:5])
+
+
+def test_add_to_maps_equals_one_add_per_map():
+    from mpar_addon.rf.fusion import add_to_maps
+
+    rng = np.random.default_rng(3)
+    fine, coarse = (
+        MapGeometry((-200.0, -150.0, 200.0, 150.0), 4.0),
+        MapGeometry((-200.0, -150.0, 200.0, 150.0), 8.0),
+    )
+    for rule in ("mean", "max"):
+        geoms = [fine, fine, coarse, fine, coarse]
+        one = [WallMap(g, rule) for g in geoms]
+        many = [WallMap(g, rule) for g in geoms]
+        for t in range(6):
+            a = rng.uniform(-0.5, 0.5)
+            wall_from_image = np.array(
+                [
+                    [4 * np.cos(a), -4 * np.sin(a), rng.uniform(-120, 80)],
+                    [4 * np.sin(a), 4 * np.cos(a), rng.uniform(-90, 50)],
+                    [0, 0, 1],
+                ]
+            )
+            imgs = rng.random((5, 21, 21)).astype(np.float32)
+            depths = rng.uniform(10, 90, (5, 21, 21)).astype(np.float32)
+            w = rng.uniform(0.2, 1.0, (21, 21)).astype(np.float32)
+            oks = [m.add(imgs[k], wall_from_image, w, depths[k], float(t)) for k, m in enumerate(one)]
+            assert add_to_maps(many, imgs, wall_from_image, w, depths, float(t)) == all(oks)
+        for m1, m2 in zip(one, many, strict=True):
+            assert np.array_equal(m1.accumulators, m2.accumulators)
+            assert m1._grid.last_roi == m2._grid.last_roi and m1._grid.bbox == m2._grid.bbox
+            assert m1.n_frames == m2.n_frames == 6 and m1.last_timestamp_s == m2.last_timestamp_s
+
+
+def test_add_to_maps_refuses_images_not_one_per_map():
+    from mpar_addon.rf.fusion import add_to_maps
+
+    maps = [WallMap(MapGeometry((0.0, 0.0, 100.0, 100.0), 4.0)) for _ in range(2)]
+    with pytest.raises(GeometryError, match=r"images \(3, 21, 21\) must be \(2, H, W\), one per map"):
+        add_to_maps(maps, np.zeros((3, 21, 21), np.float32), np.eye(3), np.ones((21, 21), np.float32))
