@@ -20,16 +20,20 @@ __all__ = ["run_scan"]
 
 
 def _check_output_folder(out: Path) -> None:
-    """Make ``out`` (the scan's map, logs, picture and BCF file go there) or refuse it in one line:
-    :class:`~mpar_addon.errors.ScanError` naming the folder and the reason."""
+    """Refuse, in one line, an output folder ``out`` that cannot be made or written (the scan's
+    map, logs, picture and BCF file go there), before any work; nothing is created yet (a scan
+    that fails leaves no empty folder).  :class:`~mpar_addon.errors.ScanError` naming the folder."""
     import os
 
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise ScanError(f"scan output folder {out} cannot be made: {e.strerror or e}") from None
-    if not os.access(out, os.W_OK | os.X_OK):
-        raise ScanError(f"scan output folder {out} is not writable")
+    probe = out
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if probe.exists() and not probe.is_dir():
+        raise ScanError(f"scan output folder {out} cannot be made: {probe} is a file")
+    if probe.exists() and not os.access(probe, os.W_OK | os.X_OK):
+        raise ScanError(f"scan output folder {out} is not writable ({probe})")
 
 
 def run_scan(spec: str, settings: Settings | None = None, out_dir: str = "out/scan") -> int:
