@@ -411,3 +411,39 @@ def test_the_views_a_run_collected_for_the_projector_calibration_are_written_for
         and "--calibration-views needs a single-wall scene" in lines[0]
         and "Traceback" not in r.stderr
     )
+
+
+@pytest.mark.slow
+def test_a_run_aiming_around_the_wall_self_calibrates_and_the_saved_scene_projects_without_markers(
+    root, tmp_path
+):
+    """The whole chain from the command line: ``sim:aiming`` with ``self_calibrate`` converges
+    and writes its views; ``calibrate projector --views --save`` puts the calibration in the
+    scene; that scene with ``markers: off`` registers without a marker."""
+    scene = json.loads((root / "samples" / "demo_scene.json").read_text())
+    scene["session"] = {"self_calibrate": True}
+    for name in ("demo_wall.ifc", "demo_layout.json"):
+        (tmp_path / name).write_bytes((root / "samples" / name).read_bytes())
+    path = tmp_path / "scene.json"
+    path.write_text(json.dumps(scene))
+    views = tmp_path / "views.json"
+    r = run(root, str(path), "--source", "sim:aiming", "--frames", "240", "--sink", "null", "--no-progress",
+            "--calibration-views", str(views))  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "projector calibration: calibrated: projector calibrated from" in r.stdout, r.stdout
+    c = subprocess.run([PY, "-m", "mpar_addon.calibrate", "projector", "--views", str(views), "--scene", str(path), "--save"],
+                       capture_output=True, text=True, timeout=300, cwd=root)  # fmt: skip
+    assert c.returncode == 0, c.stderr
+    saved = json.loads(path.read_text())
+    k = saved["rig"]["projector_calibration"]["projector"]
+    assert abs(k["fx"] / 2304.0 - 1) < 0.003 and abs(k["cy"] - 917.5) < 3.0, k
+    saved["session"] = {"markers": "off"}
+    path.write_text(json.dumps(saved))
+    out = tmp_path / "summary.json"
+    r = run(root, str(path), "--frames", "20", "--sink", "null", "--no-progress", "--summary-json", str(out))
+    assert r.returncode == 0, r.stderr
+    s = json.loads(out.read_text())
+    assert s["projector_calibration"]["status"] == "calibrated (loaded)"
+    assert s["states"]["fresh"] >= 18 and s["registration_error_mm"]["rms_mm"] < 0.3, s[
+        "registration_error_mm"
+    ]

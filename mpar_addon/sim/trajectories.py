@@ -187,15 +187,19 @@ def picture_centre_mm(rig: RigModel, trajectory, t_s: float) -> np.ndarray:
 
 
 def make_trajectory(name: str, layout: TagLayout | None = None, rig: RigModel | None = None, seed: int = 0):
-    """``"still"``, ``"handheld"`` or ``"robot"`` (the still rig stands where the hand-held walk
-    starts)."""
+    """``"still"``, ``"handheld"``, ``"aiming"`` or ``"robot"`` (the still rig stands where the
+    hand-held walk starts; ``"aiming"`` is the hand-held walk with the aim swung around the wall,
+    8 degrees of wobble and 300 mm of distance sway: the motion a projector self-calibration
+    needs, docs/CALIBRATION.md)."""
     if name == "handheld":
         return HandHeldTrajectory(layout, rig, seed)
+    if name == "aiming":
+        return HandHeldTrajectory(layout, rig, seed, wobble_deg=8.0, distance_sway_mm=300.0)
     if name == "robot":
         return RobotTrajectory(layout, rig, seed)
     if name == "still":
         return StillTrajectory(HandHeldTrajectory(layout, rig, seed).wall3d_from_projector3d(0.0))
-    raise ValueError(f"unknown trajectory {name!r} (still, handheld, robot)")
+    raise ValueError(f"unknown trajectory {name!r} (still, handheld, aiming, robot)")
 
 
 def constant_velocity_pose(

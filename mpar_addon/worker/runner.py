@@ -217,7 +217,7 @@ def timed_sim_spec(spec: str) -> bool:
 
 #: ``--source sim:NAME[:LATENCY_MS]``: the timed simulator on that trajectory, showing each
 #: projector frame LATENCY_MS (default 67) after its camera frame (docs/MOTION.md)
-TIMED_TRAJECTORIES = ("still", "handheld", "robot")
+TIMED_TRAJECTORIES = ("still", "handheld", "aiming", "robot")
 
 
 def timed_sim_source(spec: str, src_opts: dict[str, Any]):
