@@ -362,7 +362,12 @@ def test_client_skips_frames_instead_of_queueing(sink: HttpSink) -> None:
     try:
         hdr, _ = reader.part()
         first = int(hdr["x-frame-seq"])
-        time.sleep(1.0)  # the client falls behind by ~100 frames
+        # the client falls behind by ~100 pushed frames (waited for by count, not by the clock: on
+        # a loaded machine the pusher's thread gets fewer turns than its 100 frames/s)
+        deadline = time.monotonic() + 15.0
+        time.sleep(1.0)
+        while len(pusher.push_s) < first + 100 and time.monotonic() < deadline:
+            time.sleep(0.05)
         # Whatever the kernel's socket buffers hold is read first (a few frames); then the
         # client is back at the newest frame.  A queue would need ~100 parts to get there.
         seqs = []
