@@ -12,15 +12,16 @@ every corner within 1.5 px of the truth.  Detectors on the same frames:
 * cascade: :class:`mpar_addon.tag_detect.CascadeDetector` with the tags' predicted places as
   the hint (the truth moved by up to 2 px, as the last pose predicts them): fast pass, then the
   full-resolution search in crops around the expected tags it missed.
-* cascade, no hint: the same with nothing known (a full-resolution pass of the whole frame when
-  the fast pass finds fewer than 4 tags).
+* cascade, no hint: the same with nothing known (full-resolution crops round the tags the
+  fast pass found; the whole frame at full resolution when it found fewer than 4).
 
 False tags: ``--false-frames`` frames (640x360) of tag-free site walls (brick, concrete, rebar
 mesh, printed drawings, markers of other families, QR codes, chessboards) through the cascade
 without a hint (its most thorough search): every tag it reports is false.
 
-Speed: the full detection (cascade, no hint, all tags found by the fast pass) on 1280x720 frames
-of the loop benchmark's rig, against one cv2.warpPerspective of a 1920x1080x3 frame measured in
+Speed: the full detection as the session runs it (the fast pass, then the layout's tags placed
+by those it found, full-resolution crops round the ones it missed) on 1280x720 frames of the
+loop benchmark's rig, against one cv2.warpPerspective of a 1920x1080x3 frame measured in
 the same run.
 
     python bench/bench_tags.py                       # the figures in docs/TAGS.md
@@ -46,6 +47,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from mpar_addon.geometry import apply_homography  # noqa: E402
 from mpar_addon.registration import Detections, TagDetector  # noqa: E402
 from mpar_addon.rig import RigModel  # noqa: E402
+from mpar_addon.session import ProjectionSession, SessionConfig  # noqa: E402
 from mpar_addon.sim.rig import SimRig, default_layout, pose_facing_wall, random_pose  # noqa: E402
 from mpar_addon.sim.tag_scenes import LOOKS, SITE_KINDS, site_frame, tag_frame  # noqa: E402
 from mpar_addon.tag_detect import CascadeDetector  # noqa: E402
@@ -134,6 +136,9 @@ def speed(n: int, seed: int) -> dict:
     rng = np.random.default_rng(seed)
     frames = [cv2.cvtColor(sim.render(random_pose(rng, layout)), cv2.COLOR_BGR2GRAY) for _ in range(8)]
     det = CascadeDetector(backend="apriltag")
+    # The session's full detection: the layout's tags placed by those the fast pass found.
+    session = ProjectionSession(layout, (1920, 1080), sim.rig.camera, None, SessionConfig())
+    predict = session._layout_predictor(frames[0].shape)
     aruco = TagDetector(refine="edges")
     big = np.full((1080, 1920, 3), 128, np.uint8)
     h = np.array([[1.01, 0.02, 3.0], [0.01, 0.99, 2.0], [1e-6, 2e-6, 1.0]])
@@ -141,9 +146,9 @@ def speed(n: int, seed: int) -> dict:
     for k in range(n):  # interleaved, so that the machine's load hits all alike
         g = frames[k % len(frames)]
         t0 = time.perf_counter()
-        d = det.detect(g)
+        d = det.detect(g, predict=predict)
         t_det.append(time.perf_counter() - t0)
-        stats.append((len(d), det.stats.full_thorough))
+        stats.append((len(d), det.stats.full_thorough or det.stats.rois > 0))
         t0 = time.perf_counter()
         aruco.detect(g)
         t_aruco.append(time.perf_counter() - t0)
@@ -229,7 +234,7 @@ def main() -> None:
             f"\nspeed, 1280x720 frames of the loop bench's rig ({args.speed_frames} interleaved runs, medians):"
         )
         print(
-            f"  full detection (cascade, no hint) {s['detect']:.2f} ms ({s['tags']:.0f} tags, "
+            f"  full detection (as the session runs it) {s['detect']:.2f} ms ({s['tags']:.0f} tags, "
             f"{s['thorough']} full-resolution passes); before (aruco + edges) {s['aruco']:.2f} ms; "
             f"1920x1080x3 warpPerspective {s['warp']:.2f} ms"
         )

@@ -224,6 +224,7 @@ def _refine_once(
         grad = np.diff(vals, axis=-1)
         grad[grad <= 0.1 * grad.max(axis=-1, keepdims=True)] = 0.0
         mids = 0.5 * (offs[..., 1:] + offs[..., :-1])  # (N, 4, P-1)
+        grad = _nearest_rise(grad, mids)
         pos = np.einsum("nkmp,nkp->nkm", grad, mids) / np.maximum(grad.sum(-1), 1e-12)
     else:
         c = np.where(np.abs(contrast) < 1e-9, 1e-9, contrast)
@@ -256,6 +257,24 @@ def _refine_once(
         out = np.stack([pax + lam * uax, pay + lam * uay], axis=-1)
     ok = ok_edge & ok_edge[:, _PREV] & (np.abs(cross) > 0.2)
     return out, ok
+
+
+def _nearest_rise(grad: np.ndarray, mids: np.ndarray) -> np.ndarray:
+    """Keep, in each profile's gradient ``(N, 4, M, P-1)`` (>= 0), only the rise nearest the
+    current edge estimate (offset 0; ``mids`` ``(N, 4, P-1)`` the gradient samples' offsets).
+
+    Past a tag's quiet zone there may be another rise (a cube's or a frame's edge, a shadow's,
+    brighter paper): the centroid of all of them would pull the edge outwards.  A rise is a run
+    of positive gradient; it counts when its peak is at least a third of the profile's largest.
+    """
+    g = grad
+    pad = np.pad(g, [(0, 0)] * 3 + [(1, 1)])
+    peak = (g > 0) & (g >= pad[..., :-2]) & (g >= pad[..., 2:]) & (g >= g.max(axis=-1, keepdims=True) / 3.0)
+    dist = np.where(peak, np.abs(mids)[:, :, None, :], np.inf)
+    best = np.argmin(dist, axis=-1)[..., None]  # (N, 4, M, 1)
+    run = np.cumsum(g <= 0, axis=-1)  # samples of one run of positive gradient share a value
+    lobe = (g > 0) & (run == np.take_along_axis(run, best, axis=-1))
+    return np.where(lobe, g, 0.0)
 
 
 def _fit_lines_xy(x: np.ndarray, y: np.ndarray, valid: np.ndarray):
@@ -292,14 +311,23 @@ def verify_codes(
 ) -> np.ndarray:
     """Whether each quad really shows the tag its id says: ``(N,)`` bool.
 
-    Samples the 8 x 8 cell centres inside each quad (bilinear in the quad, enough for a tag's
-    size) and correlates them with the tag's known pattern.  The tracker uses it, since it
+    The quad's :func:`code_correlation` is at least ``min_corr``.  The tracker uses it, since it
     re-measures tags where it expects them without decoding: on a regular tag grid a jump of
     one grid step would otherwise put every tag's neighbour where the tag was expected.
     """
+    return code_correlation(linear, ids, corners) >= min_corr
+
+
+def code_correlation(linear: np.ndarray, ids: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """How well each quad shows the tag its id says: ``(N,)`` float in -1..1.
+
+    Samples the 8 x 8 cell centres inside each quad (bilinear in the quad, enough for a tag's
+    size) and correlates them with the tag's known pattern: 1 for a quad exactly on its tag,
+    lower as its corners slide off (a cell's width off on one side costs about 0.3).
+    """
     n = len(ids)
     if n == 0:
-        return np.zeros(0, bool)
+        return np.zeros(0)
     g = (np.arange(8) + 0.5) / 8.0
     u, v = np.meshgrid(g, g)  # row-major: v (down) by u (right), as the cell image
     u, v = u.reshape(-1), v.reshape(-1)
@@ -320,8 +348,7 @@ def verify_codes(
             _CODE_SETS.clear()
         _CODE_SETS[key] = (b, nb)
     a = vals - vals.mean(axis=1, keepdims=True)
-    corr = np.einsum("nk,nk->n", a, b) / np.maximum(np.sqrt(np.einsum("nk,nk->n", a, a)) * nb, 1e-12)
-    return corr >= min_corr
+    return np.einsum("nk,nk->n", a, b) / np.maximum(np.sqrt(np.einsum("nk,nk->n", a, a)) * nb, 1e-12)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -484,6 +511,8 @@ __all__ = [
     "fit_homography_robust",
     "pose_constrained_model",
     "estimate_camera_from_wall",
+    "code_correlation",
+    "verify_codes",
     "linear_lut",
     "from_cv_points",
 ]

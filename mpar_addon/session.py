@@ -249,6 +249,7 @@ class ProjectionSession:
             tuple[np.ndarray, np.ndarray]
         ] = []  # (camera_from_wall, camera_from_projector), last two
         self._layout_ids = [t.id for t in layout.tags]
+        self._layout_set = set(self._layout_ids)
         self._layout_corners_mm = layout.all_corners_mm()
         self._frames_since_detect = 0
         self.frame_index = 0
@@ -386,7 +387,9 @@ class ProjectionSession:
             stage["estimate"] = _ms(t0)
         if fit is None:  # detect (scheduled, or tracking failed)
             t0 = time.perf_counter()
-            dets = self.detector.detect(gray, expected=self._expected_tags(gray.shape))
+            dets = self.detector.detect(
+                gray, expected=self._expected_tags(gray.shape), predict=self._layout_predictor(gray.shape)
+            )
             tracked = False
             self._frames_since_detect = 0
             stage["detect"] = stage.get("detect", 0.0) + _ms(t0)
@@ -817,10 +820,32 @@ class ProjectionSession:
         resolution, where one of them was not found), or ``None`` without a pose."""
         if not self._fit_hist:
             return None
+        return self._layout_in_frame(self._fit_hist[-1][0], shape)
+
+    def _layout_predictor(self, shape: tuple[int, int]) -> Callable[[Detections], Detections | None]:
+        """For the full search: the layout tags in this frame, placed by the tags its fast pass
+        found (a plane fit to 2 or more of them; ``None`` with fewer, or when they disagree)."""
+
+        def predict(found: Detections) -> Detections | None:
+            if len({int(i) for i in found.ids if int(i) in self._layout_set}) < 2:
+                return None
+            try:
+                fit = estimate_camera_from_wall(
+                    self.layout, Detections(found.ids, self.undistort_px(found.corners)), reject_px=3.0
+                )
+            except GeometryError:
+                return None
+            if fit.count < 2 or fit.rms_px > 2.0:
+                return None
+            return self._layout_in_frame(fit.dst_from_src, shape)
+
+        return predict
+
+    def _layout_in_frame(self, camera_from_wall: np.ndarray, shape: tuple[int, int]) -> Detections:
+        """The layout tags ``camera_from_wall`` (undistorted pixels from wall mm) puts inside a
+        frame of ``shape``, as distorted pixel quads."""
         h, w = shape
-        quads = self.distort_px(
-            apply_homography(self._fit_hist[-1][0], self._layout_corners_mm).reshape(-1, 4, 2)
-        )
+        quads = self.distort_px(apply_homography(camera_from_wall, self._layout_corners_mm).reshape(-1, 4, 2))
         inside = np.all(np.isfinite(quads), axis=(1, 2)) & np.all(
             (quads[..., 0] > 0) & (quads[..., 0] < w - 1) & (quads[..., 1] > 0) & (quads[..., 1] < h - 1),
             axis=1,

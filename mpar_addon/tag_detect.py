@@ -37,13 +37,14 @@ import ctypes
 import threading
 import warnings
 import weakref
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from .errors import GeometryError
-from .registration import Detections, check_gray, linear_lut, refine_corners, verify_codes
+from .registration import Detections, check_gray, code_correlation, linear_lut, refine_corners
 from .tags import FAMILY, aruco_dictionary
 
 #: AprilTag's C code reads past a frame narrower than this (it crashes on 1..4-pixel sides);
@@ -200,7 +201,10 @@ class SearchStats:
     rois: int = 0  #: crops searched by the thorough pass
     roi_found: int = 0  #: tags the crops added
     full_thorough: bool = False  #: whether the whole frame was searched at full resolution
+    near_rois: int = 0  #: crops searched round the tags found (no hint)
+    hint: str = ""  #: where the expected tags came from: "given", "this frame" or ""
     rejected: int = 0  #: quads dropped by the code check
+    unrefined: int = 0  #: tags kept with the detector's corners (the edge fit slid off)
     noise: float = 0.0  #: the frame's estimated sensor noise (grey levels)
 
 
@@ -213,7 +217,13 @@ class CascadeDetector:
         fast_decimate / thorough_decimate: AprilTag's ``quad_decimate`` for the two passes.
         lost_min_tags: without a hint, fewer tags than this from the fast pass trigger a
             full-resolution search of the whole frame.
-        roi_budget: the thorough pass's crops may cover at most this fraction of the frame.
+        roi_budget: the thorough pass's crops round expected tags may cover at most this
+            fraction of the frame.
+        near_budget: without a hint, the crops round the tags found may cover at most this
+            fraction of the frame.
+        everywhere: without a hint, search the whole frame at full resolution (still images,
+            calibration sheets: where recall matters more than time) instead of round the tags
+            found.
         max_hamming: AprilTag detections that needed more bit corrections are dropped.
         min_corr: :func:`verify_codes`'s threshold on the refined quad.
         nthreads: AprilTag's worker threads.
@@ -227,6 +237,8 @@ class CascadeDetector:
         thorough_decimate: float = 1.0,
         lost_min_tags: int = 4,
         roi_budget: float = 0.25,
+        near_budget: float = 0.5,
+        everywhere: bool = False,
         max_hamming: int = 1,
         min_corr: float = 0.6,
         nthreads: int = 1,
@@ -247,6 +259,8 @@ class CascadeDetector:
         self.thorough_decimate = float(thorough_decimate)
         self.lost_min_tags = int(lost_min_tags)
         self.roi_budget = float(roi_budget)
+        self.near_budget = float(near_budget)
+        self.everywhere = bool(everywhere)
         self.max_hamming = int(max_hamming)
         self.min_corr = float(min_corr)
         self.lut = linear_lut(gamma)
@@ -289,12 +303,26 @@ class CascadeDetector:
 
     # -- the cascade --------------------------------------------------------------------------
 
-    def detect(self, gray: np.ndarray, expected: Detections | None = None) -> Detections:
+    def detect(
+        self,
+        gray: np.ndarray,
+        expected: Detections | None = None,
+        predict: Callable[[Detections], Detections | None] | None = None,
+    ) -> Detections:
         """Every tag36h11 tag in ``gray`` ``(H, W)`` uint8, corners refined; see the module doc.
 
         ``expected``: the tags predicted in this frame (ids and ``(M, 4, 2)`` corners, OpenCV
         pixels), e.g. from the last pose; those not found by the fast pass are searched for at
         full resolution around their predicted place.
+
+        ``predict``: a callable that, given the fast pass's tags in this frame, returns the tags
+        the layout puts in the frame (or ``None`` when it cannot tell, e.g. fewer than 4 layout
+        tags found).  Its answer, made from this very frame, replaces ``expected``: after a
+        jump the last pose's places are wrong, this frame's are not.
+
+        A tag found twice at the same place (by two passes) is reported once; two quads with
+        the same id at different places are both reported (the caller's fit decides which one,
+        if either, is the layout's tag).
         """
         check_gray(gray)
         h, w = gray.shape
@@ -318,71 +346,193 @@ class CascadeDetector:
             self._april.set_min_contrast(int(np.clip(round(NOISE_TO_CONTRAST * self.stats.noise), 12, 60)))
         ids, corners = self._search(gray, thorough=False)
         self.stats.fast = len(ids)
-        found = {int(i): c for i, c in zip(ids, corners, strict=True)}
-        extra: dict[int, np.ndarray] = {}
-        if expected is not None and len(expected):
-            extra = self._search_expected(gray, expected, found)
-        elif len(found) < self.lost_min_tags:
+        found = _Found()
+        found.add(ids, corners)
+        hint = expected
+        if predict is not None and len(found):
+            here = predict(found.detections())
+            if here is not None:
+                hint, self.stats.hint = here, "this frame"
+        if hint is not None and self.stats.hint == "" and len(hint):
+            self.stats.hint = "given"
+        if hint is not None and len(hint):
+            self._search_expected(gray, hint, found)
+        elif self.everywhere or len(found) < self.lost_min_tags:
             self.stats.full_thorough = True
-            ids2, corners2 = self._search(gray, thorough=True)
-            extra = {int(i): c for i, c in zip(ids2, corners2, strict=True) if int(i) not in found}
-        found.update(extra)
-        if not found:
+            found.add(*self._search(gray, thorough=True))
+        else:
+            self._search_near(gray, found)
+        if not len(found):
             self.note = "no tag36h11 tag in the frame"
             return Detections.empty()
-        dets = Detections(np.array(list(found), int), np.stack(list(found.values())))
+        dets = found.detections()
         linear = self.linearize(gray)
         refined = refine_corners(linear, dets.corners)
-        ok = verify_codes(linear, dets.ids, refined, self.min_corr)
+        corr = code_correlation(linear, dets.ids, refined)
+        # The edge fit assumes white paper round the dark square.  Where something else lies
+        # just past the quiet zone (a cube's edge, a frame, a shadow) it can pull an edge
+        # outwards, and the refined quad then shows the tag's pattern clearly worse than the
+        # detector's own quad: such a tag keeps the detector's corners.
+        # A refined corner half a cell or more from the detector's is one of the two measures
+        # gone wrong: there the better-correlating quad is kept.
+        corr_raw = code_correlation(linear, dets.ids, dets.corners)
+        side = np.max(np.linalg.norm(dets.corners - dets.corners[:, [1, 2, 3, 0]], axis=2), axis=1)
+        far = np.max(np.linalg.norm(refined - dets.corners, axis=2), axis=1) > 0.5 * side / 8.0
+        raw = (corr_raw >= self.min_corr) & ((corr < corr_raw - SLID_OFF_CORR) | (far & (corr < corr_raw)))
+        refined[raw] = dets.corners[raw]
+        corr = np.where(raw, corr_raw, corr)
+        ok = corr >= self.min_corr
+        self.stats.unrefined = int(raw.sum())
         self.stats.rejected = int((~ok).sum())
         if not ok.any():
             self.note = f"{len(ok)} quad(s) decoded but none shows its tag's pattern"
         return Detections(dets.ids[ok], refined[ok])
 
-    def _search_expected(
-        self, gray: np.ndarray, expected: Detections, found: dict[int, np.ndarray]
-    ) -> dict[int, np.ndarray]:
+    def _search_expected(self, gray: np.ndarray, expected: Detections, found: _Found) -> None:
+        """Full-resolution crops round the expected tags the fast pass did not find."""
         h, w = gray.shape
         quads = np.asarray(expected.corners, np.float64)
         if quads.ndim != 3 or quads.shape[1:] != (4, 2) or len(expected.ids) != len(quads):
             raise ValueError(f"expected corners must have shape (N, 4, 2) with N ids, got {quads.shape}")
+        have = found.id_set()
         missing = [
-            k for k, i in enumerate(expected.ids) if int(i) not in found and np.all(np.isfinite(quads[k]))
+            k for k, i in enumerate(expected.ids) if int(i) not in have and np.all(np.isfinite(quads[k]))
         ]
         self.stats.expected_missing = len(missing)
         if not missing:
-            return {}
+            return
         boxes = []
         for k in missing:
             q = quads[k]
             side = float(np.max(np.linalg.norm(q - q[[1, 2, 3, 0]], axis=1)))
             grow = 0.6 * side + 8.0  # the quiet zone, the prediction's error, the detector's border
-            x0, y0 = np.floor(q.min(axis=0) - grow).astype(int)
-            x1, y1 = np.ceil(q.max(axis=0) + grow).astype(int)
-            x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
-            if x1 - x0 >= MIN_SIDE_PX and y1 - y0 >= MIN_SIDE_PX:
-                boxes.append((side, (x0, y0, x1, y1)))
+            box = _box(q, grow, w, h)
+            if box is not None:
+                boxes.append((side, box))
         # Smallest first: the fast pass misses those most; what the budget leaves out is
         # searched at the next full detection.  Crops are not merged (neighbouring tags' crops
         # overlap, and their union can be most of the frame); a tag found twice is kept once.
         boxes.sort(key=lambda b: b[0])
         budget = self.roi_budget * h * w
-        extra: dict[int, np.ndarray] = {}
+        n0 = len(found)
         for _, (x0, y0, x1, y1) in boxes:
             area = (x1 - x0) * (y1 - y0)
             if area > budget:
                 continue
-            if all(int(expected.ids[k]) in extra for k in missing if _inside(quads[k], (x0, y0, x1, y1))):
+            have = found.id_set()
+            if all(int(expected.ids[k]) in have for k in missing if _inside(quads[k], (x0, y0, x1, y1))):
                 continue  # every expected tag in this crop was found in an earlier one
             budget -= area
             self.stats.rois += 1
             ids, corners = self._search(np.ascontiguousarray(gray[y0:y1, x0:x1]), thorough=True)
-            for i, c in zip(ids, corners, strict=True):
-                if int(i) not in found and int(i) not in extra:
-                    extra[int(i)] = c + np.array([x0, y0], np.float64)
-        self.stats.roi_found = len(extra)
-        return extra
+            found.add(ids, corners + np.array([x0, y0], np.float64))
+        self.stats.roi_found = len(found) - n0
 
+    def _search_near(self, gray: np.ndarray, found: _Found) -> None:
+        """Without a hint: full-resolution crops round the tags the fast pass found.
+
+        Tags come in groups (a layout's grid, the faces of a marker cube); those the fast pass
+        misses next to the ones it found are smaller or more oblique, and are read at full
+        resolution.  Each crop reaches :data:`NEAR_REACH` sides past its tag (a cube's other
+        faces, a layout's neighbours); crops are merged where that costs little
+        (:data:`MERGE_GAIN`) and cover at most ``near_budget`` of the frame, the smallest tags'
+        first.
+        """
+        h, w = gray.shape
+        dets = found.detections()
+        sides = np.max(np.linalg.norm(dets.corners - dets.corners[:, [1, 2, 3, 0]], axis=2), axis=1)
+        boxes = []
+        for q, side in sorted(zip(dets.corners, sides, strict=True), key=lambda t: t[1]):
+            box = _box(q, NEAR_REACH * side + 8.0, w, h)
+            if box is not None:
+                boxes.append(box)
+        budget = self.near_budget * h * w
+        n0 = len(found)
+        for x0, y0, x1, y1 in _merge_boxes(boxes):
+            area = (x1 - x0) * (y1 - y0)
+            if area > budget:
+                continue
+            budget -= area
+            self.stats.near_rois += 1
+            ids, corners = self._search(np.ascontiguousarray(gray[y0:y1, x0:x1]), thorough=True)
+            found.add(ids, corners + np.array([x0, y0], np.float64))
+        self.stats.roi_found = len(found) - n0
+
+
+class _Found:
+    """The tags a search has found so far: a quad with an id already found at the same place
+    (its centre within half a side of the other's) is the same tag found again."""
+
+    def __init__(self):
+        self.ids: list[int] = []
+        self.corners: list[np.ndarray] = []
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def id_set(self) -> set[int]:
+        return set(self.ids)
+
+    def add(self, ids: np.ndarray, corners: np.ndarray) -> None:
+        for i, c in zip(ids, corners, strict=True):
+            centre = c.mean(axis=0)
+            side = float(np.max(np.linalg.norm(c - c[[1, 2, 3, 0]], axis=1)))
+            if any(
+                j == int(i) and np.linalg.norm(d.mean(axis=0) - centre) < 0.5 * side
+                for j, d in zip(self.ids, self.corners, strict=True)
+            ):
+                continue
+            self.ids.append(int(i))
+            self.corners.append(np.asarray(c, np.float64))
+
+    def detections(self) -> Detections:
+        if not self.ids:
+            return Detections.empty()
+        return Detections(np.array(self.ids, int), np.stack(self.corners))
+
+
+def _box(quad: np.ndarray, grow: float, w: int, h: int) -> tuple[int, int, int, int] | None:
+    """The crop round ``quad`` grown by ``grow`` px, clipped to the frame; ``None`` when too small."""
+    x0, y0 = np.floor(quad.min(axis=0) - grow).astype(int)
+    x1, y1 = np.ceil(quad.max(axis=0) + grow).astype(int)
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    if x1 - x0 >= MIN_SIDE_PX and y1 - y0 >= MIN_SIDE_PX:
+        return int(x0), int(y0), int(x1), int(y1)
+    return None
+
+
+def _merge_boxes(boxes: list[tuple[int, int, int, int]]) -> list[tuple[int, int, int, int]]:
+    """Boxes merged into their bounding box wherever that is no larger than the two apart
+    (overlapping crops would search their overlap twice), until no such pair is left."""
+    out = list(boxes)
+    merged = True
+    while merged:
+        merged = False
+        for a in range(len(out)):
+            for b in range(a + 1, len(out)):
+                p, q = out[a], out[b]
+                u = (min(p[0], q[0]), min(p[1], q[1]), max(p[2], q[2]), max(p[3], q[3]))
+                if _area(u) <= MERGE_GAIN * (_area(p) + _area(q)):
+                    out[a] = u
+                    out.pop(b)
+                    merged = True
+                    break
+            if merged:
+                break
+    return out
+
+
+def _area(b: tuple[int, int, int, int]) -> int:
+    return (b[2] - b[0]) * (b[3] - b[1])
+
+
+#: Two crops are searched as one when their bounding box is at most this times their areas' sum.
+MERGE_GAIN = 1.3
+#: Without a hint, the crops round found tags reach this many of the tag's sides out.
+NEAR_REACH = 1.5
+#: A refined quad whose code correlation is this much below the detector's own quad's slid off
+#: its tag (:meth:`CascadeDetector.detect`).
+SLID_OFF_CORR = 0.05
 
 #: AprilTag's ``min_white_black_diff`` per grey level of noise (:meth:`AprilTagBackend.set_min_contrast`)
 NOISE_TO_CONTRAST = 6.0

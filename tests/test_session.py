@@ -434,3 +434,28 @@ def test_scene_file_with_a_bad_latency_names_the_file_and_the_key(tmp_path):
     doc["session"]["display_latency_s"] = 0.08
     p.write_text(json.dumps(doc))
     assert load_scene(p).session_config().display_latency_s == 0.08
+
+
+def test_first_frame_reads_far_tags_where_the_tags_found_place_the_layout():
+    # 8 m from a 5 x 5 grid of 150 mm tags: the fast pass reads the nearer half; the layout,
+    # placed by those, says where the others are, and the full-resolution crops read them,
+    # on the very first frame (no earlier pose).
+    import cv2
+
+    from mpar_addon.rig import RigModel
+    from mpar_addon.sim.rig import pose_facing_wall
+    from mpar_addon.tag_detect import CascadeDetector, apriltag_available
+    from mpar_addon.tags import TagLayout
+
+    if not apriltag_available():
+        pytest.skip("pupil-apriltags is not installed")
+    layout = TagLayout.grid(cols=5, rows=5, pitch_mm=600.0, size_mm=150.0, origin_mm=(-1200.0, -1200.0))
+    rig = RigModel.default()
+    sim = SimRig(layout, rig, seed=3)
+    frame = sim.render(pose_facing_wall([0.0, 0.0, 8000.0], 0.0, 0.0, 1.0))
+    fast = CascadeDetector(near_budget=0.0).detect(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY))
+    session = ProjectionSession(layout, (1920, 1080), rig.camera, None, SessionConfig())
+    session.step(frame, timestamp_s=0.0)
+    stats = session.detector.stats
+    assert stats.hint == "this frame" and stats.rois >= 1 and not stats.full_thorough
+    assert len(fast) <= 15 and len(session.last_detections) >= len(fast) + 8

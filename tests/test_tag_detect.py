@@ -73,7 +73,7 @@ def test_cascade_refines_corners_to_a_small_fraction_of_a_pixel():
 def test_expected_tags_missed_by_the_fast_pass_are_found_in_their_crops():
     rng = np.random.default_rng(4)
     f = tag_frame(rng, 18, 30, LOOKS["nominal"])  # too small for the half-resolution pass
-    fast = CascadeDetector(lost_min_tags=0).detect(f.gray)
+    fast = CascadeDetector(lost_min_tags=0, near_budget=0.0).detect(f.gray)  # the fast pass alone
     hint = Detections(f.ids, f.corners + rng.uniform(-2, 2, f.corners.shape))
     det = CascadeDetector()
     d = det.detect(f.gray, expected=hint)
@@ -85,6 +85,24 @@ def test_expected_tags_missed_by_the_fast_pass_are_found_in_their_crops():
     det2 = CascadeDetector(lost_min_tags=len(f.ids))
     d2 = det2.detect(f.gray)
     assert det2.stats.full_thorough and set(d2.ids.tolist()) == set(f.ids.tolist())
+
+
+@needs_apriltag
+def test_two_tags_with_one_id_are_both_reported_and_one_found_twice_once():
+    f = _frame(seed=6, size=60, angle=10)
+    gray = f.gray.copy()
+    # a copy of the first tag, 150 px to the right of the frame's tags (same id, other place)
+    q = f.corners[0]
+    x0, y0 = np.floor(q.min(axis=0) - 12).astype(int)
+    x1, y1 = np.ceil(q.max(axis=0) + 12).astype(int)
+    shift = int(f.corners[:, :, 0].max() - x0) + 40
+    gray[y0:y1, x0 + shift : x1 + shift] = f.gray[y0:y1, x0:x1]
+    det = CascadeDetector(everywhere=True)  # the fast pass and the whole frame both find them
+    d = det.detect(gray)
+    same = d.corners[d.ids == f.ids[0]]
+    assert len(same) == 2
+    np.testing.assert_allclose(np.sort(same[:, 0, 0]), np.sort([q[0, 0], q[0, 0] + shift]), atol=0.5)
+    assert len(d) == len(f.ids) + 1
 
 
 def test_expected_hint_shape_is_checked():

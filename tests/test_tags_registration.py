@@ -179,3 +179,28 @@ def test_huge_layout_values_are_refused(tag):
 
     with pytest.raises(ConfigError):
         TagLayout.from_dict({"family": "tag36h11", "tags": [tag]})
+
+
+def test_edge_fit_keeps_to_the_tag_edge_when_another_edge_lies_past_the_quiet_zone():
+    # A dark square (the tag's 8 cells of 5 px) on a grey quiet zone one cell wide, and past
+    # it a brighter strip (a marker cube's edge, a frame): the fit must find the square's edge,
+    # not the brighter one, from a detector's corners up to 1 px off.  Rendered at 8x and
+    # area-averaged, in linear light, blur 0.8 px.
+    import cv2
+
+    from mpar_addon.registration import refine_corners
+
+    s, cell, x0, y0, n = 8, 5.0, 40.0, 36.0, 120
+    big = np.full((n * s, n * s), 0.9, np.float32)
+    qz = np.array([[x0 - cell, y0 - cell], [x0 + 9 * cell, y0 + 9 * cell]]) * s
+    big[int(qz[0, 1]) : int(qz[1, 1]), int(qz[0, 0]) : int(qz[1, 0])] = 0.35  # grey margin
+    sq = np.array([[x0, y0], [x0 + 8 * cell, y0 + 8 * cell]]) * s
+    big[int(sq[0, 1]) : int(sq[1, 1]), int(sq[0, 0]) : int(sq[1, 0])] = 0.03  # the dark square
+    img = cv2.GaussianBlur(cv2.resize(big, (n, n), interpolation=cv2.INTER_AREA), (0, 0), 0.8)
+    side = 8 * cell
+    # OpenCV pixel centres at integers: pixel i covers [i - 0.5, i + 0.5)
+    truth = np.array([[x0, y0], [x0 + side, y0], [x0 + side, y0 + side], [x0, y0 + side]]) - 0.5
+    rng = np.random.default_rng(1)
+    start = truth + rng.uniform(-1.0, 1.0, (10, 4, 2))
+    got = refine_corners(img, start)
+    assert np.abs(got - truth).max() < 0.1
