@@ -147,12 +147,19 @@ def render_board(
 def board_correspondences(
     layout: TagLayout, ids: np.ndarray, corners_px: np.ndarray, name: str = ""
 ) -> ViewCorrespondences:
-    """Match detected tags (``ids`` ``(N,)``, ``corners_px`` ``(N, 4, 2)``) with the board layout."""
+    """Match detected tags (``ids`` ``(N,)``, ``corners_px`` ``(N, 4, 2)``) with the board layout.
+
+    An id found at two places in one view (a second print of a tag in the picture) is left out
+    of that view: which of the two is the board's cannot be told."""
     by_id = layout.by_id
+    ids = np.asarray(ids).reshape(-1)
+    seen, twice = set(), set()
+    for i in ids.tolist():
+        (twice if i in seen else seen).add(int(i))
     obj, img, used = [], [], []
-    for i, c in zip(np.asarray(ids).reshape(-1), np.asarray(corners_px).reshape(-1, 4, 2), strict=True):
+    for i, c in zip(ids, np.asarray(corners_px).reshape(-1, 4, 2), strict=True):
         t = by_id.get(int(i))
-        if t is None:
+        if t is None or int(i) in twice:
             continue
         obj.append(np.hstack([t.corners_mm(), np.zeros((4, 1))]))
         img.append(c)
@@ -163,9 +170,16 @@ def board_correspondences(
 
 
 def _detect(gray: np.ndarray, gamma: float) -> tuple[np.ndarray, np.ndarray]:
-    from .registration import TagDetector  # edge-refined corners, as the session measures them
+    """The board's tags in one still image: AprilTag 3 over the whole frame at full resolution
+    (a board seen far or tilted has small, oblique tags), corners edge-refined as the session
+    measures them."""
+    from .tag_detect import CascadeDetector
 
-    dets = TagDetector(gamma=gamma, refine="edges").detect(gray)
+    det = CascadeDetector(gamma=gamma, everywhere=True)
+    try:
+        dets = det.detect(gray)
+    finally:
+        det.close()
     return dets.ids, dets.corners
 
 

@@ -153,3 +153,13 @@ def test_calibrate_images_mixed_sizes(views, tmp_path):
     cv2.imwrite(str(tmp_path / "b.png"), views[1][:600])
     with pytest.raises(ConfigError, match="one camera mode"):
         calibrate_images([tmp_path / "a.png", tmp_path / "b.png"], BOARD)
+
+
+def test_a_tag_found_twice_in_one_view_is_left_out_of_it():
+    img, _ = render_board(BOARD, 4.0)
+    d = TagDetector(refine="edges", gamma=1.0).detect(img)
+    ids = np.concatenate([d.ids, d.ids[:1]])
+    corners = np.concatenate([d.corners, d.corners[:1] + 200.0])
+    corr = board_correspondences(BOARD, ids, corners)
+    assert int(d.ids[0]) not in corr.tag_ids and len(corr.tag_ids) == len(d.ids) - 1
+    assert len(corr.image_px) == 4 * (len(d.ids) - 1)
