@@ -283,12 +283,21 @@ class CascadeDetector:
 
     # -- one pass ---------------------------------------------------------------------------------
 
-    def _search(self, img: np.ndarray, thorough: bool) -> tuple[np.ndarray, np.ndarray]:
-        """``ids`` and OpenCV-convention ``corners`` found in ``img`` by one pass."""
+    def _search(self, img: np.ndarray, thorough: bool, enlarge: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """``ids`` and OpenCV-convention ``corners`` found in ``img`` by one pass.
+
+        ``enlarge`` (thorough pass, AprilTag): the image is enlarged this many times (bicubic)
+        before the search, for tags whose cells are 2 px or less across.
+        """
         if self._april is not None:
-            ids, corners, ham, _ = self._april.detect(
-                img, self.thorough_decimate if thorough else self.fast_decimate
-            )
+            if enlarge > 1:
+                big = cv2.resize(img, None, fx=enlarge, fy=enlarge, interpolation=cv2.INTER_CUBIC)
+                ids, corners, ham, _ = self._april.detect(big, 1.0)
+                corners = (corners + 0.5) / enlarge - 0.5  # enlarged pixel x' covers (x' + 0.5) / s - 0.5
+            else:
+                ids, corners, ham, _ = self._april.detect(
+                    img, self.thorough_decimate if thorough else self.fast_decimate
+                )
             keep = ham <= self.max_hamming
             return ids[keep], corners[keep]
         scale = 2 if thorough else 1
@@ -404,28 +413,37 @@ class CascadeDetector:
         boxes = []
         for k in missing:
             q = quads[k]
-            side = float(np.max(np.linalg.norm(q - q[[1, 2, 3, 0]], axis=1)))
+            sides = np.linalg.norm(q - q[[1, 2, 3, 0]], axis=1)
+            side = float(np.max(sides))
             grow = 0.6 * side + 8.0  # the quiet zone, the prediction's error, the detector's border
             box = _box(q, grow, w, h)
             if box is not None:
-                boxes.append((side, box))
+                # AprilTag needs about 2 px per cell; a tag narrower than ENLARGE_BELOW_PX on its
+                # short side that the crop does not show is searched in it enlarged 2x.
+                enlarge = 2 if self._april is not None and float(np.min(sides)) < ENLARGE_BELOW_PX else 1
+                boxes.append((side, box, enlarge))
         # Smallest first: the fast pass misses those most; what the budget leaves out is
         # searched at the next full detection.  Crops are not merged (neighbouring tags' crops
         # overlap, and their union can be most of the frame); a tag found twice is kept once.
+        # Only the layout's tags count in a crop: it is searched for them.
         boxes.sort(key=lambda b: b[0])
         budget = self.roi_budget * h * w
+        wanted = {int(i) for i in expected.ids}
         n0 = len(found)
-        for _, (x0, y0, x1, y1) in boxes:
-            area = (x1 - x0) * (y1 - y0)
-            if area > budget:
-                continue
-            have = found.id_set()
-            if all(int(expected.ids[k]) in have for k in missing if _inside(quads[k], (x0, y0, x1, y1))):
-                continue  # every expected tag in this crop was found in an earlier one
-            budget -= area
-            self.stats.rois += 1
-            ids, corners = self._search(np.ascontiguousarray(gray[y0:y1, x0:x1]), thorough=True)
-            found.add(ids, corners + np.array([x0, y0], np.float64))
+        for _, (x0, y0, x1, y1), enlarge in boxes:
+            crop = np.ascontiguousarray(gray[y0:y1, x0:x1])
+            for scale in (1, 2) if enlarge > 1 else (1,):  # enlarged only where 1x missed it
+                area = (x1 - x0) * (y1 - y0) * scale * scale
+                have = found.id_set()
+                if area > budget or all(
+                    int(expected.ids[k]) in have for k in missing if _inside(quads[k], (x0, y0, x1, y1))
+                ):
+                    break  # over budget, or every expected tag in this crop is found
+                budget -= area
+                self.stats.rois += 1
+                ids, corners = self._search(crop, thorough=True, enlarge=scale)
+                mine = np.array([int(i) in wanted for i in ids], bool)
+                found.add(ids[mine], corners[mine] + np.array([x0, y0], np.float64))
         self.stats.roi_found = len(found) - n0
 
     def _search_near(self, gray: np.ndarray, found: _Found) -> None:
@@ -528,6 +546,8 @@ def _area(b: tuple[int, int, int, int]) -> int:
 
 #: Two crops are searched as one when their bounding box is at most this times their areas' sum.
 MERGE_GAIN = 1.3
+#: Expected tags narrower than this on their short side (px) are searched in crops enlarged 2x.
+ENLARGE_BELOW_PX = 40.0
 #: Without a hint, the crops round found tags reach this many of the tag's sides out.
 NEAR_REACH = 1.5
 #: A refined quad whose code correlation is this much below the detector's own quad's slid off

@@ -105,6 +105,28 @@ def test_two_tags_with_one_id_are_both_reported_and_one_found_twice_once():
     assert len(d) == len(f.ids) + 1
 
 
+@needs_apriltag
+def test_expected_tags_too_narrow_for_full_resolution_are_read_enlarged(monkeypatch):
+    # 20 px tags turned 45 deg: about 14 px on their short side, under 2 px per cell
+    import mpar_addon.tag_detect as td
+
+    rng = np.random.default_rng(100)
+    f = tag_frame(rng, 20, 45, LOOKS["nominal"])
+    hint = Detections(f.ids, f.corners + rng.uniform(-1, 1, f.corners.shape))
+
+    def within(d):
+        got = d.by_id()
+        return sum(
+            1 for i, c in zip(f.ids, f.corners, strict=True) if i in got and np.abs(got[i] - c).max() < 1.0
+        )
+
+    det = CascadeDetector()
+    enlarged = within(det.detect(f.gray, expected=hint))
+    monkeypatch.setattr(td, "ENLARGE_BELOW_PX", 0.0)
+    plain = within(det.detect(f.gray, expected=hint))
+    assert enlarged == len(f.ids) and plain <= len(f.ids) - 2
+
+
 def test_expected_hint_shape_is_checked():
     det = CascadeDetector(backend="aruco" if not apriltag_available() else "apriltag")
     f = _frame(seed=5, size=20)
