@@ -172,16 +172,19 @@ def range_sweep(seeds: int) -> dict:
     (600 mm apart) from ``d`` m away from its centre, ``angle`` off its normal (turned about the
     vertical, looking at the centre); the wall registers when at
     least 4 tags are found with every corner within 1.5 px of the truth.  Before: the aruco
-    detector + edge refinement MPAR used; after: the cascade without a hint (the first frame)
-    and with the last pose's prediction (every later full detection).
+    detector + edge refinement MPAR used; after: the cascade as the session's first frame runs
+    it (the layout placed by the tags the fast pass found) and with the last pose's prediction
+    (every later full detection).
     """
     layout = TagLayout.grid(cols=5, rows=5, pitch_mm=600.0, size_mm=150.0, origin_mm=(-1200.0, -1200.0))
     rig = RigModel.default()
     dets = {
         "before (aruco + edges)": TagDetector(refine="edges"),
-        "cascade, no hint": CascadeDetector(backend="apriltag"),
+        "cascade, first frame": CascadeDetector(backend="apriltag"),
         "cascade": CascadeDetector(backend="apriltag"),
     }
+    # the session's first frame: the layout placed by the tags the fast pass found
+    session = ProjectionSession(layout, (1920, 1080), rig.camera, None, SessionConfig())
     reach = {(n, a): [] for n in dets for a in RANGE_ANGLES}
     for seed in range(seeds):
         sim = SimRig(layout, rig, seed=seed)
@@ -201,7 +204,12 @@ def range_sweep(seeds: int) -> dict:
                 vis = np.all((corners[..., 0] > 1) & (corners[..., 0] < w - 2) & (corners[..., 1] > 1) & (corners[..., 1] < h - 2), axis=1)  # fmt: skip
                 hint = Detections(ids[vis], corners[vis] + rng.uniform(-1, 1, corners[vis].shape))
                 for name, det in dets.items():
-                    d = det.detect(gray, expected=hint) if name == "cascade" else det.detect(gray)
+                    if name == "cascade":
+                        d = det.detect(gray, expected=hint)
+                    elif name == "cascade, first frame":
+                        d = det.detect(gray, predict=session._layout_predictor(gray.shape))
+                    else:
+                        d = det.detect(gray)
                     found, _ = score(d, ids[vis], corners[vis])
                     if found.sum() >= 4:
                         best[name] = float(d_m)
@@ -249,7 +257,7 @@ def main() -> None:
             f"(1280x720, 75 deg camera), min / median / max over {args.range_seeds} seeds:"
         )
         print("  " + " " * 24 + "".join(f"{a:>14d}°" for a in RANGE_ANGLES))
-        for name in ("before (aruco + edges)", "cascade, no hint", "cascade"):
+        for name in ("before (aruco + edges)", "cascade, first frame", "cascade"):
             cells = []
             for a in RANGE_ANGLES:
                 v = reach[(name, a)]
