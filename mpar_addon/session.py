@@ -249,7 +249,12 @@ class ProjectionSession:
             tuple[np.ndarray, np.ndarray]
         ] = []  # (camera_from_wall, camera_from_projector), last two
         self._layout_ids = [t.id for t in layout.tags]
-        self._layout_set = set(self._layout_ids)
+        #: the main wall's layout tags' corners (4, 2) mm by id, for placing the layout in a frame
+        self._wall_corners_mm = {
+            t.id: c
+            for t, c in zip(layout.tags, layout.all_corners_mm().reshape(-1, 4, 2), strict=True)
+            if not t.surface
+        }
         self._layout_corners_mm = layout.all_corners_mm()
         self._frames_since_detect = 0
         self.frame_index = 0
@@ -827,17 +832,16 @@ class ProjectionSession:
         found (a plane fit to 2 or more of them; ``None`` with fewer, or when they disagree)."""
 
         def predict(found: Detections) -> Detections | None:
-            if len({int(i) for i in found.ids if int(i) in self._layout_set}) < 2:
+            ids = [int(i) for i in found.ids]
+            use = [k for k, i in enumerate(ids) if i in self._wall_corners_mm and ids.count(i) == 1]
+            if len(use) < 2:
                 return None
-            try:
-                fit = estimate_camera_from_wall(
-                    self.layout, Detections(found.ids, self.undistort_px(found.corners)), reject_px=3.0
-                )
-            except GeometryError:
-                return None
-            if fit.count < 2 or fit.rms_px > 2.0:
-                return None
-            return self._layout_in_frame(fit.dst_from_src, shape)
+            src = np.vstack([self._wall_corners_mm[ids[k]] for k in use]).astype(np.float64)
+            dst = self.undistort_px(found.corners[use]).reshape(-1, 2)
+            camera_from_wall, inl = cv2.findHomography(src, dst, cv2.RANSAC, 3.0)
+            if camera_from_wall is None or int(inl.sum()) < 8:
+                return None  # fewer than two tags' worth agree
+            return self._layout_in_frame(camera_from_wall, shape)
 
         return predict
 

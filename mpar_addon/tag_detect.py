@@ -560,8 +560,8 @@ NOISE_TO_CONTRAST = 6.0
 
 def noise_sigma(gray: np.ndarray) -> float:
     """The frame's sensor noise, grey levels: from the differences of horizontal neighbours on
-    every 8th row, edges trimmed (a neighbour difference of pure noise has sigma * sqrt(2))."""
-    rows = gray[::8].astype(np.int16)
+    every 16th row, edges trimmed (a neighbour difference of pure noise has sigma * sqrt(2))."""
+    rows = gray[::16].astype(np.int16)
     d = np.abs(np.diff(rows, axis=1)).astype(np.float32).reshape(-1)
     if d.size == 0:
         return 0.0
