@@ -127,6 +127,7 @@ def refine_corners(
     return_ok: bool = False,
     coarse_first: bool = True,
     settle_px: float = 0.0,
+    clipped: bool = True,
 ):
     """Re-measure dark squares' corners by fitting lines to their four outer edges.
 
@@ -139,6 +140,8 @@ def refine_corners(
             ``False`` when the initial corners are already close (tracking predictions).
         settle_px: after the first pass, only quads whose corners still moved more than this are
             measured again (0: every quad every pass).
+        clipped: re-measure the edges whose white side is clipped at full scale by the clipped
+            blurred-step fit (:func:`_refine_clipped`); the area method puts them inward.
 
     Returns:
         ``(N, 4, 2)`` float64 refined corners (and with ``return_ok`` an ``(N, 4)`` bool mask of
@@ -162,6 +165,8 @@ def refine_corners(
             active = active[~(moved <= settle_px)]
             if len(active) == 0:
                 break
+    if clipped:
+        cur[ok_all.all(axis=1)] = _refine_clipped(linear, cur[ok_all.all(axis=1)])
     # A corner that wandered off, or whose edges could not be measured in the last pass, keeps
     # the detector's value.
     keep = ok_all & (np.linalg.norm(cur - c0, axis=2) <= max_shift_px)
@@ -256,6 +261,170 @@ def _refine_once(
         out = np.stack([pax + lam * uax, pay + lam * uay], axis=-1)
     ok = ok_edge & ok_edge[:, _PREV] & (np.abs(cross) > 0.2)
     return out, ok
+
+
+# Clipped edges.  Where the paper is brighter than the camera's full scale, the blurred step
+# from ink to paper is cut off at full scale: the area method (and any threshold) then sees a
+# narrower, earlier rise and puts the edge up to ~1 px inward, so a tag's corners move 1-2 px.
+# The edge is still where the *unclipped* blurred step crosses half-way from ink to paper; the
+# part of the rise below full scale, with the step's height known from the ink's level times the
+# print's contrast, fixes it.
+
+#: Linear value of the camera's full scale (8-bit 255 through :func:`linear_lut`).
+FULL_SCALE = 1.0 - 1e-4
+#: An edge is clipped when at least this share of the pixels 1.5-3 px outside it is at full scale.
+CLIP_SHARE = 0.3
+#: Paper-white over ink-black reflectance of a printed tag (laser or inkjet black on white
+#: paper: 15-25); the height of the unclipped step is the ink's level times this minus one.
+PRINT_CONTRAST = 17.0
+#: The clipped fit needs this many pixels of clean black inside the edge: cells narrower than
+#: this across the edge (small or oblique tags) keep the area method's edge.
+CLIP_MIN_CELL_PX = 3.5
+_CLIP_SIGMAS = (0.55, 0.75, 1.0, 1.35, 1.8)  # blur candidates, px (with the pixel's box)
+_CLIP_OFFS = np.arange(-3.0, 3.0 + 1e-9, 0.5)  # samples from the current edge, outward, px
+_CLIP_COARSE = np.arange(-1.0, 3.0 + 1e-9, 0.25)  # candidate edge offsets, px outward
+_CLIP_FINE = np.arange(-0.25, 0.25 + 1e-9, 0.05)  # around the coarse best
+_CLIP_M = 8  # profiles per edge, two halves of 4
+_CLIP_T = np.linspace(0.12, 0.88, _CLIP_M)
+_PHI_STEP = 1.0 / 64.0
+_PHI_Z = np.arange(-8.0, 8.0 + 1e-9, _PHI_STEP)
+
+
+def _norm_cdf(x: np.ndarray) -> np.ndarray:
+    """The standard normal CDF (Abramowitz & Stegun 7.1.26, |error| < 1.5e-7; no scipy)."""
+    z = np.abs(x) * (1.0 / np.sqrt(2.0))
+    t = 1.0 / (1.0 + 0.3275911 * z)
+    poly = ((((1.061405429 * t - 1.453152027) * t + 1.421413741) * t - 0.284496736) * t + 0.254829592) * t
+    return 0.5 * (1.0 + np.sign(x) * (1.0 - poly * np.exp(-z * z)))
+
+
+_PHI_TABLE = _norm_cdf(_PHI_Z).astype(np.float32)
+
+
+def _clip_fit(
+    dd: np.ndarray, v: np.ndarray, win: np.ndarray, below: np.ndarray, top: np.ndarray,
+    grid: np.ndarray, sigma: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Cost of the clipped-step model per candidate edge offset.
+
+    ``dd``, ``v``, ``win``, ``below``: ``(K, 4, 2, S)`` sample distances (px, outward), linear
+    values, window and below-the-plateau masks; ``top`` ``(K, 4, 2)`` the plateau; ``grid``
+    ``(K, 4, 2, G)`` candidate offsets; ``sigma`` ``(K, 1, 1, 1, 1)`` blur.  Returns the cost
+    ``(K, 4, 2, G)`` and nothing else worth keeping (the fitted ink level, for tests).
+    """
+    z = (dd[..., None, :] - grid[..., None]) / sigma  # (K, 4, 2, G, S)
+    idx = np.clip(np.rint(z * (1.0 / _PHI_STEP)).astype(np.int32) + (len(_PHI_Z) // 2), 0, len(_PHI_Z) - 1)
+    basis = 1.0 + (PRINT_CONTRAST - 1.0) * _PHI_TABLE[idx]
+    vg = v[..., None, :]
+    fit = below[..., None, :].astype(np.float32)
+    limit = 0.97 * top[..., None, None]
+    ink = None
+    for _ in range(2):  # ink level by least squares over the samples the model puts below the plateau
+        ink = (fit * vg * basis).sum(-1) / np.maximum((fit * basis * basis).sum(-1), 1e-12)
+        fit = fit * (ink[..., None] * basis < limit)
+    model = np.minimum(ink[..., None] * basis, top[..., None, None])
+    r = np.where(win[..., None, :], vg - model, np.float32(0.0))
+    return (r * r).sum(-1), ink
+
+
+def _refine_clipped(linear: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """Re-measure the quads' clipped edges: ``(N, 4, 2)`` corners in, the same shape out.
+
+    Each clipped edge is sampled at the pixels themselves (nearest pixel, distance of the pixel
+    centre to the edge: interpolating between clipped pixels would bend the rise), in two halves
+    of 4 profiles.  Per half, the model ``min(plateau, b (1 + (c - 1) Phi((d - s) / sigma)))``
+    (ink level ``b`` fitted, print contrast ``c`` = :data:`PRINT_CONTRAST`, the step at ``s``)
+    is fitted over a grid of ``s``, coarse then fine; ``sigma`` (the blur with the pixel's box)
+    is chosen per quad from :data:`_CLIP_SIGMAS` by the coarse fit.  An edge whose halves
+    disagree by more than 0.6 px, or that the fit puts at the grid's ends, keeps its line;
+    unclipped edges keep theirs too.
+    """
+    n = corners.shape[0]
+    if n == 0:
+        return corners
+    edge = corners[:, _NEXT] - corners
+    length = np.sqrt(edge[..., 0] ** 2 + edge[..., 1] ** 2)  # (N, 4)
+    d = edge / np.maximum(length, 1e-9)[..., None]
+    nx, ny = d[..., 1], -d[..., 0]
+    out = corners + 0.5 * edge - corners.mean(axis=1, keepdims=True)
+    sign = np.where(nx * out[..., 0] + ny * out[..., 1] < 0, -1.0, 1.0)
+    nx, ny = nx * sign, ny * sign
+    across = np.minimum(length[:, _NEXT], length[:, _PREV]) / 8.0  # the border's width, px
+    reach_in = np.clip(across - 2.5, 0.5, 3.0)  # clean black: the border minus shift and blur
+    bx = corners[..., 0, None] + _CLIP_T * edge[..., 0, None]  # (N, 4, M)
+    by = corners[..., 1, None] + _CLIP_T * edge[..., 1, None]
+    px = np.rint(bx[..., None] + _CLIP_OFFS * nx[..., None, None])  # (N, 4, M, P) pixel centres
+    py = np.rint(by[..., None] + _CLIP_OFFS * ny[..., None, None])
+    p = len(_CLIP_OFFS)
+    vals = cv2.remap(
+        linear, px.reshape(-1, p).astype(np.float32), py.reshape(-1, p).astype(np.float32),
+        cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE,
+    ).reshape(px.shape)  # fmt: skip
+    dist = (px - bx[..., None]) * nx[..., None, None] + (py - by[..., None]) * ny[..., None, None]
+    white = dist >= 1.5
+    share = ((vals >= FULL_SCALE) & white).sum(axis=(-1, -2)) / np.maximum(white.sum(axis=(-1, -2)), 1)
+    clip_edge = (share >= CLIP_SHARE) & (across >= CLIP_MIN_CELL_PX)  # (N, 4)
+    sel = np.nonzero(clip_edge.any(axis=1))[0]
+    if len(sel) == 0:
+        return corners
+    h = _CLIP_M // 2
+    k = len(sel)
+    clip_sel = clip_edge[sel]
+    v = vals[sel].reshape(k, 4, 2, h * p)
+    dd = dist[sel].reshape(k, 4, 2, h * p).astype(np.float32)
+    win = (dd >= -reach_in[sel][..., None, None]) & (dd <= 3.0)
+    on_white = dd >= 1.5
+    top = (v * on_white).sum(-1) / np.maximum(on_white.sum(-1), 1)  # (K, 4, 2) the plateau
+    below = win & (v < 0.97 * top[..., None])  # on the rise or the black, not the plateau
+    # the blur, per quad, on the coarse grid
+    coarse = np.broadcast_to(_CLIP_COARSE.astype(np.float32), (k, 4, 2, len(_CLIP_COARSE)))
+    best = np.full(k, np.inf)
+    sigma = np.zeros(k, np.float32)
+    centre = np.zeros((k, 4, 2), np.float32)
+    for sg in _CLIP_SIGMAS:
+        cost, _ = _clip_fit(dd, v, win, below, top, coarse, np.float32(sg))
+        j = np.argmin(cost, axis=-1)
+        at_best = np.take_along_axis(cost, j[..., None], -1)[..., 0]
+        total = np.where(clip_sel, at_best, 0.0).sum(axis=(1, 2))
+        better = total < best
+        best = np.where(better, total, best)
+        sigma = np.where(better, np.float32(sg), sigma)
+        centre = np.where(better[:, None, None], _CLIP_COARSE[j], centre)
+    fine = (centre[..., None] + _CLIP_FINE).astype(np.float32)  # (K, 4, 2, F)
+    cost, _ = _clip_fit(dd, v, win, below, top, fine, sigma[:, None, None, None, None])
+    g = fine.shape[-1]
+    j = np.clip(np.argmin(cost, axis=-1), 1, g - 2)
+    c0 = np.take_along_axis(cost, (j - 1)[..., None], -1)[..., 0]
+    c1 = np.take_along_axis(cost, j[..., None], -1)[..., 0]
+    c2 = np.take_along_axis(cost, (j + 1)[..., None], -1)[..., 0]
+    curv = c0 - 2.0 * c1 + c2
+    frac = np.where(curv > 1e-15, 0.5 * (c0 - c2) / np.maximum(curv, 1e-15), 0.0)
+    step = _CLIP_FINE[1] - _CLIP_FINE[0]
+    pos = (np.take_along_axis(fine, j[..., None], -1)[..., 0] + np.clip(frac, -1.0, 1.0) * step).astype(
+        np.float64
+    )
+    good = np.all((pos > -0.5) & (pos < 2.5), axis=-1) & (np.abs(pos[..., 0] - pos[..., 1]) <= 0.6)
+    use = clip_sel & good
+    pos = np.where(use[..., None], pos, 0.0)
+    # each edge's line through its two halves' points; corner k = edges k-1 and k crossed
+    c = corners[sel]
+    e = edge[sel]
+    tm = np.array([_CLIP_T[:h].mean(), _CLIP_T[h:].mean()])
+    qx = c[..., 0, None] + tm * e[..., 0, None] + pos * nx[sel][..., None]  # (K, 4, 2)
+    qy = c[..., 1, None] + tm * e[..., 1, None] + pos * ny[sel][..., None]
+    p0x, p0y = qx.mean(-1), qy.mean(-1)
+    ux, uy = qx[..., 1] - qx[..., 0], qy[..., 1] - qy[..., 0]
+    norm = np.maximum(np.sqrt(ux * ux + uy * uy), 1e-12)
+    ux, uy = ux / norm, uy / norm
+    pax, pay, uax, uay = p0x[:, _PREV], p0y[:, _PREV], ux[:, _PREV], uy[:, _PREV]
+    cross = uax * uy - uay * ux
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = ((p0x - pax) * uy - (p0y - pay) * ux) / cross
+        new = np.stack([pax + lam * uax, pay + lam * uay], axis=-1)
+    ok = (use | use[:, _PREV]) & np.all(np.isfinite(new), axis=-1) & (np.abs(cross) > 0.2)
+    res = corners.copy()
+    res[sel] = np.where(ok[..., None], new, c)
+    return res
 
 
 def _fit_lines_xy(x: np.ndarray, y: np.ndarray, valid: np.ndarray):

@@ -12,6 +12,7 @@ from mpar_addon.registration import (
     refine_corners,
 )
 from mpar_addon.sim.rig import SimRig, default_layout, random_pose
+from mpar_addon.sim.tag_scenes import LOOKS, Look, tag_frame
 from mpar_addon.tags import Tag, TagLayout, load_layout, tag_image
 
 
@@ -117,6 +118,59 @@ def test_refine_corners_shapes_and_empty():
     c = np.array([[[10, 10], [30, 10], [30, 30], [10, 30.0]]])
     out, ok = refine_corners(lin, c, return_ok=True)
     assert np.allclose(out, c) and not ok.any()
+
+
+def _refined_errors(look, sizes_angles, seed, **kw):
+    """Worst-corner error (px) per rendered tag, refined from the truth moved by up to 1 px."""
+    rng = np.random.default_rng(seed)
+    lut = TagDetector().lut
+    errs = []
+    for size, angle in sizes_angles:
+        f = tag_frame(rng, size, angle, look)
+        start = f.corners + rng.uniform(-1.0, 1.0, f.corners.shape)
+        out = refine_corners(cv2.LUT(f.gray, lut), start, **kw)
+        errs.append(np.linalg.norm(out - f.corners, axis=2).max(axis=1))
+    return np.concatenate(errs)
+
+
+# tags 40-90 px on a side, face-on to 45 deg: their black border is >= 4 px wide across each edge
+_CLIPPED_CASES = [(40, 0), (60, 0), (60, 30), (90, 45), (60, 45)]
+
+
+@pytest.mark.parametrize(
+    "look, median_px, worst_px",
+    [
+        (LOOKS["overexposed"], 0.3, 1.0),  # paper at 2.1x full scale
+        (Look(exposure=4.0, name="4x"), 0.3, 1.2),  # 3.4x
+        (LOOKS["hot spot"], 0.3, 1.2),  # up to 3.4x, varying along the edges
+        (Look(exposure=2.5, blur_px=1.2, name="blurred"), 0.5, 1.5),  # the shift grows with the blur
+    ],
+)
+def test_clipped_edges_are_measured_where_the_unclipped_step_is(look, median_px, worst_px):
+    # The white half of each blurred edge is cut off at full scale, and the area method alone
+    # puts the corners 1-2 px inward.
+    new = _refined_errors(look, _CLIPPED_CASES, seed=3)
+    old = _refined_errors(look, _CLIPPED_CASES, seed=3, clipped=False)
+    assert np.median(old) > 0.8, np.median(old)  # what the clipped fit is for
+    assert np.median(new) < median_px, np.median(new)
+    assert np.max(new) < worst_px, np.max(new)
+
+
+def test_unclipped_frames_are_refined_as_without_the_clipped_fit():
+    # No white at full scale: the clipped fit must not touch a corner.
+    for look in ("nominal", "noise 8", "underexposed", "blur 1.5 px"):
+        new = _refined_errors(LOOKS[look], [(30, 0), (60, 45)], seed=5)
+        old = _refined_errors(LOOKS[look], [(30, 0), (60, 45)], seed=5, clipped=False)
+        assert np.array_equal(new, old), look
+
+
+def test_clipped_small_tags_keep_the_area_method():
+    # A 20 px tag's border is 2.5 px wide: no clean black inside a clipped edge to fit the step
+    # to, so its corners stay where the area method puts them.
+    look = LOOKS["overexposed"]
+    new = _refined_errors(look, [(20, 0), (25, 30)], seed=4)
+    old = _refined_errors(look, [(20, 0), (25, 30)], seed=4, clipped=False)
+    assert np.array_equal(new, old)
 
 
 def test_camera_from_wall_is_robust_to_a_misidentified_tag(rendered):
