@@ -385,7 +385,7 @@ def _refine_clipped(linear: np.ndarray, corners: np.ndarray) -> np.ndarray:
         cost, _ = _clip_fit(dd, v, win, below, top, coarse, np.float32(sg))
         j = np.argmin(cost, axis=-1)
         at_best = np.take_along_axis(cost, j[..., None], -1)[..., 0]
-        total = np.where(clip_sel, at_best, 0.0).sum(axis=(1, 2))
+        total = np.where(clip_sel[..., None], at_best, 0.0).sum(axis=(1, 2))
         better = total < best
         best = np.where(better, total, best)
         sigma = np.where(better, np.float32(sg), sigma)
