@@ -6,7 +6,10 @@ sampled across, in *linear* light (the frame's gamma undone), the edge position 
 profile found by the area method (a blurred step's integral locates its edge without bias for a
 symmetric blur), a straight line fitted per edge, and the corners taken as the lines'
 intersections.  A thresholding detector puts the corners of a dark square on a gamma-encoded,
-blurred image a few tenths of a pixel inward; this does not.
+blurred image a few tenths of a pixel inward; this does not.  Where the paper is brighter than
+the camera's full scale, the white half of each blurred edge is cut off and the area method too
+would put the edge inward; such edges are located by fitting the clipped blurred step instead
+(:func:`_refine_clipped`).
 
 :func:`fit_homography_robust` estimates ``dst_from_src`` from per-tag groups of 4 corners and
 drops whole tags that disagree (a misdecoded or moved tag), so one bad tag never drags the pose.
@@ -285,6 +288,7 @@ _CLIP_OFFS = np.arange(-3.0, 3.0 + 1e-9, 0.5)  # samples from the current edge, 
 _CLIP_COARSE = np.arange(-1.0, 3.0 + 1e-9, 0.25)  # candidate edge offsets, px outward
 _CLIP_FINE = np.arange(-0.25, 0.25 + 1e-9, 0.05)  # around the coarse best
 _CLIP_M = 8  # profiles per edge, two halves of 4
+_CLIP_SIGMA_QUADS = 4  # quads the blur is chosen on
 _CLIP_T = np.linspace(0.12, 0.88, _CLIP_M)
 _PHI_STEP = 1.0 / 64.0
 _PHI_Z = np.arange(-8.0, 8.0 + 1e-9, _PHI_STEP)
@@ -298,46 +302,55 @@ def _norm_cdf(x: np.ndarray) -> np.ndarray:
     return 0.5 * (1.0 + np.sign(x) * (1.0 - poly * np.exp(-z * z)))
 
 
-_PHI_TABLE = _norm_cdf(_PHI_Z).astype(np.float32)
+_BASIS_TABLE = (1.0 + (PRINT_CONTRAST - 1.0) * _norm_cdf(_PHI_Z)).astype(np.float32)
 
 
 def _clip_fit(
     dd: np.ndarray, v: np.ndarray, win: np.ndarray, below: np.ndarray, top: np.ndarray,
-    grid: np.ndarray, sigma: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """Cost of the clipped-step model per candidate edge offset.
+    grid: np.ndarray, sigma: float,
+) -> np.ndarray:  # fmt: skip
+    """Cost of the clipped-step model per candidate edge offset: ``(K, 4, 2, G)``.
 
-    ``dd``, ``v``, ``win``, ``below``: ``(K, 4, 2, S)`` sample distances (px, outward), linear
-    values, window and below-the-plateau masks; ``top`` ``(K, 4, 2)`` the plateau; ``grid``
-    ``(K, 4, 2, G)`` candidate offsets; ``sigma`` ``(K, 1, 1, 1, 1)`` blur.  Returns the cost
-    ``(K, 4, 2, G)`` and nothing else worth keeping (the fitted ink level, for tests).
+    ``dd``, ``v``, ``win``, ``below``: ``(K, 4, 2, S)`` float32 sample distances (px, outward),
+    linear values, window and below-the-plateau masks; ``top`` ``(K, 4, 2)`` the plateau;
+    ``grid`` ``(K, 4, 2, G)`` candidate offsets; ``sigma`` the blur, px.  The ink level is
+    fitted by least squares per candidate, twice: over the samples below the plateau, then over
+    those the model too puts below it.
     """
-    z = (dd[..., None, :] - grid[..., None]) / sigma  # (K, 4, 2, G, S)
-    idx = np.clip(np.rint(z * (1.0 / _PHI_STEP)).astype(np.int32) + (len(_PHI_Z) // 2), 0, len(_PHI_Z) - 1)
-    basis = 1.0 + (PRINT_CONTRAST - 1.0) * _PHI_TABLE[idx]
-    vg = v[..., None, :]
-    fit = below[..., None, :].astype(np.float32)
-    limit = 0.97 * top[..., None, None]
-    ink = None
-    for _ in range(2):  # ink level by least squares over the samples the model puts below the plateau
-        ink = (fit * vg * basis).sum(-1) / np.maximum((fit * basis * basis).sum(-1), 1e-12)
-        fit = fit * (ink[..., None] * basis < limit)
-    model = np.minimum(ink[..., None] * basis, top[..., None, None])
-    r = np.where(win[..., None, :], vg - model, np.float32(0.0))
-    return (r * r).sum(-1), ink
+    shape = grid.shape
+    nb, g, ns = int(np.prod(shape[:-1])), shape[-1], dd.shape[-1]
+    t = (dd.reshape(nb, 1, ns) - grid.reshape(nb, g, 1)) * np.float32(1.0 / (_PHI_STEP * sigma))
+    t += np.float32(len(_PHI_Z) // 2 + 0.5)
+    np.clip(t, 0, len(_PHI_Z) - 1, out=t)
+    basis = _BASIS_TABLE[t.astype(np.intp)]  # (B, G, S): 1 + (c - 1) Phi(z)
+    vv = v.reshape(nb, ns, 1)
+    top = top.reshape(nb, 1, 1)
+    # masks as float32 (numpy multiplies by a broadcast bool array ten times slower)
+    fb = basis * below.reshape(nb, 1, ns).astype(np.float32)
+    ink = (fb @ vv)[..., 0] / np.maximum((fb * basis).sum(-1), 1e-12)  # (B, G)
+    model = ink[..., None] * basis
+    keep = np.less(model, np.float32(0.97) * top, out=t)
+    fb *= keep
+    ink = (fb @ vv)[..., 0] / np.maximum((fb * basis).sum(-1), 1e-12)
+    np.multiply(ink[..., None], basis, out=model)
+    np.minimum(model, top, out=model)
+    r = (v.reshape(nb, 1, ns) - model) * win.reshape(nb, 1, ns).astype(np.float32)
+    return (r * r).sum(-1).reshape(shape)
 
 
 def _refine_clipped(linear: np.ndarray, corners: np.ndarray) -> np.ndarray:
     """Re-measure the quads' clipped edges: ``(N, 4, 2)`` corners in, the same shape out.
 
-    Each clipped edge is sampled at the pixels themselves (nearest pixel, distance of the pixel
-    centre to the edge: interpolating between clipped pixels would bend the rise), in two halves
-    of 4 profiles.  Per half, the model ``min(plateau, b (1 + (c - 1) Phi((d - s) / sigma)))``
-    (ink level ``b`` fitted, print contrast ``c`` = :data:`PRINT_CONTRAST`, the step at ``s``)
-    is fitted over a grid of ``s``, coarse then fine; ``sigma`` (the blur with the pixel's box)
-    is chosen per quad from :data:`_CLIP_SIGMAS` by the coarse fit.  An edge whose halves
-    disagree by more than 0.6 px, or that the fit puts at the grid's ends, keeps its line;
-    unclipped edges keep theirs too.
+    An edge is clipped when :data:`CLIP_SHARE` of the pixels 1.5-3 px outside it are at full
+    scale.  It is sampled at the pixels themselves (nearest pixel, with the distance of the
+    pixel's centre to the edge: interpolating between clipped pixels would bend the rise), in
+    two halves of 4 profiles.  Per half, the model ``min(plateau, b (1 + (c - 1) Phi((d - s) /
+    sigma)))`` (ink level ``b`` fitted, print contrast ``c`` = :data:`PRINT_CONTRAST`, the step
+    at ``s`` px outward) is fitted over a grid of ``s``, coarse then fine; ``sigma`` (the blur
+    with the pixel's box) is the candidate of :data:`_CLIP_SIGMAS` that fits the largest quads
+    best.  The edge's line moves outward by the halves' mean ``s``.  An edge whose halves
+    disagree by more than 0.6 px, or that the fit puts at the grid's ends, keeps its line, as
+    do unclipped edges and those of a border narrower than :data:`CLIP_MIN_CELL_PX`.
     """
     n = corners.shape[0]
     if n == 0:
@@ -376,22 +389,24 @@ def _refine_clipped(linear: np.ndarray, corners: np.ndarray) -> np.ndarray:
     on_white = dd >= 1.5
     top = (v * on_white).sum(-1) / np.maximum(on_white.sum(-1), 1)  # (K, 4, 2) the plateau
     below = win & (v < 0.97 * top[..., None])  # on the rise or the black, not the plateau
-    # the blur, per quad, on the coarse grid
+    # The blur: one for the frame, the candidate that fits the largest quads best on the coarse
+    # grid (cheap: the search costs as much as the fit of _CLIP_SIGMA_QUADS quads per candidate).
     coarse = np.broadcast_to(_CLIP_COARSE.astype(np.float32), (k, 4, 2, len(_CLIP_COARSE)))
-    best = np.full(k, np.inf)
-    sigma = np.zeros(k, np.float32)
-    centre = np.zeros((k, 4, 2), np.float32)
+    big = np.argsort(-across[sel].min(axis=1), kind="stable")[:_CLIP_SIGMA_QUADS]
+    best, sigma, cost_big = np.inf, _CLIP_SIGMAS[0], None
     for sg in _CLIP_SIGMAS:
-        cost, _ = _clip_fit(dd, v, win, below, top, coarse, np.float32(sg))
-        j = np.argmin(cost, axis=-1)
-        at_best = np.take_along_axis(cost, j[..., None], -1)[..., 0]
-        total = np.where(clip_sel[..., None], at_best, 0.0).sum(axis=(1, 2))
-        better = total < best
-        best = np.where(better, total, best)
-        sigma = np.where(better, np.float32(sg), sigma)
-        centre = np.where(better[:, None, None], _CLIP_COARSE[j], centre)
+        cost = _clip_fit(dd[big], v[big], win[big], below[big], top[big], coarse[big], sg)
+        total = float(np.where(clip_sel[big][..., None], cost.min(axis=-1), 0.0).sum())
+        if total < best:
+            best, sigma, cost_big = total, sg, cost
+    cost = np.empty((k, 4, 2, len(_CLIP_COARSE)), np.float32)
+    cost[big] = cost_big
+    rest = np.setdiff1d(np.arange(k), big)
+    if len(rest):
+        cost[rest] = _clip_fit(dd[rest], v[rest], win[rest], below[rest], top[rest], coarse[rest], sigma)
+    centre = _CLIP_COARSE[np.argmin(cost, axis=-1)]
     fine = (centre[..., None] + _CLIP_FINE).astype(np.float32)  # (K, 4, 2, F)
-    cost, _ = _clip_fit(dd, v, win, below, top, fine, sigma[:, None, None, None, None])
+    cost = _clip_fit(dd, v, win, below, top, fine, sigma)
     g = fine.shape[-1]
     j = np.clip(np.argmin(cost, axis=-1), 1, g - 2)
     c0 = np.take_along_axis(cost, (j - 1)[..., None], -1)[..., 0]
@@ -403,27 +418,23 @@ def _refine_clipped(linear: np.ndarray, corners: np.ndarray) -> np.ndarray:
     pos = (np.take_along_axis(fine, j[..., None], -1)[..., 0] + np.clip(frac, -1.0, 1.0) * step).astype(
         np.float64
     )
+    # A clipped edge only ever looks inward of where it is; the two halves see the same shift
+    # (the light varies slowly along a tag): otherwise the fit is not trusted.
     good = np.all((pos > -0.5) & (pos < 2.5), axis=-1) & (np.abs(pos[..., 0] - pos[..., 1]) <= 0.6)
     use = clip_sel & good
-    pos = np.where(use[..., None], pos, 0.0)
-    # each edge's line through its two halves' points; corner k = edges k-1 and k crossed
-    c = corners[sel]
-    e = edge[sel]
-    tm = np.array([_CLIP_T[:h].mean(), _CLIP_T[h:].mean()])
-    qx = c[..., 0, None] + tm * e[..., 0, None] + pos * nx[sel][..., None]  # (K, 4, 2)
-    qy = c[..., 1, None] + tm * e[..., 1, None] + pos * ny[sel][..., None]
-    p0x, p0y = qx.mean(-1), qy.mean(-1)
-    ux, uy = qx[..., 1] - qx[..., 0], qy[..., 1] - qy[..., 0]
-    norm = np.maximum(np.sqrt(ux * ux + uy * uy), 1e-12)
-    ux, uy = ux / norm, uy / norm
-    pax, pay, uax, uay = p0x[:, _PREV], p0y[:, _PREV], ux[:, _PREV], uy[:, _PREV]
-    cross = uax * uy - uay * ux
+    shift = np.where(use, pos.mean(axis=-1), 0.0)  # (K, 4) px along each edge's outward normal
+    # Each edge's line moved by its shift (its direction stays the area method's, measured over
+    # all 10 profiles); corner k, on edges k-1 and k, solves n_{k-1}.dc = s_{k-1}, n_k.dc = s_k.
+    ax, ay = nx[sel][:, _PREV], ny[sel][:, _PREV]
+    bx2, by2 = nx[sel], ny[sel]
+    sa, sb = shift[:, _PREV], shift
+    det = ax * by2 - ay * bx2
     with np.errstate(divide="ignore", invalid="ignore"):
-        lam = ((p0x - pax) * uy - (p0y - pay) * ux) / cross
-        new = np.stack([pax + lam * uax, pay + lam * uay], axis=-1)
-    ok = (use | use[:, _PREV]) & np.all(np.isfinite(new), axis=-1) & (np.abs(cross) > 0.2)
+        dcx = (sa * by2 - ay * sb) / det
+        dcy = (ax * sb - sa * bx2) / det
+    ok = (use | use[:, _PREV]) & (np.abs(det) > 0.2) & np.isfinite(dcx) & np.isfinite(dcy)
     res = corners.copy()
-    res[sel] = np.where(ok[..., None], new, c)
+    res[sel] = corners[sel] + np.where(ok[..., None], np.stack([dcx, dcy], axis=-1), 0.0)
     return res
 
 
