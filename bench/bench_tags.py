@@ -156,6 +156,37 @@ def speed(n: int, seed: int) -> dict:
     return m
 
 
+def refine_cost(n: int, seed: int) -> dict:
+    """``refine_corners`` per tag, with and without the clipped-edge fit, on 3 x 3 tags of 30-90 px
+    under the nominal, overexposed and hot-spot looks (interleaved; medians), and the warp."""
+    from mpar_addon.registration import linear_lut, refine_corners
+
+    rng = np.random.default_rng(seed + 2000)
+    lut = linear_lut(2.2)
+    big = np.full((1080, 1920, 3), 128, np.uint8)
+    h = np.array([[1.01, 0.02, 3.0], [0.01, 0.99, 2.0], [1e-6, 2e-6, 1.0]])
+    out: dict = {}
+    t_warp = []
+    for look in ("nominal", "overexposed", "hot spot"):
+        frames = []
+        for size, angle in ((30, 15), (40, 0), (60, 30), (90, 45)):
+            f = tag_frame(rng, size, angle, LOOKS[look])
+            frames.append((cv2.LUT(f.gray, lut), f.corners + rng.uniform(-1, 1, f.corners.shape)))
+        t = {False: [], True: []}
+        for _ in range(n):
+            for lin, c in frames:
+                for clipped in (False, True):
+                    t0 = time.perf_counter()
+                    refine_corners(lin, c, clipped=clipped)
+                    t[clipped].append((time.perf_counter() - t0) / len(c))
+            t0 = time.perf_counter()
+            cv2.warpPerspective(big, h, (1920, 1080))
+            t_warp.append(time.perf_counter() - t0)
+        out[look] = (float(np.median(t[False])) * 1e3, float(np.median(t[True])) * 1e3)
+    out["warp"] = float(np.median(t_warp)) * 1e3
+    return out
+
+
 RANGE_ANGLES = (0, 30, 45, 60)
 RANGE_DISTANCES_M = tuple(np.round(np.arange(1.0, 10.01, 0.25), 2))
 
@@ -210,6 +241,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=4, help="frames per (look, size, angle) cell (9 tags each)")
     ap.add_argument("--false-frames", type=int, default=10_000)
     ap.add_argument("--speed-frames", type=int, default=200)
+    ap.add_argument("--refine-frames", type=int, default=50, help="runs of the corner refinement's cost")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--range-seeds", type=int, default=3)
     ap.add_argument("--false-compare", action="store_true", help="also count aruco's false tags")
@@ -217,7 +249,7 @@ def main() -> None:
     args = ap.parse_args()
     cmd = (
         f"python bench/bench_tags.py --frames {args.frames} --false-frames {args.false_frames} "
-        f"--range-seeds {args.range_seeds} --seed {args.seed}"
+        f"--range-seeds {args.range_seeds} --refine-frames {args.refine_frames} --seed {args.seed}"
         + (" --false-compare" if args.false_compare else "")
     )
     print(f"command: {cmd}")
@@ -236,6 +268,14 @@ def main() -> None:
         print(
             f"  detection / warp = {s['detect'] / s['warp']:.2f}; before / warp = {s['aruco'] / s['warp']:.2f}"
         )
+
+    if args.refine_frames:
+        rc = refine_cost(args.refine_frames, args.seed)
+        print(f"\nrefine_corners per tag ({args.refine_frames} x 4 frames of 9 tags per look, medians, ms):")
+        for look in ("nominal", "overexposed", "hot spot"):
+            a, b = rc[look]
+            print(f"  {look:12s} area method only {a:.3f}, with the clipped-edge fit {b:.3f} (x{b / a:.2f})")
+        print(f"  1920x1080x3 warpPerspective {rc['warp']:.2f} ms")
 
     if args.range_seeds:
         reach = range_sweep(args.range_seeds)

@@ -285,10 +285,10 @@ PRINT_CONTRAST = 17.0
 CLIP_MIN_CELL_PX = 3.5
 _CLIP_SIGMAS = (0.55, 0.75, 1.0, 1.35, 1.8)  # blur candidates, px (with the pixel's box)
 _CLIP_OFFS = np.arange(-3.0, 3.0 + 1e-9, 0.5)  # samples from the current edge, outward, px
-_CLIP_COARSE = np.arange(-1.0, 3.0 + 1e-9, 0.25)  # candidate edge offsets, px outward
-_CLIP_FINE = np.arange(-0.25, 0.25 + 1e-9, 0.05)  # around the coarse best
+_CLIP_COARSE = np.arange(-0.5, 2.5 + 1e-9, 0.25)  # candidate edge offsets, px outward
+_CLIP_FINE = np.arange(-0.25, 0.25 + 1e-9, 0.125)  # around the coarse best
 _CLIP_M = 8  # profiles per edge, two halves of 4
-_CLIP_SIGMA_QUADS = 4  # quads the blur is chosen on
+_CLIP_SIGMA_QUADS = 2  # quads the blur is chosen on
 _CLIP_T = np.linspace(0.12, 0.88, _CLIP_M)
 _PHI_STEP = 1.0 / 64.0
 _PHI_Z = np.arange(-8.0, 8.0 + 1e-9, _PHI_STEP)
@@ -362,10 +362,23 @@ def _refine_clipped(linear: np.ndarray, corners: np.ndarray) -> np.ndarray:
     out = corners + 0.5 * edge - corners.mean(axis=1, keepdims=True)
     sign = np.where(nx * out[..., 0] + ny * out[..., 1] < 0, -1.0, 1.0)
     nx, ny = nx * sign, ny * sign
-    across = np.minimum(length[:, _NEXT], length[:, _PREV]) / 8.0  # the border's width, px
-    reach_in = np.clip(across - 2.5, 0.5, 3.0)  # clean black: the border minus shift and blur
     bx = corners[..., 0, None] + _CLIP_T * edge[..., 0, None]  # (N, 4, M)
     by = corners[..., 1, None] + _CLIP_T * edge[..., 1, None]
+    # First a cheap look at one pixel 2 px outside each profile: quads with none at full scale
+    # (every quad of an unclipped frame) are left as they are.
+    probe = cv2.remap(
+        linear, (bx + 2.0 * nx[..., None]).reshape(n, -1).astype(np.float32),
+        (by + 2.0 * ny[..., None]).reshape(n, -1).astype(np.float32), cv2.INTER_NEAREST,
+        borderMode=cv2.BORDER_REPLICATE,
+    )  # fmt: skip
+    hit = np.any(probe >= FULL_SCALE, axis=1)
+    if not hit.all():
+        res = corners.copy()
+        if hit.any():
+            res[hit] = _refine_clipped(linear, corners[hit])
+        return res
+    across = np.minimum(length[:, _NEXT], length[:, _PREV]) / 8.0  # the border's width, px
+    reach_in = np.clip(across - 2.5, 0.5, 3.0)  # clean black: the border minus shift and blur
     px = np.rint(bx[..., None] + _CLIP_OFFS * nx[..., None, None])  # (N, 4, M, P) pixel centres
     py = np.rint(by[..., None] + _CLIP_OFFS * ny[..., None, None])
     p = len(_CLIP_OFFS)
