@@ -131,6 +131,7 @@ def refine_corners(
     coarse_first: bool = True,
     settle_px: float = 0.0,
     clipped: bool = True,
+    print_contrast: float = 17.0,
 ):
     """Re-measure dark squares' corners by fitting lines to their four outer edges.
 
@@ -145,6 +146,9 @@ def refine_corners(
             measured again (0: every quad every pass).
         clipped: re-measure the edges whose white side is clipped at full scale by the clipped
             blurred-step fit (:func:`_refine_clipped`); the area method puts them inward.
+        print_contrast: the tags' paper-white over ink-black reflectance, which sets the height
+            of a clipped edge's unclipped step (laser or inkjet black on white paper: 15-25;
+            measure it on an unclipped frame of the printed tags where it matters).
 
     Returns:
         ``(N, 4, 2)`` float64 refined corners (and with ``return_ok`` an ``(N, 4)`` bool mask of
@@ -169,7 +173,8 @@ def refine_corners(
             if len(active) == 0:
                 break
     if clipped:
-        cur[ok_all.all(axis=1)] = _refine_clipped(linear, cur[ok_all.all(axis=1)])
+        whole = ok_all.all(axis=1)
+        cur[whole] = _refine_clipped(linear, cur[whole], print_contrast)
     # A corner that wandered off, or whose edges could not be measured in the last pass, keeps
     # the detector's value.
     keep = ok_all & (np.linalg.norm(cur - c0, axis=2) <= max_shift_px)
@@ -277,9 +282,6 @@ def _refine_once(
 FULL_SCALE = 1.0 - 1e-4
 #: An edge is clipped when at least this share of the pixels 1.5-3 px outside it is at full scale.
 CLIP_SHARE = 0.3
-#: Paper-white over ink-black reflectance of a printed tag (laser or inkjet black on white
-#: paper: 15-25); the height of the unclipped step is the ink's level times this minus one.
-PRINT_CONTRAST = 17.0
 #: The clipped fit needs this many pixels of clean black inside the edge: cells narrower than
 #: this across the edge (small or oblique tags) keep the area method's edge.
 CLIP_MIN_CELL_PX = 3.5
@@ -302,18 +304,20 @@ def _norm_cdf(x: np.ndarray) -> np.ndarray:
     return 0.5 * (1.0 + np.sign(x) * (1.0 - poly * np.exp(-z * z)))
 
 
-_BASIS_TABLE = (1.0 + (PRINT_CONTRAST - 1.0) * _norm_cdf(_PHI_Z)).astype(np.float32)
+_PHI_TABLE = _norm_cdf(_PHI_Z).astype(np.float32)
+_BASIS_TABLES: dict[float, np.ndarray] = {}  # print contrast -> 1 + (c - 1) Phi on _PHI_Z
 
 
 def _clip_fit(
     dd: np.ndarray, v: np.ndarray, win: np.ndarray, below: np.ndarray, top: np.ndarray,
-    grid: np.ndarray, sigma: float,
+    grid: np.ndarray, sigma: float, contrast: float,
 ) -> np.ndarray:  # fmt: skip
     """Cost of the clipped-step model per candidate edge offset: ``(K, 4, 2, G)``.
 
     ``dd``, ``v``, ``win``, ``below``: ``(K, 4, 2, S)`` float32 sample distances (px, outward),
     linear values, window and below-the-plateau masks; ``top`` ``(K, 4, 2)`` the plateau;
-    ``grid`` ``(K, 4, 2, G)`` candidate offsets; ``sigma`` the blur, px.  The ink level is
+    ``grid`` ``(K, 4, 2, G)`` candidate offsets; ``sigma`` the blur, px; ``contrast`` the
+    print's paper over ink reflectance.  The ink level is
     fitted by least squares per candidate, twice: over the samples below the plateau, then over
     those the model too puts below it.
     """
@@ -322,7 +326,10 @@ def _clip_fit(
     t = (dd.reshape(nb, 1, ns) - grid.reshape(nb, g, 1)) * np.float32(1.0 / (_PHI_STEP * sigma))
     t += np.float32(len(_PHI_Z) // 2 + 0.5)
     np.clip(t, 0, len(_PHI_Z) - 1, out=t)
-    basis = _BASIS_TABLE[t.astype(np.intp)]  # (B, G, S): 1 + (c - 1) Phi(z)
+    table = _BASIS_TABLES.get(contrast)
+    if table is None:
+        table = _BASIS_TABLES.setdefault(contrast, (1.0 + (contrast - 1.0) * _PHI_TABLE).astype(np.float32))
+    basis = table[t.astype(np.intp)]  # (B, G, S): 1 + (c - 1) Phi(z)
     vv = v.reshape(nb, ns, 1)
     top = top.reshape(nb, 1, 1)
     # masks as float32 (numpy multiplies by a broadcast bool array ten times slower)
@@ -338,14 +345,14 @@ def _clip_fit(
     return (r * r).sum(-1).reshape(shape)
 
 
-def _refine_clipped(linear: np.ndarray, corners: np.ndarray) -> np.ndarray:
+def _refine_clipped(linear: np.ndarray, corners: np.ndarray, contrast: float = 17.0) -> np.ndarray:
     """Re-measure the quads' clipped edges: ``(N, 4, 2)`` corners in, the same shape out.
 
     An edge is clipped when :data:`CLIP_SHARE` of the pixels 1.5-3 px outside it are at full
     scale.  It is sampled at the pixels themselves (nearest pixel, with the distance of the
     pixel's centre to the edge: interpolating between clipped pixels would bend the rise), in
     two halves of 4 profiles.  Per half, the model ``min(plateau, b (1 + (c - 1) Phi((d - s) /
-    sigma)))`` (ink level ``b`` fitted, print contrast ``c`` = :data:`PRINT_CONTRAST`, the step
+    sigma)))`` (ink level ``b`` fitted, print contrast ``c`` = ``contrast``, the step
     at ``s`` px outward) is fitted over a grid of ``s``, coarse then fine; ``sigma`` (the blur
     with the pixel's box) is the candidate of :data:`_CLIP_SIGMAS` that fits the largest quads
     best.  The edge's line moves outward by the halves' mean ``s``.  An edge whose halves
@@ -375,7 +382,7 @@ def _refine_clipped(linear: np.ndarray, corners: np.ndarray) -> np.ndarray:
     if not hit.all():
         res = corners.copy()
         if hit.any():
-            res[hit] = _refine_clipped(linear, corners[hit])
+            res[hit] = _refine_clipped(linear, corners[hit], contrast)
         return res
     across = np.minimum(length[:, _NEXT], length[:, _PREV]) / 8.0  # the border's width, px
     reach_in = np.clip(across - 2.5, 0.5, 3.0)  # clean black: the border minus shift and blur
@@ -408,7 +415,7 @@ def _refine_clipped(linear: np.ndarray, corners: np.ndarray) -> np.ndarray:
     big = np.argsort(-across[sel].min(axis=1), kind="stable")[:_CLIP_SIGMA_QUADS]
     best, sigma, cost_big = np.inf, _CLIP_SIGMAS[0], None
     for sg in _CLIP_SIGMAS:
-        cost = _clip_fit(dd[big], v[big], win[big], below[big], top[big], coarse[big], sg)
+        cost = _clip_fit(dd[big], v[big], win[big], below[big], top[big], coarse[big], sg, contrast)
         total = float(np.where(clip_sel[big][..., None], cost.min(axis=-1), 0.0).sum())
         if total < best:
             best, sigma, cost_big = total, sg, cost
@@ -416,10 +423,12 @@ def _refine_clipped(linear: np.ndarray, corners: np.ndarray) -> np.ndarray:
     cost[big] = cost_big
     rest = np.setdiff1d(np.arange(k), big)
     if len(rest):
-        cost[rest] = _clip_fit(dd[rest], v[rest], win[rest], below[rest], top[rest], coarse[rest], sigma)
+        cost[rest] = _clip_fit(
+            dd[rest], v[rest], win[rest], below[rest], top[rest], coarse[rest], sigma, contrast
+        )
     centre = _CLIP_COARSE[np.argmin(cost, axis=-1)]
     fine = (centre[..., None] + _CLIP_FINE).astype(np.float32)  # (K, 4, 2, F)
-    cost = _clip_fit(dd, v, win, below, top, fine, sigma)
+    cost = _clip_fit(dd, v, win, below, top, fine, sigma, contrast)
     g = fine.shape[-1]
     j = np.clip(np.argmin(cost, axis=-1), 1, g - 2)
     c0 = np.take_along_axis(cost, (j - 1)[..., None], -1)[..., 0]

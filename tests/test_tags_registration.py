@@ -156,6 +156,20 @@ def test_clipped_edges_are_measured_where_the_unclipped_step_is(look, median_px,
     assert np.max(new) < worst_px, np.max(new)
 
 
+def test_clipped_fit_uses_the_print_contrast_it_is_given(monkeypatch):
+    # Tags printed at 10:1 (a grey-ish ink) instead of the simulator's 17:1: told so, the fit
+    # measures them as well as the 17:1 ones; told 17:1, it misplaces the step's height.
+    import mpar_addon.sim.tag_scenes as scenes
+
+    monkeypatch.setattr(scenes, "INK", scenes.PAPER / 10.0)
+    monkeypatch.setattr(scenes, "_TAG_PATTERNS", {})
+    look = LOOKS["overexposed"]
+    right = _refined_errors(look, _CLIPPED_CASES, seed=3, print_contrast=10.0)
+    wrong = _refined_errors(look, _CLIPPED_CASES, seed=3)
+    assert np.median(right) < 0.3, np.median(right)
+    assert np.median(wrong) > np.median(right) + 0.15, (np.median(wrong), np.median(right))
+
+
 def test_unclipped_frames_are_refined_as_without_the_clipped_fit():
     # No white at full scale: the clipped fit must not touch a corner.
     for look in ("nominal", "noise 8", "underexposed", "blur 1.5 px"):
