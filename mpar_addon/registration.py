@@ -172,13 +172,15 @@ def refine_corners(
             active = active[~(moved <= settle_px)]
             if len(active) == 0:
                 break
-    if clipped:
-        whole = ok_all.all(axis=1)
-        cur[whole] = _refine_clipped(linear, cur[whole], print_contrast)
     # A corner that wandered off, or whose edges could not be measured in the last pass, keeps
     # the detector's value.
     keep = ok_all & (np.linalg.norm(cur - c0, axis=2) <= max_shift_px)
     cur = np.where(keep[..., None], cur, c0)
+    if clipped:
+        # after the check: a detector's corners on a clipped tag are as far inward as the area
+        # method's, and the clipped fit's own shift is bounded by its own checks
+        whole = keep.all(axis=1)
+        cur[whole] = _refine_clipped(linear, cur[whole], print_contrast)
     return (cur, keep) if return_ok else cur
 
 
