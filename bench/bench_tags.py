@@ -23,6 +23,9 @@ Speed: the full detection (cascade, no hint, all tags found by the fast pass) on
 of the loop benchmark's rig, against one cv2.warpPerspective of a 1920x1080x3 frame measured in
 the same run.
 
+Refinement cost: ``refine_corners`` per tag with and without its clipped-edge fit, on unclipped
+and clipped frames (``--refine-frames``), against the same warp.
+
     python bench/bench_tags.py                       # the figures in docs/TAGS.md
     python bench/bench_tags.py --frames 2 --false-frames 500     # quick
 """
