@@ -6,7 +6,10 @@ sampled across, in *linear* light (the frame's gamma undone), the edge position 
 profile found by the area method (a blurred step's integral locates its edge without bias for a
 symmetric blur), a straight line fitted per edge, and the corners taken as the lines'
 intersections.  A thresholding detector puts the corners of a dark square on a gamma-encoded,
-blurred image a few tenths of a pixel inward; this does not.
+blurred image a few tenths of a pixel inward; this does not.  Where the paper is brighter than
+the camera's full scale, the white half of each blurred edge is cut off and the area method too
+would put the edge inward; such edges are located by fitting the clipped blurred step instead
+(:func:`_refine_clipped`).
 
 :func:`fit_homography_robust` estimates ``dst_from_src`` from per-tag groups of 4 corners and
 drops whole tags that disagree (a misdecoded or moved tag), so one bad tag never drags the pose.
@@ -127,6 +130,8 @@ def refine_corners(
     return_ok: bool = False,
     coarse_first: bool = True,
     settle_px: float = 0.0,
+    clipped: bool = True,
+    print_contrast: float = 17.0,
 ):
     """Re-measure dark squares' corners by fitting lines to their four outer edges.
 
@@ -139,6 +144,11 @@ def refine_corners(
             ``False`` when the initial corners are already close (tracking predictions).
         settle_px: after the first pass, only quads whose corners still moved more than this are
             measured again (0: every quad every pass).
+        clipped: re-measure the edges whose white side is clipped at full scale by the clipped
+            blurred-step fit (:func:`_refine_clipped`); the area method puts them inward.
+        print_contrast: the tags' paper-white over ink-black reflectance, which sets the height
+            of a clipped edge's unclipped step (laser or inkjet black on white paper: 15-25;
+            measure it on an unclipped frame of the printed tags where it matters).
 
     Returns:
         ``(N, 4, 2)`` float64 refined corners (and with ``return_ok`` an ``(N, 4)`` bool mask of
@@ -166,6 +176,11 @@ def refine_corners(
     # the detector's value.
     keep = ok_all & (np.linalg.norm(cur - c0, axis=2) <= max_shift_px)
     cur = np.where(keep[..., None], cur, c0)
+    if clipped:
+        # after the check: a detector's corners on a clipped tag are as far inward as the area
+        # method's, and the clipped fit's own shift is bounded by its own checks
+        whole = keep.all(axis=1)
+        cur[whole] = _refine_clipped(linear, cur[whole], print_contrast)
     return (cur, keep) if return_ok else cur
 
 
@@ -275,6 +290,195 @@ def _nearest_rise(grad: np.ndarray, mids: np.ndarray) -> np.ndarray:
     run = np.cumsum(g <= 0, axis=-1)  # samples of one run of positive gradient share a value
     lobe = (g > 0) & (run == np.take_along_axis(run, best, axis=-1))
     return np.where(lobe, g, 0.0)
+
+
+# Clipped edges.  Where the paper is brighter than the camera's full scale, the blurred step
+# from ink to paper is cut off at full scale: the area method (and any threshold) then sees a
+# narrower, earlier rise and puts the edge up to ~1 px inward, so a tag's corners move 1-2 px.
+# The edge is still where the *unclipped* blurred step crosses half-way from ink to paper; the
+# part of the rise below full scale, with the step's height known from the ink's level times the
+# print's contrast, fixes it.
+
+#: Linear value of the camera's full scale (8-bit 255 through :func:`linear_lut`).
+FULL_SCALE = 1.0 - 1e-4
+#: An edge is clipped when at least this share of the pixels 1.5-3 px outside it is at full scale.
+CLIP_SHARE = 0.3
+#: The clipped fit needs this many pixels of clean black inside the edge: cells narrower than
+#: this across the edge (small or oblique tags) keep the area method's edge.
+CLIP_MIN_CELL_PX = 3.5
+_CLIP_SIGMAS = (0.55, 0.75, 1.0, 1.35, 1.8)  # blur candidates, px (with the pixel's box)
+_CLIP_OFFS = np.arange(-3.0, 3.0 + 1e-9, 0.5)  # samples from the current edge, outward, px
+_CLIP_COARSE = np.arange(-0.5, 2.5 + 1e-9, 0.25)  # candidate edge offsets, px outward
+_CLIP_FINE = np.arange(-0.25, 0.25 + 1e-9, 0.125)  # around the coarse best
+_CLIP_M = 8  # profiles per edge, two halves of 4
+_CLIP_SIGMA_QUADS = 2  # quads the blur is chosen on
+_CLIP_T = np.linspace(0.12, 0.88, _CLIP_M)
+_PHI_STEP = 1.0 / 64.0
+_PHI_Z = np.arange(-8.0, 8.0 + 1e-9, _PHI_STEP)
+
+
+def _norm_cdf(x: np.ndarray) -> np.ndarray:
+    """The standard normal CDF (Abramowitz & Stegun 7.1.26, |error| < 1.5e-7; no scipy)."""
+    z = np.abs(x) * (1.0 / np.sqrt(2.0))
+    t = 1.0 / (1.0 + 0.3275911 * z)
+    poly = ((((1.061405429 * t - 1.453152027) * t + 1.421413741) * t - 0.284496736) * t + 0.254829592) * t
+    return 0.5 * (1.0 + np.sign(x) * (1.0 - poly * np.exp(-z * z)))
+
+
+_PHI_TABLE = _norm_cdf(_PHI_Z).astype(np.float32)
+_BASIS_TABLES: dict[float, np.ndarray] = {}  # print contrast -> 1 + (c - 1) Phi on _PHI_Z
+
+
+def _clip_fit(
+    dd: np.ndarray, v: np.ndarray, win: np.ndarray, below: np.ndarray, top: np.ndarray,
+    grid: np.ndarray, sigma: float, contrast: float,
+) -> np.ndarray:  # fmt: skip
+    """Cost of the clipped-step model per candidate edge offset: ``(K, 4, 2, G)``.
+
+    ``dd``, ``v``, ``win``, ``below``: ``(K, 4, 2, S)`` float32 sample distances (px, outward),
+    linear values, window and below-the-plateau masks; ``top`` ``(K, 4, 2)`` the plateau;
+    ``grid`` ``(K, 4, 2, G)`` candidate offsets; ``sigma`` the blur, px; ``contrast`` the
+    print's paper over ink reflectance.  The ink level is
+    fitted by least squares per candidate, twice: over the samples below the plateau, then over
+    those the model too puts below it.
+    """
+    shape = grid.shape
+    nb, g, ns = int(np.prod(shape[:-1])), shape[-1], dd.shape[-1]
+    t = (dd.reshape(nb, 1, ns) - grid.reshape(nb, g, 1)) * np.float32(1.0 / (_PHI_STEP * sigma))
+    t += np.float32(len(_PHI_Z) // 2 + 0.5)
+    np.clip(t, 0, len(_PHI_Z) - 1, out=t)
+    table = _BASIS_TABLES.get(contrast)
+    if table is None:
+        table = _BASIS_TABLES.setdefault(contrast, (1.0 + (contrast - 1.0) * _PHI_TABLE).astype(np.float32))
+    basis = table[t.astype(np.intp)]  # (B, G, S): 1 + (c - 1) Phi(z)
+    vv = v.reshape(nb, ns, 1)
+    top = top.reshape(nb, 1, 1)
+    # masks as float32 (numpy multiplies by a broadcast bool array ten times slower)
+    fb = basis * below.reshape(nb, 1, ns).astype(np.float32)
+    ink = (fb @ vv)[..., 0] / np.maximum((fb * basis).sum(-1), 1e-12)  # (B, G)
+    model = ink[..., None] * basis
+    keep = np.less(model, np.float32(0.97) * top, out=t)
+    fb *= keep
+    ink = (fb @ vv)[..., 0] / np.maximum((fb * basis).sum(-1), 1e-12)
+    np.multiply(ink[..., None], basis, out=model)
+    np.minimum(model, top, out=model)
+    r = (v.reshape(nb, 1, ns) - model) * win.reshape(nb, 1, ns).astype(np.float32)
+    return (r * r).sum(-1).reshape(shape)
+
+
+def _refine_clipped(linear: np.ndarray, corners: np.ndarray, contrast: float = 17.0) -> np.ndarray:
+    """Re-measure the quads' clipped edges: ``(N, 4, 2)`` corners in, the same shape out.
+
+    An edge is clipped when :data:`CLIP_SHARE` of the pixels 1.5-3 px outside it are at full
+    scale.  It is sampled at the pixels themselves (nearest pixel, with the distance of the
+    pixel's centre to the edge: interpolating between clipped pixels would bend the rise), in
+    two halves of 4 profiles.  Per half, the model ``min(plateau, b (1 + (c - 1) Phi((d - s) /
+    sigma)))`` (ink level ``b`` fitted, print contrast ``c`` = ``contrast``, the step
+    at ``s`` px outward) is fitted over a grid of ``s``, coarse then fine; ``sigma`` (the blur
+    with the pixel's box) is the candidate of :data:`_CLIP_SIGMAS` that fits the largest quads
+    best.  The edge's line moves outward by the halves' mean ``s``.  An edge whose halves
+    disagree by more than 0.6 px, or that the fit puts at the grid's ends, keeps its line, as
+    do unclipped edges and those of a border narrower than :data:`CLIP_MIN_CELL_PX`.
+    """
+    n = corners.shape[0]
+    if n == 0:
+        return corners
+    edge = corners[:, _NEXT] - corners
+    length = np.sqrt(edge[..., 0] ** 2 + edge[..., 1] ** 2)  # (N, 4)
+    d = edge / np.maximum(length, 1e-9)[..., None]
+    nx, ny = d[..., 1], -d[..., 0]
+    out = corners + 0.5 * edge - corners.mean(axis=1, keepdims=True)
+    sign = np.where(nx * out[..., 0] + ny * out[..., 1] < 0, -1.0, 1.0)
+    nx, ny = nx * sign, ny * sign
+    bx = corners[..., 0, None] + _CLIP_T * edge[..., 0, None]  # (N, 4, M)
+    by = corners[..., 1, None] + _CLIP_T * edge[..., 1, None]
+    # First a cheap look at one pixel 2 px outside each profile: quads with none at full scale
+    # (every quad of an unclipped frame) are left as they are.
+    probe = cv2.remap(
+        linear, (bx + 2.0 * nx[..., None]).reshape(n, -1).astype(np.float32),
+        (by + 2.0 * ny[..., None]).reshape(n, -1).astype(np.float32), cv2.INTER_NEAREST,
+        borderMode=cv2.BORDER_REPLICATE,
+    )  # fmt: skip
+    hit = np.any(probe >= FULL_SCALE, axis=1)
+    if not hit.all():
+        res = corners.copy()
+        if hit.any():
+            res[hit] = _refine_clipped(linear, corners[hit], contrast)
+        return res
+    across = np.minimum(length[:, _NEXT], length[:, _PREV]) / 8.0  # the border's width, px
+    reach_in = np.clip(across - 2.5, 0.5, 3.0)  # clean black: the border minus shift and blur
+    px = np.rint(bx[..., None] + _CLIP_OFFS * nx[..., None, None])  # (N, 4, M, P) pixel centres
+    py = np.rint(by[..., None] + _CLIP_OFFS * ny[..., None, None])
+    p = len(_CLIP_OFFS)
+    vals = cv2.remap(
+        linear, px.reshape(-1, p).astype(np.float32), py.reshape(-1, p).astype(np.float32),
+        cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE,
+    ).reshape(px.shape)  # fmt: skip
+    dist = (px - bx[..., None]) * nx[..., None, None] + (py - by[..., None]) * ny[..., None, None]
+    white = dist >= 1.5
+    share = ((vals >= FULL_SCALE) & white).sum(axis=(-1, -2)) / np.maximum(white.sum(axis=(-1, -2)), 1)
+    clip_edge = (share >= CLIP_SHARE) & (across >= CLIP_MIN_CELL_PX)  # (N, 4)
+    sel = np.nonzero(clip_edge.any(axis=1))[0]
+    if len(sel) == 0:
+        return corners
+    h = _CLIP_M // 2
+    k = len(sel)
+    clip_sel = clip_edge[sel]
+    v = vals[sel].reshape(k, 4, 2, h * p)
+    dd = dist[sel].reshape(k, 4, 2, h * p).astype(np.float32)
+    win = (dd >= -reach_in[sel][..., None, None]) & (dd <= 3.0)
+    on_white = dd >= 1.5
+    top = (v * on_white).sum(-1) / np.maximum(on_white.sum(-1), 1)  # (K, 4, 2) the plateau
+    below = win & (v < 0.97 * top[..., None])  # on the rise or the black, not the plateau
+    # The blur: one for the frame, the candidate that fits the largest quads best on the coarse
+    # grid (cheap: the search costs as much as the fit of _CLIP_SIGMA_QUADS quads per candidate).
+    coarse = np.broadcast_to(_CLIP_COARSE.astype(np.float32), (k, 4, 2, len(_CLIP_COARSE)))
+    big = np.argsort(-across[sel].min(axis=1), kind="stable")[:_CLIP_SIGMA_QUADS]
+    best, sigma, cost_big = np.inf, _CLIP_SIGMAS[0], None
+    for sg in _CLIP_SIGMAS:
+        cost = _clip_fit(dd[big], v[big], win[big], below[big], top[big], coarse[big], sg, contrast)
+        total = float(np.where(clip_sel[big][..., None], cost.min(axis=-1), 0.0).sum())
+        if total < best:
+            best, sigma, cost_big = total, sg, cost
+    cost = np.empty((k, 4, 2, len(_CLIP_COARSE)), np.float32)
+    cost[big] = cost_big
+    rest = np.setdiff1d(np.arange(k), big)
+    if len(rest):
+        cost[rest] = _clip_fit(
+            dd[rest], v[rest], win[rest], below[rest], top[rest], coarse[rest], sigma, contrast
+        )
+    centre = _CLIP_COARSE[np.argmin(cost, axis=-1)]
+    fine = (centre[..., None] + _CLIP_FINE).astype(np.float32)  # (K, 4, 2, F)
+    cost = _clip_fit(dd, v, win, below, top, fine, sigma, contrast)
+    g = fine.shape[-1]
+    j = np.clip(np.argmin(cost, axis=-1), 1, g - 2)
+    c0 = np.take_along_axis(cost, (j - 1)[..., None], -1)[..., 0]
+    c1 = np.take_along_axis(cost, j[..., None], -1)[..., 0]
+    c2 = np.take_along_axis(cost, (j + 1)[..., None], -1)[..., 0]
+    curv = c0 - 2.0 * c1 + c2
+    frac = np.where(curv > 1e-15, 0.5 * (c0 - c2) / np.maximum(curv, 1e-15), 0.0)
+    step = _CLIP_FINE[1] - _CLIP_FINE[0]
+    pos = (np.take_along_axis(fine, j[..., None], -1)[..., 0] + np.clip(frac, -1.0, 1.0) * step).astype(
+        np.float64
+    )
+    # A clipped edge only ever looks inward of where it is; the two halves see the same shift
+    # (the light varies slowly along a tag): otherwise the fit is not trusted.
+    good = np.all((pos > -0.5) & (pos < 2.5), axis=-1) & (np.abs(pos[..., 0] - pos[..., 1]) <= 0.6)
+    use = clip_sel & good
+    shift = np.where(use, pos.mean(axis=-1), 0.0)  # (K, 4) px along each edge's outward normal
+    # Each edge's line moved by its shift (its direction stays the area method's, measured over
+    # all 10 profiles); corner k, on edges k-1 and k, solves n_{k-1}.dc = s_{k-1}, n_k.dc = s_k.
+    ax, ay = nx[sel][:, _PREV], ny[sel][:, _PREV]
+    bx2, by2 = nx[sel], ny[sel]
+    sa, sb = shift[:, _PREV], shift
+    det = ax * by2 - ay * bx2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dcx = (sa * by2 - ay * sb) / det
+        dcy = (ax * sb - sa * bx2) / det
+    ok = (use | use[:, _PREV]) & (np.abs(det) > 0.2) & np.isfinite(dcx) & np.isfinite(dcy)
+    res = corners.copy()
+    res[sel] = corners[sel] + np.where(ok[..., None], np.stack([dcx, dcy], axis=-1), 0.0)
+    return res
 
 
 def _fit_lines_xy(x: np.ndarray, y: np.ndarray, valid: np.ndarray):
