@@ -227,6 +227,8 @@ class CascadeDetector:
         max_hamming: AprilTag detections that needed more bit corrections are dropped.
         min_corr: :func:`verify_codes`'s threshold on the refined quad.
         nthreads: AprilTag's worker threads.
+        print_contrast: the tags' paper over ink reflectance (for edges clipped at full scale,
+            :func:`~mpar_addon.registration.refine_corners`).
     """
 
     def __init__(
@@ -242,6 +244,7 @@ class CascadeDetector:
         max_hamming: int = 1,
         min_corr: float = 0.6,
         nthreads: int = 1,
+        print_contrast: float = 17.0,
     ):
         if backend not in ("auto", "apriltag", "aruco"):
             raise ValueError(f"backend must be 'auto', 'apriltag' or 'aruco', got {backend!r}")
@@ -264,6 +267,7 @@ class CascadeDetector:
         self.max_hamming = int(max_hamming)
         self.min_corr = float(min_corr)
         self.lut = linear_lut(gamma)
+        self.print_contrast = float(print_contrast)
         self._april = AprilTagBackend(nthreads) if backend == "apriltag" else None
         self._aruco = None
         if backend == "aruco":
@@ -376,7 +380,7 @@ class CascadeDetector:
             return Detections.empty()
         dets = found.detections()
         linear = self.linearize(gray)
-        refined = refine_corners(linear, dets.corners)
+        refined = refine_corners(linear, dets.corners, print_contrast=self.print_contrast)
         corr = code_correlation(linear, dets.ids, refined)
         # The edge fit assumes white paper round the dark square.  Where something else lies
         # just past the quiet zone (a cube's edge, a frame, a shadow) it can pull an edge

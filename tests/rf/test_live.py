@@ -300,6 +300,8 @@ def test_run_projection_scan_refuses_an_output_folder_it_cannot_make_before_scan
     )
     assert r.returncode == 2, r.stderr
     lines = [line for line in r.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and "scan output folder out/scan cannot be made: out is a file" in lines[0], r.stderr
+    assert len(lines) == 1 and "scan output folder out/scan cannot be made: out is a file" in lines[0], (
+        r.stderr
+    )
     assert "Traceback" not in r.stderr and "frames:" not in r.stdout
     assert (tmp_path / "out").read_text() == "a file, not a folder\n"
