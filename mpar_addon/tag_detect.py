@@ -434,18 +434,24 @@ class CascadeDetector:
         budget = self.roi_budget * h * w
         wanted = {int(i) for i in expected.ids}
         n0 = len(found)
-        for _, (x0, y0, x1, y1), enlarge in boxes:
-            crop = np.ascontiguousarray(gray[y0:y1, x0:x1])
-            for scale in (1, 2) if enlarge > 1 else (1,):  # enlarged only where 1x missed it
+        # Every crop at full resolution first, then the enlarged ones with what budget is left:
+        # an enlarged crop costs 4 plain ones, and the smallest tags (searched first) are the
+        # ones least likely to be read even enlarged.
+        for scale in (1, 2):
+            for _, (x0, y0, x1, y1), enlarge in boxes:
+                if scale > enlarge:
+                    continue
                 area = (x1 - x0) * (y1 - y0) * scale * scale
                 have = found.id_set()
                 if area > budget or all(
                     int(expected.ids[k]) in have for k in missing if _inside(quads[k], (x0, y0, x1, y1))
                 ):
-                    break  # over budget, or every expected tag in this crop is found
+                    continue  # over budget, or every expected tag in this crop is found
                 budget -= area
                 self.stats.rois += 1
-                ids, corners = self._search(crop, thorough=True, enlarge=scale)
+                ids, corners = self._search(
+                    np.ascontiguousarray(gray[y0:y1, x0:x1]), thorough=True, enlarge=scale
+                )
                 mine = np.array([int(i) in wanted for i in ids], bool)
                 found.add(ids[mine], corners[mine] + np.array([x0, y0], np.float64))
         self.stats.roi_found = len(found) - n0
