@@ -130,7 +130,7 @@ def refine_corners(
     return_ok: bool = False,
     coarse_first: bool = True,
     settle_px: float = 0.0,
-    clipped: bool = True,
+    clipped: bool | np.ndarray = True,
     print_contrast: float = 17.0,
 ):
     """Re-measure dark squares' corners by fitting lines to their four outer edges.
@@ -145,7 +145,10 @@ def refine_corners(
         settle_px: after the first pass, only quads whose corners still moved more than this are
             measured again (0: every quad every pass).
         clipped: re-measure the edges whose white side is clipped at full scale by the clipped
-            blurred-step fit (:func:`_refine_clipped`); the area method puts them inward.
+            blurred-step fit (:func:`_refine_clipped`); the area method puts them inward.  An
+            ``(N,)`` bool mask applies it to those quads only: printed tags, whose contrast is
+            ``print_contrast``, not projected markers, whose contrast is the projector's and
+            the room's.
         print_contrast: the tags' paper-white over ink-black reflectance, which sets the height
             of a clipped edge's unclipped step (laser or inkjet black on white paper: 15-25;
             measure it on an unclipped frame of the printed tags where it matters).
@@ -176,11 +179,13 @@ def refine_corners(
     # the detector's value.
     keep = ok_all & (np.linalg.norm(cur - c0, axis=2) <= max_shift_px)
     cur = np.where(keep[..., None], cur, c0)
-    if clipped:
+    printed = np.broadcast_to(np.asarray(clipped, bool), (c0.shape[0],))
+    if printed.any():
         # after the check: a detector's corners on a clipped tag are as far inward as the area
         # method's, and the clipped fit's own shift is bounded by its own checks
-        whole = keep.all(axis=1)
-        cur[whole] = _refine_clipped(linear, cur[whole], print_contrast)
+        whole = keep.all(axis=1) & printed
+        if whole.any():
+            cur[whole] = _refine_clipped(linear, cur[whole], print_contrast)
     return (cur, keep) if return_ok else cur
 
 

@@ -249,6 +249,7 @@ class ProjectionSession:
             tuple[np.ndarray, np.ndarray]
         ] = []  # (camera_from_wall, camera_from_projector), last two
         self._layout_ids = [t.id for t in layout.tags]
+        self._layout_set = frozenset(self._layout_ids)
         #: the main wall's layout tags' corners (4, 2) mm by id, for placing the layout in a frame
         self._wall_corners_mm = {
             t.id: c
@@ -393,7 +394,10 @@ class ProjectionSession:
         if fit is None:  # detect (scheduled, or tracking failed)
             t0 = time.perf_counter()
             dets = self.detector.detect(
-                gray, expected=self._expected_tags(gray.shape), predict=self._layout_predictor(gray.shape)
+                gray,
+                expected=self._expected_tags(gray.shape),
+                predict=self._layout_predictor(gray.shape),
+                printed=self._layout_set,
             )
             tracked = False
             self._frames_since_detect = 0
@@ -906,6 +910,7 @@ class ProjectionSession:
             return_ok=True,
             coarse_first=False,
             settle_px=0.2,  # the second only where the first still moved a corner
+            clipped=is_tag_a[inside],  # the print's contrast is known, the projector's is not
         )
         ok = ok_corner.all(axis=1)  # a corner that was not re-measured is stale: drop its tag
         ok &= verify_codes(linear, ids_a[inside], refined)  # and a quad showing another tag

@@ -37,7 +37,7 @@ import ctypes
 import threading
 import warnings
 import weakref
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass
 
 import cv2
@@ -321,6 +321,7 @@ class CascadeDetector:
         gray: np.ndarray,
         expected: Detections | None = None,
         predict: Callable[[Detections], Detections | None] | None = None,
+        printed: Collection[int] | None = None,
     ) -> Detections:
         """Every tag36h11 tag in ``gray`` ``(H, W)`` uint8, corners refined; see the module doc.
 
@@ -332,6 +333,10 @@ class CascadeDetector:
         the layout puts in the frame (or ``None`` when it cannot tell, e.g. fewer than 4 layout
         tags found).  Its answer, made from this very frame, replaces ``expected``: after a
         jump the last pose's places are wrong, this frame's are not.
+
+        ``printed``: the ids of the printed tags (the layout's), whose edges clipped at full
+        scale are fitted with ``print_contrast``; others (projected markers) keep the area
+        method's edges there.  ``None``: every tag is printed.
 
         A tag found twice at the same place (by two passes) is reported once; two quads with
         the same id at different places are both reported (the caller's fit decides which one,
@@ -380,7 +385,8 @@ class CascadeDetector:
             return Detections.empty()
         dets = found.detections()
         linear = self.linearize(gray)
-        refined = refine_corners(linear, dets.corners, print_contrast=self.print_contrast)
+        is_printed = True if printed is None else np.array([int(i) in printed for i in dets.ids], bool)
+        refined = refine_corners(linear, dets.corners, clipped=is_printed, print_contrast=self.print_contrast)
         corr = code_correlation(linear, dets.ids, refined)
         # The edge fit assumes white paper round the dark square.  Where something else lies
         # just past the quiet zone (a cube's edge, a frame, a shadow) it can pull an edge

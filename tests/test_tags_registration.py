@@ -170,6 +170,20 @@ def test_clipped_fit_uses_the_print_contrast_it_is_given(monkeypatch):
     assert np.median(wrong) > np.median(right) + 0.15, (np.median(wrong), np.median(right))
 
 
+def test_clipped_fit_applies_to_the_quads_its_mask_names_only():
+    # Projected markers' contrast is the projector's, not the print's: the session refines
+    # them with the area method alone, printed tags with the clipped fit, in one call.
+    rng = np.random.default_rng(5)
+    f = tag_frame(rng, 60, 20, LOOKS["overexposed"])
+    lin = cv2.LUT(f.gray, TagDetector().lut)
+    start = f.corners + rng.uniform(-1.0, 1.0, f.corners.shape)
+    mask = np.arange(len(start)) % 2 == 0
+    both = refine_corners(lin, start, clipped=mask)
+    np.testing.assert_array_equal(both[mask], refine_corners(lin, start[mask]))
+    np.testing.assert_array_equal(both[~mask], refine_corners(lin, start[~mask], clipped=False))
+    assert not np.allclose(both[mask], refine_corners(lin, start[mask], clipped=False))
+
+
 def test_unclipped_frames_are_refined_as_without_the_clipped_fit():
     # No white at full scale: the clipped fit must not touch a corner.
     for look in ("nominal", "noise 8", "underexposed", "blur 1.5 px"):
