@@ -386,6 +386,8 @@ class CascadeDetector:
         dets = found.detections()
         linear = self.linearize(gray)
         is_printed = True if printed is None else np.array([int(i) in printed for i in dets.ids], bool)
+        if hi < 255:
+            is_printed = False  # no pixel at full scale: no clipped edge to fit
         refined = refine_corners(linear, dets.corners, clipped=is_printed, print_contrast=self.print_contrast)
         corr = code_correlation(linear, dets.ids, refined)
         # The edge fit assumes white paper round the dark square.  Where something else lies
@@ -508,16 +510,20 @@ class _Found:
         return set(self.ids)
 
     def add(self, ids: np.ndarray, corners: np.ndarray) -> None:
-        for i, c in zip(ids, corners, strict=True):
-            centre = c.mean(axis=0)
-            side = float(np.max(np.linalg.norm(c - c[[1, 2, 3, 0]], axis=1)))
-            if any(
-                j == int(i) and np.linalg.norm(d.mean(axis=0) - centre) < 0.5 * side
-                for j, d in zip(self.ids, self.corners, strict=True)
-            ):
-                continue
+        if len(ids) == 0:
+            return
+        c = np.asarray(corners, np.float64)
+        new = np.ones(len(ids), bool)
+        if self.ids:  # the same id within half a side of one already found is that tag again
+            have = np.array(self.ids)
+            centres = np.stack(self.corners).mean(axis=1)  # (M, 2)
+            side = np.max(np.linalg.norm(c - c[:, [1, 2, 3, 0]], axis=2), axis=1)  # (N,)
+            dist = np.linalg.norm(c.mean(axis=1)[:, None] - centres[None], axis=2)  # (N, M)
+            same = (np.asarray(ids)[:, None] == have[None]) & (dist < 0.5 * side[:, None])
+            new = ~same.any(axis=1)
+        for i, q in zip(np.asarray(ids)[new], c[new], strict=True):
             self.ids.append(int(i))
-            self.corners.append(np.asarray(c, np.float64))
+            self.corners.append(q)
 
     def detections(self) -> Detections:
         if not self.ids:
@@ -576,8 +582,8 @@ NOISE_TO_CONTRAST = 6.0
 
 def noise_sigma(gray: np.ndarray) -> float:
     """The frame's sensor noise, grey levels: from the differences of horizontal neighbours on
-    every 16th row, edges trimmed (a neighbour difference of pure noise has sigma * sqrt(2))."""
-    rows = gray[::16].astype(np.int16)
+    every 32nd row, edges trimmed (a neighbour difference of pure noise has sigma * sqrt(2))."""
+    rows = gray[::32].astype(np.int16)
     d = np.abs(np.diff(rows, axis=1)).astype(np.float32).reshape(-1)
     if d.size == 0:
         return 0.0
