@@ -37,6 +37,7 @@ import glob
 import json
 import math
 import sys
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -153,9 +154,7 @@ def board_correspondences(
     of that view: which of the two is the board's cannot be told."""
     by_id = layout.by_id
     ids = np.asarray(ids).reshape(-1)
-    seen, twice = set(), set()
-    for i in ids.tolist():
-        (twice if i in seen else seen).add(int(i))
+    twice = {i for i, n in Counter(ids.tolist()).items() if n > 1}
     obj, img, used = [], [], []
     for i, c in zip(ids, np.asarray(corners_px).reshape(-1, 4, 2), strict=True):
         t = by_id.get(int(i))

@@ -179,13 +179,11 @@ def refine_corners(
     # the detector's value.
     keep = ok_all & (np.linalg.norm(cur - c0, axis=2) <= max_shift_px)
     cur = np.where(keep[..., None], cur, c0)
-    printed = np.broadcast_to(np.asarray(clipped, bool), (c0.shape[0],))
-    if printed.any():
-        # after the check: a detector's corners on a clipped tag are as far inward as the area
-        # method's, and the clipped fit's own shift is bounded by its own checks
-        whole = keep.all(axis=1) & printed
-        if whole.any():
-            cur[whole] = _refine_clipped(linear, cur[whole], print_contrast)
+    # after the check: a detector's corners on a clipped tag are as far inward as the area
+    # method's, and the clipped fit's own shift is bounded by its own checks
+    whole = keep.all(axis=1) & np.asarray(clipped, bool)
+    if whole.any():
+        cur[whole] = _refine_clipped(linear, cur[whole], print_contrast)
     return (cur, keep) if return_ok else cur
 
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -837,7 +838,8 @@ class ProjectionSession:
 
         def predict(found: Detections) -> Detections | None:
             ids = [int(i) for i in found.ids]
-            use = [k for k, i in enumerate(ids) if i in self._wall_corners_mm and ids.count(i) == 1]
+            count = Counter(ids)
+            use = [k for k, i in enumerate(ids) if i in self._wall_corners_mm and count[i] == 1]
             if len(use) < 2:
                 return None
             src = np.vstack([self._wall_corners_mm[ids[k]] for k in use]).astype(np.float64)

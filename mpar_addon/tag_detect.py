@@ -330,7 +330,7 @@ class CascadeDetector:
         full resolution around their predicted place.
 
         ``predict``: a callable that, given the fast pass's tags in this frame, returns the tags
-        the layout puts in the frame (or ``None`` when it cannot tell, e.g. fewer than 4 layout
+        the layout puts in the frame (or ``None`` when it cannot tell, e.g. fewer than 2 layout
         tags found).  Its answer, made from this very frame, replaces ``expected``: after a
         jump the last pose's places are wrong, this frame's are not.
 
@@ -371,9 +371,8 @@ class CascadeDetector:
             here = predict(found.detections())
             if here is not None:
                 hint, self.stats.hint = here, "this frame"
-        if hint is not None and self.stats.hint == "" and len(hint):
-            self.stats.hint = "given"
         if hint is not None and len(hint):
+            self.stats.hint = self.stats.hint or "given"
             self._search_expected(gray, hint, found)
         elif self.everywhere or len(found) < self.lost_min_tags:
             self.stats.full_thorough = True
@@ -397,8 +396,10 @@ class CascadeDetector:
         # A refined corner half a cell or more from the detector's is one of the two measures
         # gone wrong: there the better-correlating quad is kept.
         corr_raw = code_correlation(linear, dets.ids, dets.corners)
-        side = np.max(np.linalg.norm(dets.corners - dets.corners[:, [1, 2, 3, 0]], axis=2), axis=1)
-        far = np.max(np.linalg.norm(refined - dets.corners, axis=2), axis=1) > 0.5 * side / 8.0
+        far = (
+            np.max(np.linalg.norm(refined - dets.corners, axis=2), axis=1)
+            > 0.5 * _sides(dets.corners).max(1) / 8.0
+        )
         raw = (corr_raw >= self.min_corr) & ((corr < corr_raw - SLID_OFF_CORR) | (far & (corr < corr_raw)))
         refined[raw] = dets.corners[raw]
         corr = np.where(raw, corr_raw, corr)
@@ -425,7 +426,7 @@ class CascadeDetector:
         boxes = []
         for k in missing:
             q = quads[k]
-            sides = np.linalg.norm(q - q[[1, 2, 3, 0]], axis=1)
+            sides = _sides(q[None])[0]
             side = float(np.max(sides))
             grow = 0.6 * side + 8.0  # the quiet zone, the prediction's error, the detector's border
             box = _box(q, grow, w, h)
@@ -476,7 +477,7 @@ class CascadeDetector:
         """
         h, w = gray.shape
         dets = found.detections()
-        sides = np.max(np.linalg.norm(dets.corners - dets.corners[:, [1, 2, 3, 0]], axis=2), axis=1)
+        sides = _sides(dets.corners).max(axis=1)
         boxes = []
         for q, side in sorted(zip(dets.corners, sides, strict=True), key=lambda t: t[1]):
             box = _box(q, NEAR_REACH * side + 8.0, w, h)
@@ -517,7 +518,7 @@ class _Found:
         if self.ids:  # the same id within half a side of one already found is that tag again
             have = np.array(self.ids)
             centres = np.stack(self.corners).mean(axis=1)  # (M, 2)
-            side = np.max(np.linalg.norm(c - c[:, [1, 2, 3, 0]], axis=2), axis=1)  # (N,)
+            side = _sides(c).max(axis=1)  # (N,)
             dist = np.linalg.norm(c.mean(axis=1)[:, None] - centres[None], axis=2)  # (N, M)
             same = (np.asarray(ids)[:, None] == have[None]) & (dist < 0.5 * side[:, None])
             new = ~same.any(axis=1)
@@ -529,6 +530,11 @@ class _Found:
         if not self.ids:
             return Detections.empty()
         return Detections(np.array(self.ids, int), np.stack(self.corners))
+
+
+def _sides(quads: np.ndarray) -> np.ndarray:
+    """The side lengths ``(N, 4)`` px of quads ``(N, 4, 2)`` (side k from corner k to k + 1)."""
+    return np.linalg.norm(quads - quads[:, [1, 2, 3, 0]], axis=2)
 
 
 def _box(quad: np.ndarray, grow: float, w: int, h: int) -> tuple[int, int, int, int] | None:
